@@ -1,0 +1,1 @@
+"""The ``aam`` node family."""

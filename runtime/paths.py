@@ -1,0 +1,51 @@
+"""Where things are: the project root, the data root, the cache."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+_HERE = Path(__file__).resolve().parent
+
+
+def project_root() -> Path:
+    """The source checkout (the folder holding ``pyproject.toml`` and ``runtime/``) when facegraph
+    runs from one (an editable install), otherwise the working directory."""
+    root = _HERE.parent
+    if (root / "pyproject.toml").exists() and (root / "runtime").is_dir():
+        return root
+    return Path.cwd()
+
+
+def data_root(override=None) -> Path:
+    """The sample-data root: ``override`` (``--data``), else ``$FACEGRAPH_DATA``, else
+    ``../shared/data`` from the project root."""
+    if override:
+        return Path(override).expanduser().resolve()
+    env = os.environ.get("FACEGRAPH_DATA")
+    if env:
+        return Path(env).expanduser().resolve()
+    return (project_root() / ".." / "shared" / "data").resolve()
+
+
+def cache_root(override=None) -> Path:
+    """The on-disk cache: ``override``, else ``$FACEGRAPH_CACHE``, else ``.facegraph_cache`` in
+    the project root."""
+    if override:
+        return Path(override).expanduser().resolve()
+    env = os.environ.get("FACEGRAPH_CACHE")
+    if env:
+        return Path(env).expanduser().resolve()
+    return project_root() / ".facegraph_cache"
+
+
+def resolve_input_path(value: str, base_dir=None, data=None) -> Path:
+    """An input path as graphs write it: ``data:grid_s1/video/x.mpg`` is under the data root; a
+    relative path is under ``base_dir`` (the graph file's folder; the working directory for
+    values given on the command line); ``~`` is expanded."""
+    if value.startswith("data:"):
+        return data_root(data) / value[len("data:"):].lstrip("/")
+    p = Path(value).expanduser()
+    if p.is_absolute():
+        return p
+    return (Path(base_dir) if base_dir else Path.cwd()) / p

@@ -1,0 +1,204 @@
+"""Plugin discovery and the node registry.
+
+Plugins are loaded one entry point at a time, so a plugin that fails to import or to register
+is reported (which package, what error) and skipped instead of taking the whole program down.
+
+Environment:
+
+``FACEGRAPH_DISABLE_PLUGINS``
+    Comma-separated entry-point names (or distribution names) not to load.
+``FACEGRAPH_STRICT_PLUGINS``
+    When set to ``1``, a broken plugin is fatal (raises :class:`PluginError`).
+"""
+
+from __future__ import annotations
+
+import difflib
+import importlib
+import os
+import traceback
+from dataclasses import dataclass, field
+from importlib.metadata import entry_points
+
+import pluggy
+
+from . import hookspecs
+from .errors import PluginError
+from .markers import PROJECT
+from .node import Node, Port
+from .types import TypeRegistry, register_builtin_types
+
+ENTRY_POINT_GROUP = "facegraph.plugins"
+
+
+@dataclass
+class PluginProblem:
+    plugin: str
+    distribution: str
+    error: str
+    detail: str = ""
+
+    def __str__(self):
+        return f"plugin {self.plugin!r} (from {self.distribution}) was skipped: {self.error}"
+
+
+class NodeRegistry:
+    """Node types by dotted name, with the plugin that provided each."""
+
+    def __init__(self, types: TypeRegistry):
+        self.types = types
+        self._nodes: dict[str, type] = {}
+        self.provider: dict[str, str] = {}
+        self.problems: list = []  # PluginProblem for modules or node types that failed
+        self._current_plugin = "?"
+
+    def report_problem(self, where, exc):
+        """Record that part of the current plugin (``where``) failed; fatal when strict."""
+        problem = PluginProblem(self._current_plugin, where, f"{type(exc).__name__}: {exc}",
+                                traceback.format_exc(limit=4))
+        if _strict():
+            raise PluginError(str(problem) + " (FACEGRAPH_STRICT_PLUGINS is set)") from exc
+        self.problems.append(problem)
+
+    def add(self, node_cls):
+        """Register a :class:`Node` subclass under its ``type_name``."""
+        name = getattr(node_cls, "type_name", "")
+        if not (isinstance(node_cls, type) and issubclass(node_cls, Node)):
+            raise PluginError(f"{node_cls!r} is not a subclass of facegraph.runtime.Node")
+        if not name or "." not in name:
+            raise PluginError(f"{node_cls.__name__}: type_name must be a dotted name, got {name!r}")
+        for kind, ports in (("input", node_cls.inputs), ("output", node_cls.outputs)):
+            for pname, port in ports.items():
+                if not isinstance(port, Port):
+                    raise PluginError(f"{name}: {kind} {pname!r} is not a Port")
+                if port.type not in self.types:
+                    raise PluginError(
+                        f"{name}: {kind} port {pname!r} has unknown type {port.type!r}")
+        if name in self._nodes and self._nodes[name] is not node_cls:
+            raise PluginError(
+                f"node type {name!r} is provided twice: by {self.provider[name]!r} "
+                f"and by {self._current_plugin!r}")
+        self._nodes[name] = node_cls
+        self.provider[name] = self._current_plugin
+        return node_cls
+
+    def __contains__(self, name):
+        return name in self._nodes
+
+    def __getitem__(self, name):
+        return self._nodes[name]
+
+    def get(self, name, default=None):
+        return self._nodes.get(name, default)
+
+    def names(self):
+        return sorted(self._nodes)
+
+    def closest(self, name, n=3):
+        """Registered names closest to ``name`` (for "did you mean ...")."""
+        return difflib.get_close_matches(name, self.names(), n=n, cutoff=0.5)
+
+
+@dataclass
+class Environment:
+    """Everything the plugins registered: types, node types, migrations, problems."""
+
+    types: TypeRegistry
+    nodes: NodeRegistry
+    migrations: dict = field(default_factory=dict)
+    problems: list = field(default_factory=list)
+    plugins: list = field(default_factory=list)  # names loaded
+
+
+def _disabled():
+    raw = os.environ.get("FACEGRAPH_DISABLE_PLUGINS", "")
+    return {s.strip() for s in raw.split(",") if s.strip()}
+
+
+def _strict():
+    return os.environ.get("FACEGRAPH_STRICT_PLUGINS", "") not in ("", "0", "false", "no")
+
+
+def load_environment(extra_plugins=(), use_entry_points=True) -> Environment:
+    """Discover and load plugins; return the registries they filled.
+
+    Parameters
+    ----------
+    extra_plugins : iterable of (name, module or object)
+        Plugins registered directly (tests, embedding applications).
+    use_entry_points : bool
+        Load the ``facegraph.plugins`` entry points (the built-in families register this way too).
+    """
+    pm = pluggy.PluginManager(PROJECT)
+    pm.add_hookspecs(hookspecs)
+    types = TypeRegistry()
+    register_builtin_types(types)
+    env = Environment(types=types, nodes=NodeRegistry(types))
+    disabled = _disabled()
+
+    candidates = []  # (name, distribution, loader)
+    if use_entry_points:
+        for ep in sorted(entry_points(group=ENTRY_POINT_GROUP), key=lambda e: e.name):
+            dist = getattr(ep.dist, "name", None) or "?"
+            if ep.name in disabled or dist in disabled:
+                continue
+            candidates.append((ep.name, dist, ep.load))
+    for name, obj in extra_plugins:
+        if name in disabled:
+            continue
+        candidates.append((name, "(registered directly)",
+                           (lambda o=obj: importlib.import_module(o) if isinstance(o, str) else o)))
+
+    loaded = []
+    for name, dist, loader in candidates:
+        try:
+            plugin = loader()
+            pm.register(plugin, name=name)
+            loaded.append((name, dist, plugin))
+        except Exception as exc:  # a broken plugin must not take the others down
+            _problem(env, name, dist, exc)
+
+    # Types first, for every plugin, so nodes may use types from any plugin.
+    for stage in ("facegraph_register_types", "facegraph_register_nodes", "facegraph_migrations"):
+        for name, dist, plugin in list(loaded):
+            impl = getattr(plugin, stage, None)
+            if impl is None:
+                continue
+            env.nodes._current_plugin = name
+            arg = {"facegraph_register_types": {"types": types},
+                   "facegraph_register_nodes": {"registry": env.nodes},
+                   "facegraph_migrations": {"migrations": env.migrations}}[stage]
+            try:
+                _call_impl(impl, arg)
+            except Exception as exc:
+                _problem(env, name, dist, exc)
+                loaded.remove((name, dist, plugin))
+                pm.unregister(plugin)
+    env.plugins = [n for n, _, _ in loaded]
+    env.problems.extend(env.nodes.problems)
+    return env
+
+
+def _call_impl(impl, arg):
+    import inspect
+    wanted = inspect.signature(impl).parameters
+    impl(**{k: v for k, v in arg.items() if k in wanted})
+
+
+def _problem(env, name, dist, exc):
+    problem = PluginProblem(name, dist, f"{type(exc).__name__}: {exc}",
+                            traceback.format_exc(limit=4))
+    if _strict():
+        raise PluginError(str(problem) + " (FACEGRAPH_STRICT_PLUGINS is set)") from exc
+    env.problems.append(problem)
+
+
+_default_env = None
+
+
+def default_environment(refresh=False) -> Environment:
+    """The process-wide environment from the installed entry points (loaded once)."""
+    global _default_env
+    if _default_env is None or refresh:
+        _default_env = load_environment()
+    return _default_env
