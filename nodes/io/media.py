@@ -1,7 +1,26 @@
-"""Decoding video and audio with PyAV into arrays with timestamps."""
+"""Decoding video and audio with PyAV into arrays with timestamps; image folders as video.
+
+Timestamps are integer microseconds relative to the first frame. Frames are RGB uint8
+(H, W, 3). Audio is a :class:`~facegraph.nodes.common.Waveform` (float32 (n, channels)).
+
+Damage and truncation. FFmpeg's decoders conceal damaged data instead of failing, so a
+truncated or corrupt file decodes "successfully" into fewer or broken frames. The video readers
+here capture the decoder's error messages per packet (``av.logging.Capture``) and
+
+- raise :class:`InputError` when the **last** packet of the stream is damaged (a file cut short
+  ends in a partial packet: every truncation point we tried on GRID clips shows this), or when
+  more than ``max(2, 1%)`` of the frames so far are damaged (a corrupt file);
+- otherwise report each damaged frame through ``warn`` (GRID s1 ``sgib8n`` has one damaged
+  frame and is still usable).
+
+A file cut exactly at a packet boundary cannot be told from a shorter file (MPEG program
+streams carry no frame count); MP4 files declare their frame count and are checked against it.
+"""
 
 from __future__ import annotations
 
+import re
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -9,58 +28,190 @@ import numpy as np
 from facegraph.nodes.common import Waveform
 from facegraph.runtime import InputError
 
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
+
+
+def _av():
+    import av
+    import av.logging
+    # PyAV silences FFmpeg's log by default; decoder errors must reach av.logging.Capture.
+    level = av.logging.get_level()
+    if level is None or level < av.logging.ERROR:
+        av.logging.set_level(av.logging.ERROR)
+    return av
+
 
 def _open(path):
-    import av
+    av = _av()
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file")
+    if path.is_dir():
+        raise InputError(f"{path}: is a folder, not a media file")
     try:
         return av.open(str(path))
     except Exception as exc:  # PyAV raises several types for unreadable containers
         raise InputError(f"{path}: cannot open as video/audio ({exc})") from None
 
 
-def iter_video_frames(path, start=0, stop=None):
+def _natural_key(p):
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)]
+
+
+def image_files(folder):
+    """The image files of ``folder`` (PNG, JPEG, PPM, BMP, TIFF), in natural sort order
+    (``2.png`` before ``10.png``). Raises :class:`InputError` when there are none."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise InputError(f"{folder}: no such folder")
+    files = sorted((p for p in folder.iterdir() if p.suffix.lower() in IMAGE_EXTENSIONS),
+                   key=_natural_key)
+    if not files:
+        raise InputError(f"{folder}: no image files ({', '.join(IMAGE_EXTENSIONS)})")
+    return files
+
+
+def read_image(path):
+    """One image file as RGB uint8 (H, W, 3) (OpenCV decodes it)."""
+    import cv2
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(f"{path}: cannot decode as an image")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def iter_image_frames(folder, start=0, stop=None, fps=25.0):
+    """Yield ``(t_us, rgb)`` for the images of a folder as frames at ``fps`` frames/s.
+
+    All images must have the same size (an :class:`InputError` names the first that differs).
+    """
+    files = image_files(folder)[start:stop]
+    if not files:
+        raise InputError(f"{folder}: no frames in the requested range [{start}, {stop})")
+    size = None
+    for i, f in enumerate(files):
+        rgb = read_image(f)
+        if size is None:
+            size = rgb.shape
+        elif rgb.shape != size:
+            raise InputError(f"{f}: image size {rgb.shape[1]}x{rgb.shape[0]} differs from the "
+                             f"first image's {size[1]}x{size[0]}")
+        yield int(round((start + i) * 1e6 / fps)), rgb
+
+
+def _damage(logs):
+    """The decoder error messages among captured FFmpeg log records."""
+    import av.logging
+    return [f"{name}: {msg.strip()}" for level, name, msg in logs
+            if level is not None and level <= av.logging.ERROR]
+
+
+def iter_video_frames(path, start=0, stop=None, fps=None, warn=None):
     """Yield ``(t_us, rgb)`` per decoded frame, ``rgb`` uint8 (H, W, 3).
 
+    Parameters
+    ----------
+    path : str or Path
+        A video file (anything FFmpeg reads) or a folder of images (see
+        :func:`iter_image_frames`).
+    start, stop : int
+        Frame range ``[start, stop)`` (decoding starts at the beginning; frames before ``start``
+        are decoded and dropped).
+    fps : float or None
+        Frame rate for an image folder (default 25); ignored for video files.
+    warn : callable or None
+        ``warn(message)`` for a damaged frame the file survives (default ``warnings.warn``).
+
     Timestamps are the frame's presentation time relative to the first frame, in integer
-    microseconds. Raises :class:`InputError` naming the file on a missing video stream or a
-    decoding error.
+    microseconds. Raises :class:`InputError` naming the file on a missing video stream, no
+    frames, a truncated or corrupt file (see the module docstring).
     """
+    path = Path(path)
+    if path.is_dir():
+        yield from iter_image_frames(path, start, stop, fps or 25.0)
+        return
+    av = _av()
+    warn = warn or (lambda m: warnings.warn(m, stacklevel=3))
     container = _open(path)
     try:
         if not container.streams.video:
             raise InputError(f"{path}: has no video stream")
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
-        fps = float(stream.average_rate or stream.guessed_rate or 25)
-        t0 = None
-        i = 0
-        try:
-            for frame in container.decode(stream):
+        rate = float(stream.average_rate or stream.guessed_rate or 25)
+        declared = int(stream.frames or 0)
+        state = {"i": 0, "t0": None, "done": False}
+
+        def emit(frames):
+            for frame in frames:
+                i = state["i"]
                 if stop is not None and i >= stop:
-                    break
-                if frame.pts is not None and frame.time_base is not None:
-                    t = float(frame.pts * frame.time_base)
-                else:
-                    t = i / fps
-                t0 = t if t0 is None else t0
+                    state["done"] = True
+                    return
+                t = (float(frame.pts * frame.time_base)
+                     if frame.pts is not None and frame.time_base is not None else i / rate)
+                state["t0"] = t if state["t0"] is None else state["t0"]
                 if i >= start:
-                    yield int(round((t - t0) * 1e6)), frame.to_ndarray(format="rgb24")
-                i += 1
+                    yield int(round((t - state["t0"]) * 1e6)), frame.to_ndarray(format="rgb24")
+                state["i"] = i + 1
+
+        damaged = 0
+        pending = []          # frames of the newest packet, held until the next packet shows
+        pending_damage = []   # that it was not the (possibly partial) last one
+        try:
+            for packet in container.demux(stream):
+                with av.logging.Capture(local=True) as logs:
+                    frames = packet.decode()
+                errors = _damage(logs)
+                if packet.is_corrupt:
+                    errors.append("demuxer flagged the packet as corrupt")
+                if packet.size == 0:  # the flush packet at the end: its frames are whole
+                    pending.extend(frames)
+                    continue
+                yield from emit(pending)
+                if state["done"]:
+                    return
+                if pending_damage:
+                    damaged += 1
+                    n = state["i"]
+                    if damaged > max(2, 0.01 * n):
+                        raise InputError(
+                            f"{path}: corrupt video: {damaged} damaged frames in the first {n} "
+                            f"({pending_damage[0]})")
+                    warn(f"{path}: frame {max(n - 1, 0)} is damaged ({pending_damage[0]})")
+                pending, pending_damage = list(frames), errors
+            if pending_damage:
+                raise InputError(f"{path}: truncated or corrupt video: the last packet "
+                                 f"(after frame {state['i']}) is damaged ({pending_damage[0]})")
+            yield from emit(pending)
+            if state["done"]:
+                return
         except InputError:
             raise
         except Exception as exc:
-            raise InputError(f"{path}: video decoding failed at frame {i} ({exc})") from None
+            raise InputError(f"{path}: video decoding failed at frame {state['i']} ({exc})") from None
+        i = state["i"]
         if i == 0:
             raise InputError(f"{path}: video has no frames")
+        if declared and i < declared:
+            raise InputError(f"{path}: truncated video: the container declares {declared} "
+                             f"frames but only {i} decode")
     finally:
         container.close()
 
 
-def video_info(path):
-    """``{"fps", "width", "height", "has_audio"}`` of a video file."""
+def video_info(path, fps=None):
+    """``{"fps", "width", "height", "has_audio", "n_frames"}`` of a video file or image folder.
+
+    ``n_frames`` is the count the container declares (0 when it declares none, as MPEG
+    program streams do); for an image folder, the number of images.
+    """
+    path = Path(path)
+    if path.is_dir():
+        files = image_files(path)
+        h, w = read_image(files[0]).shape[:2]
+        return {"fps": float(fps or 25.0), "width": w, "height": h, "has_audio": False,
+                "n_frames": len(files)}
     container = _open(path)
     try:
         if not container.streams.video:
@@ -68,13 +219,13 @@ def video_info(path):
         s = container.streams.video[0]
         return {"fps": float(s.average_rate or s.guessed_rate or 25),
                 "width": s.codec_context.width, "height": s.codec_context.height,
-                "has_audio": bool(container.streams.audio)}
+                "has_audio": bool(container.streams.audio), "n_frames": int(s.frames or 0)}
     finally:
         container.close()
 
 
-def read_video(path, start=0, stop=None):
-    """Decode a whole video.
+def read_video(path, start=0, stop=None, fps=None, warn=None):
+    """Decode a whole video (or image folder).
 
     Returns
     -------
@@ -82,9 +233,9 @@ def read_video(path, start=0, stop=None):
     t_us : np.ndarray [shape=(T,), dtype=int64]
     fps : float
     """
-    fps = video_info(path)["fps"]
+    fps = video_info(path, fps)["fps"]
     ts, frames = [], []
-    for t, f in iter_video_frames(path, start, stop):
+    for t, f in iter_video_frames(path, start, stop, fps=fps, warn=warn):
         ts.append(t)
         frames.append(f)
     if not frames:
@@ -92,36 +243,58 @@ def read_video(path, start=0, stop=None):
     return np.stack(frames), np.asarray(ts, dtype=np.int64), fps
 
 
-def read_audio(path):
+def has_audio(path):
+    """True when ``path`` is a media file with at least one audio stream."""
+    path = Path(path)
+    if path.is_dir():
+        return False
+    container = _open(path)
+    try:
+        return bool(container.streams.audio)
+    finally:
+        container.close()
+
+
+def read_audio(path, sr=None, mono=False):
     """Decode the first audio stream of any file PyAV reads (WAV, FLAC, MP3, a video with sound).
+
+    Parameters
+    ----------
+    path : str or Path
+    sr : int > 0 or None
+        Resample to this rate (FFmpeg's resampler); ``None`` keeps the file's own rate.
+    mono : bool
+        Mix down to one channel.
 
     Returns
     -------
     Waveform
-        ``samples`` float32 (n, channels) in [-1, 1], at the file's own rate.
+        ``samples`` float32 (n, channels) in [-1, 1], channels 1 or 2.
     """
-    import av
+    av = _av()
+    if sr is not None and (not isinstance(sr, (int, np.integer)) or sr <= 0):
+        raise InputError(f"{path}: sr must be a positive integer, got {sr!r}")
     container = _open(path)
     try:
         if not container.streams.audio:
             raise InputError(f"{path}: has no audio stream")
         stream = container.streams.audio[0]
-        sr = stream.codec_context.sample_rate
-        channels = stream.codec_context.channels
-        resampler = av.AudioResampler(format="flt", layout="stereo" if channels >= 2 else "mono",
-                                      rate=sr)
+        rate = int(sr or stream.codec_context.sample_rate)
+        channels = 1 if mono else min(stream.codec_context.channels, 2)
+        resampler = av.AudioResampler(format="flt", layout="stereo" if channels == 2 else "mono",
+                                      rate=rate)
         parts = []
         try:
             for frame in container.decode(stream):
                 for out in resampler.resample(frame):
-                    parts.append(out.to_ndarray().reshape(-1, min(channels, 2)))
+                    parts.append(out.to_ndarray().reshape(-1, channels))
             for out in resampler.resample(None):
-                parts.append(out.to_ndarray().reshape(-1, min(channels, 2)))
+                parts.append(out.to_ndarray().reshape(-1, channels))
         except Exception as exc:
             raise InputError(f"{path}: audio decoding failed ({exc})") from None
         if not parts:
             raise InputError(f"{path}: audio stream has no samples")
         samples = np.concatenate(parts).astype(np.float32)
-        return Waveform(samples, int(sr), str(path))
+        return Waveform(samples, rate, str(path))
     finally:
         container.close()
