@@ -1,0 +1,658 @@
+"""Expression cloning: map one person's AAM parameters onto another person's AAM.
+
+DESIGN.md "Expression cloning" (the paper's section 3.1). Both models are brought into one space:
+
+- **Shape.** Both use the same 68-point scheme. The source mean shape is aligned to the target
+  mean shape by a similarity (Procrustes: scale ``a``, rotation ``Q``); the source shape modes
+  are rotated by ``Q`` (still orthonormal) and a unit of source parameter moves the points by
+  ``a`` target-frame pixels.
+- **Appearance.** The two models sample different pixel grids (their reference frames differ),
+  so the source's mean and modes are warped, as images, from the source reference frame to the
+  target's with a piecewise-affine warp over the target's triangulation (the same landmark
+  indices, so the same triangles exist in both means), and resampled bilinearly at the target's
+  reference pixels. The warp is one sparse matrix ``W`` built once (:func:`reference_warp_matrix`).
+
+Then, per basis, ``R = [<t_i, s_j>]`` (target modes against the source modes brought into the
+target space) and the mapped target parameters are ``q = D R p`` with ``p`` the source's deviation
+from its neutral (its mean by default), ``D`` the standard-deviation scaling (below), times a
+gain, added to the target's neutral and clamped to ``+-clamp`` standard deviations of the
+target's training data. Signs come from the inner products: a target mode that points the other
+way has a negative entry in ``R``, so the same physical motion is reproduced.
+
+Scaling (``scaling``):
+
+``"geometric"``
+    ``D = a I``: the target moves by exactly the source's displacement, in target pixels (the
+    orthogonal projection of the source's motion onto the target basis).
+``"sd"`` (default)
+    Each target parameter is rescaled so that, when the source moves as it did in its training
+    data (independent parameters with standard deviations ``sd_s``), the mapped parameter has the
+    target's training standard deviation: ``D_ii = sd_t_i / sqrt(sum_j (a R_ij sd_s_j)^2)``,
+    bounded to ``[1/max_sd_ratio, max_sd_ratio]`` times ``a`` so that a target mode the source
+    hardly reaches is not blown up. This carries each person's own range of motion over: a
+    small-mouthed source opening fully opens the target's mouth fully.
+
+Optional extra modes (``append_missing``): the part of each source direction outside the target
+basis, orthonormalised (Gram-Schmidt in source-variance order), kept when more than
+``min_missing`` of a source mode's energy lies outside; they extend the target basis
+(:meth:`Retargeting.augment_target`).
+
+The models are duck-typed: anything with the attributes of ``facegraph.nodes.aam.AAM`` listed in
+docs/CONTRACTS.md (``shape_mean``, ``shape_modes``, ``shape_sd``, ``app_mean``, ``app_modes``,
+``app_sd``, ``ref_size``, ``ref_mask``, ``ref_pixels``, ``triangles``, ``default_similarity``).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+import scipy.sparse
+from scipy.ndimage import distance_transform_edt
+
+from facegraph.runtime import InputError
+
+__all__ = ["Retargeting", "similarity_align", "shape_params_from_landmarks",
+           "reference_warp_matrix", "warp_appearance_basis", "FORMAT_VERSION"]
+
+FORMAT_VERSION = 1
+SCALINGS = ("sd", "geometric")
+POSES = ("fixed", "follow")
+
+
+# --------------------------------------------------------------------------------------------
+# plain functions
+# --------------------------------------------------------------------------------------------
+def similarity_align(src, dst):
+    """The similarity that best maps point set ``src`` onto ``dst`` (least squares).
+
+    Parameters
+    ----------
+    src, dst : np.ndarray [shape=(n, 2)]
+        Corresponding points (x, y).
+
+    Returns
+    -------
+    scale : float
+    rotation : np.ndarray [shape=(2, 2)]
+        A proper rotation (det +1): ``dst ~= scale * src @ rotation.T + shift``.
+    shift : np.ndarray [shape=(2,)]
+    """
+    src = np.asarray(src, float)
+    dst = np.asarray(dst, float)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    # Umeyama (1991) in closed form; scipy.linalg.orthogonal_procrustes gives the rotation but
+    # neither the scale nor a guard against reflections, which faces never need.
+    u, s, vt = np.linalg.svd(b.T @ a)
+    d = np.array([1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
+    rotation = (u * d) @ vt
+    scale = float((s * d).sum() / max((a ** 2).sum(), 1e-12))
+    return scale, rotation, mu_d - scale * mu_s @ rotation.T
+
+
+def shape_params_from_landmarks(model, landmarks):
+    """Shape parameters of ``landmarks`` in ``model`` (pose removed by Procrustes to the mean).
+
+    Parameters
+    ----------
+    model : AAM-like
+    landmarks : np.ndarray [shape=(n_points, 2) or (T, n_points, 2)]
+        Points in any frame (pixels).
+
+    Returns
+    -------
+    p : np.ndarray [shape=(n_shape,) or (T, n_shape)]
+    """
+    lm = np.asarray(landmarks, float)
+    single = lm.ndim == 2
+    lm = lm[None] if single else lm
+    s0 = np.asarray(model.shape_mean, float)
+    modes = np.asarray(model.shape_modes, float)
+    if lm.shape[1:] != s0.shape:
+        raise InputError(f"landmarks have shape {lm.shape[1:]}, the model needs {s0.shape}")
+    out = np.empty((len(lm), len(modes)))
+    for i, pts in enumerate(lm):
+        # Fit the similarity that places the mean on the points (a linear least-squares problem
+        # in (a cos, a sin, tx, ty)), then undo it: exact when the modes are orthogonal to the
+        # similarity directions of the mean, as an AAM's are.
+        a, rot, t = similarity_align(s0, pts)
+        out[i] = modes @ (((pts - t) @ rot) / a - s0).ravel()
+    return out[0] if single else out
+
+
+def _signed_areas(points, triangles):
+    p = points[triangles]
+    return ((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
+            - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1]))
+
+
+def reference_warp_matrix(src_shape, src_pixels, src_size, dst_shape, dst_pixels, triangles):
+    """The sparse matrix that warps an image sampled at ``src_pixels`` onto ``dst_pixels``.
+
+    A piecewise-affine warp over ``triangles`` (the same vertex indices in both shapes): each
+    destination pixel finds its triangle and barycentric coordinates in ``dst_shape``, the same
+    barycentric point in ``src_shape`` is sampled bilinearly. Neighbours that fall outside the
+    source's sampled pixels are replaced by the nearest sampled pixel (edge extension), so the
+    weights of every row sum to 1.
+
+    Built once at fit time; applying it is one sparse product per image (``W @ values``).
+    cv2.warpAffine per triangle would do the same per image; a matrix does all modes at once.
+
+    Parameters
+    ----------
+    src_shape, dst_shape : np.ndarray [shape=(n_points, 2)]
+        x, y of the vertices in each reference frame (pixels).
+    src_pixels, dst_pixels : np.ndarray [shape=(n_src, 2), (n_dst, 2), dtype=int]
+        (row, col) of the sampled pixels, in vector order.
+    src_size : (h, w)
+        The source reference frame's size.
+    triangles : np.ndarray [shape=(n_tri, 3), dtype=int]
+
+    Returns
+    -------
+    W : scipy.sparse.csr_matrix [shape=(n_dst, n_src)]
+    """
+    src_shape = np.asarray(src_shape, float)
+    dst_shape = np.asarray(dst_shape, float)
+    tri = np.asarray(triangles, int)
+    dst_pixels = np.asarray(dst_pixels, int)
+    src_pixels = np.asarray(src_pixels, int)
+    h_d = int(dst_pixels[:, 0].max()) + 2
+    w_d = int(dst_pixels[:, 1].max()) + 2
+    # Which triangle covers each destination pixel: rasterise the labels (OpenCV fills each
+    # triangle), then give uncovered edge pixels the label of the nearest covered pixel.
+    labels = np.zeros((h_d, w_d), np.int32)
+    for k, t in enumerate(tri):
+        cv2.fillConvexPoly(labels, np.round(dst_shape[t]).astype(np.int32), int(k + 1))
+    if (labels == 0).all():
+        raise InputError("the destination reference frame has no triangle inside it")
+    _, (ir, ic) = distance_transform_edt(labels == 0, return_indices=True)
+    lab = labels[ir, ic][dst_pixels[:, 0], dst_pixels[:, 1]] - 1
+    # Barycentric coordinates of each destination pixel in its triangle.
+    v = dst_shape[tri[lab]]                                           # (n, 3, 2)
+    xy = dst_pixels[:, ::-1].astype(float)                            # (x, y)
+    m = np.stack([v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]], axis=2)      # (n, 2, 2)
+    uv = np.linalg.solve(m, (xy - v[:, 0])[..., None])[..., 0]
+    bary = np.column_stack([1 - uv.sum(1), uv])
+    src_xy = np.einsum("nk,nkd->nd", bary, src_shape[tri[lab]])
+    # Bilinear sampling with edge extension to the nearest sampled source pixel.
+    h_s, w_s = int(src_size[0]), int(src_size[1])
+    index = np.full((h_s, w_s), -1, np.int64)
+    index[src_pixels[:, 0], src_pixels[:, 1]] = np.arange(len(src_pixels))
+    _, (nr, nc) = distance_transform_edt(index < 0, return_indices=True)
+    nearest = index[nr, nc]
+    x = np.clip(src_xy[:, 0], 0, w_s - 1)
+    y = np.clip(src_xy[:, 1], 0, h_s - 1)
+    x0 = np.minimum(np.floor(x).astype(int), w_s - 2)
+    y0 = np.minimum(np.floor(y).astype(int), h_s - 2)
+    fx, fy = x - x0, y - y0
+    rows, cols, vals = [], [], []
+    for dy, dx, wgt in ((0, 0, (1 - fx) * (1 - fy)), (0, 1, fx * (1 - fy)),
+                        (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
+        rows.append(np.arange(len(x)))
+        cols.append(nearest[y0 + dy, x0 + dx])
+        vals.append(wgt)
+    w = scipy.sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows),
+                                                        np.concatenate(cols))),
+                                shape=(len(dst_pixels), len(src_pixels)))
+    w.sum_duplicates()
+    return w
+
+
+def warp_appearance_basis(warp, mean, modes):
+    """Apply a :func:`reference_warp_matrix` to an appearance mean and its modes.
+
+    Parameters
+    ----------
+    warp : sparse [shape=(n_dst, n_src)]
+    mean : np.ndarray [shape=(n_src, 3)]
+    modes : np.ndarray [shape=(n_app, 3 * n_src)]
+        Rows are images flattened pixel-major (r, g, b of pixel 0, then pixel 1, ...).
+
+    Returns
+    -------
+    mean : np.ndarray [shape=(n_dst, 3)]
+    modes : np.ndarray [shape=(n_app, 3 * n_dst)]
+        Resampled, so no longer exactly orthonormal.
+    """
+    mean = np.asarray(mean, float)
+    modes = np.asarray(modes, float)
+    n_app, n_src = len(modes), warp.shape[1]
+    stacked = modes.reshape(n_app, n_src, 3).transpose(1, 0, 2).reshape(n_src, -1)
+    out = np.asarray(warp @ stacked).reshape(warp.shape[0], n_app, 3)
+    return np.asarray(warp @ mean), out.transpose(1, 0, 2).reshape(n_app, -1)
+
+
+def _model_name(model, given, default):
+    return given or getattr(model, "name", None) or default
+
+
+def _orthonormal_extras(directions, basis, sd, min_missing):
+    """Gram-Schmidt of ``directions`` (rows, any norm) against ``basis`` (orthonormal rows), in
+    decreasing ``sd`` order; keeps a residual when it holds more than ``min_missing`` of the
+    direction's energy. Returns the extra unit rows (k, D)."""
+    extras = []
+    for j in np.argsort(-np.asarray(sd)):
+        d = directions[j]
+        norm = np.linalg.norm(d)
+        if norm < 1e-12:
+            continue
+        r = d - basis.T @ (basis @ d)
+        for e in extras:
+            r = r - e * (e @ r)
+        if (r @ r) / (norm * norm) > min_missing:
+            extras.append(r / np.linalg.norm(r))
+    return np.array(extras).reshape(len(extras), directions.shape[1])
+
+
+# --------------------------------------------------------------------------------------------
+# the estimator
+# --------------------------------------------------------------------------------------------
+class Retargeting:
+    """Map source-AAM parameters onto a target AAM (expression cloning).
+
+    Parameters
+    ----------
+    clamp : float > 0
+        Mapped parameters are clamped to ``+-clamp`` standard deviations of the target's
+        training data (``None`` or ``inf``: no clamp).
+    gain : float >= 0
+        Multiplies the mapped deviation from neutral: ``> 1`` exaggerates, ``< 1`` attenuates.
+    scaling : {"sd", "geometric"}
+        How parameters are scaled between the models (see the module docstring).
+    max_sd_ratio : float >= 1
+        Bound on the ``"sd"`` scaling relative to the geometric one.
+    appearance : bool
+        Map appearance too; when False the target keeps its neutral appearance.
+    append_missing : bool
+        Append the source directions the target basis lacks as extra target modes.
+    min_missing : float in (0, 1)
+        The fraction of a source mode's energy outside the target basis above which an extra
+        direction is appended.
+    pose : {"fixed", "follow"}
+        ``"fixed"``: the target sits at its ``default_similarity``; ``"follow"``: the source's
+        similarity relative to its own default is applied to the target's default.
+    source_neutral, target_neutral : None or array
+        Each person's neutral face: landmarks ``(n_points, 2)`` (any frame), shape parameters
+        ``(n_shape,)`` or full AAMParams ``(n_params,)``. Deviations from the source's neutral map
+        onto the target's neutral. ``None``: the model's mean.
+
+    Attributes
+    ----------
+    shape_matrix_ : np.ndarray [shape=(n_shape_t + n_extra_shape, n_shape_s)]
+        ``D R`` for shape: target shape parameters per unit source shape parameter.
+    app_matrix_ : np.ndarray [shape=(n_app_t + n_extra_app, n_app_s)]
+    shape_inner_ : np.ndarray [shape=(n_shape_t, n_shape_s)]
+        ``R`` for shape: inner products of the target modes with the aligned source modes.
+    app_inner_ : np.ndarray [shape=(n_app_t, n_app_s)]
+        ``R`` for appearance, normalised by the warped source modes' norms.
+    extra_shape_modes_, extra_app_modes_ : np.ndarray [shape=(k, D)]
+        Appended directions (empty unless ``append_missing``).
+    target_sd_shape_, target_sd_app_ : np.ndarray
+        The clamp's standard deviations (target's, then the extras').
+    source_neutral_, target_neutral_ : np.ndarray [shape=(n_params_s,), (n_params_t,)]
+    target_similarity_ : np.ndarray [shape=(4,)]
+    report_ : dict
+        How much of each source mode the target captures, the alignment, the mode counts.
+    """
+
+    def __init__(self, clamp=3.0, gain=1.0, *, scaling="sd", max_sd_ratio=4.0, appearance=True,
+                 append_missing=False, min_missing=0.2, pose="fixed", source_neutral=None,
+                 target_neutral=None):
+        self.clamp = clamp
+        self.gain = gain
+        self.scaling = scaling
+        self.max_sd_ratio = max_sd_ratio
+        self.appearance = appearance
+        self.append_missing = append_missing
+        self.min_missing = min_missing
+        self.pose = pose
+        self.source_neutral = source_neutral
+        self.target_neutral = target_neutral
+
+    # --- validation ---------------------------------------------------------------------
+    def _validate_params(self):
+        if self.clamp is not None and not (float(self.clamp) > 0):
+            raise InputError(f"Retargeting: clamp must be > 0 (or None), got {self.clamp!r}")
+        if not (float(self.gain) >= 0):
+            raise InputError(f"Retargeting: gain must be >= 0, got {self.gain!r}")
+        if self.scaling not in SCALINGS:
+            raise InputError(f"Retargeting: scaling must be one of {SCALINGS}, "
+                             f"got {self.scaling!r}")
+        if self.pose not in POSES:
+            raise InputError(f"Retargeting: pose must be one of {POSES}, got {self.pose!r}")
+        if not float(self.max_sd_ratio) >= 1:
+            raise InputError(f"Retargeting: max_sd_ratio must be >= 1, got {self.max_sd_ratio!r}")
+        if not 0 < float(self.min_missing) < 1:
+            raise InputError(f"Retargeting: min_missing must lie in (0, 1), "
+                             f"got {self.min_missing!r}")
+
+    @staticmethod
+    def _check_model(model, name):
+        need = ("shape_mean", "shape_modes", "shape_sd", "app_mean", "app_modes", "app_sd",
+                "ref_pixels", "ref_size", "triangles")
+        missing = [a for a in need if not hasattr(model, a)]
+        if missing:
+            raise InputError(f"Retargeting: model {name!r} is not an AAM (lacks {missing})")
+        for a in ("shape_mean", "shape_modes", "shape_sd", "app_modes", "app_sd"):
+            if not np.all(np.isfinite(np.asarray(getattr(model, a), float))):
+                raise InputError(f"Retargeting: model {name!r} has NaN or infinite {a}")
+
+    def _neutral(self, model, given, what):
+        n_shape, n_app = len(model.shape_modes), len(model.app_modes)
+        out = np.zeros(4 + n_shape + n_app)
+        out[:4] = np.asarray(getattr(model, "default_similarity", np.zeros(4)), float)
+        if given is None:
+            return out
+        g = np.asarray(given, float)
+        if g.ndim == 2:
+            out[4:4 + n_shape] = shape_params_from_landmarks(model, g)
+        elif g.shape == (n_shape,):
+            out[4:4 + n_shape] = g
+        elif g.shape == (len(out),):
+            out = g.copy()
+        else:
+            raise InputError(f"Retargeting: {what} must be landmarks (n_points, 2), shape "
+                             f"parameters ({n_shape},) or AAMParams ({len(out)},); "
+                             f"got shape {g.shape}")
+        if not np.all(np.isfinite(out)):
+            raise InputError(f"Retargeting: {what} has NaN or infinite values")
+        return out
+
+    # --- fit ----------------------------------------------------------------------------
+    def fit(self, source, target, *, source_name=None, target_name=None):
+        """Compute the mappings from the two models' bases.
+
+        Parameters
+        ----------
+        source, target : AAM-like
+        source_name, target_name : str
+            Names for messages and the report (default: the models' ``name`` attribute).
+
+        Returns
+        -------
+        self
+        """
+        self._validate_params()
+        sname = _model_name(source, source_name, "source")
+        tname = _model_name(target, target_name, "target")
+        self._check_model(source, sname)
+        self._check_model(target, tname)
+        s0_s = np.asarray(source.shape_mean, float)
+        s0_t = np.asarray(target.shape_mean, float)
+        if s0_s.shape != s0_t.shape:
+            raise InputError(
+                f"Retargeting: model {sname!r} has {len(s0_s)} landmarks but model {tname!r} "
+                f"has {len(s0_t)}: expression cloning needs the same landmark scheme")
+        tri = np.asarray(target.triangles, int)
+        if tri.ndim != 2 or tri.shape[1] != 3 or tri.min() < 0 or tri.max() >= len(s0_t):
+            raise InputError(f"Retargeting: model {tname!r} has no valid triangulation")
+
+        # Shape: align the source mean to the target mean, rotate the source modes.
+        a, rot, shift = similarity_align(s0_s, s0_t)
+        aligned = a * s0_s @ rot.T + shift
+        area_t, area_s = _signed_areas(s0_t, tri), _signed_areas(aligned, tri)
+        flipped = np.flatnonzero(np.sign(area_t) != np.sign(area_s))
+        if len(flipped):
+            raise InputError(
+                f"Retargeting: models {sname!r} and {tname!r} have no common triangulation: "
+                f"{len(flipped)} of {tname!r}'s triangles fold over on {sname!r}'s mean shape "
+                f"(first: {tri[flipped[0]].tolist()})")
+        S_s = np.asarray(source.shape_modes, float)
+        S_t = np.asarray(target.shape_modes, float)
+        n_pts = len(s0_s)
+        S_s_rot = (S_s.reshape(len(S_s), n_pts, 2) @ rot.T).reshape(len(S_s), -1)
+        sd_s = np.asarray(source.shape_sd, float)
+        sd_t = np.asarray(target.shape_sd, float)
+        self.shape_inner_ = S_t @ S_s_rot.T
+        shape_extra = (_orthonormal_extras(S_s_rot, S_t, sd_s, self.min_missing)
+                       if self.append_missing else np.zeros((0, S_t.shape[1])))
+        self.extra_shape_modes_ = shape_extra
+        self.shape_matrix_, self.target_sd_shape_, shape_scale = self._scaled(
+            a * self.shape_inner_, a * (shape_extra @ S_s_rot.T), sd_s, sd_t, a)
+        shape_captured = (self.shape_inner_ ** 2).sum(0)
+
+        # Appearance: warp the source basis into the target reference frame.
+        A_t = np.asarray(target.app_modes, float)
+        sd_as = np.asarray(source.app_sd, float)
+        sd_at = np.asarray(target.app_sd, float)
+        n_app_s = len(source.app_modes)
+        if self.appearance and n_app_s and len(A_t):
+            warp = reference_warp_matrix(s0_s, source.ref_pixels, source.ref_size, s0_t,
+                                         target.ref_pixels, tri)
+            _, A_s_w = warp_appearance_basis(warp, source.app_mean, source.app_modes)
+            norms = np.maximum(np.linalg.norm(A_s_w, axis=1), 1e-12)
+            geo = A_t @ A_s_w.T
+            self.app_inner_ = geo / norms
+            app_extra = (_orthonormal_extras(A_s_w, A_t, sd_as, self.min_missing)
+                         if self.append_missing else np.zeros((0, A_t.shape[1])))
+            self.app_matrix_, self.target_sd_app_, app_scale = self._scaled(
+                geo, app_extra @ A_s_w.T, sd_as, sd_at, 1.0)
+            app_captured = (self.app_inner_ ** 2).sum(0)
+        else:
+            app_extra = np.zeros((0, A_t.shape[1] if A_t.ndim == 2 else 0))
+            self.app_inner_ = np.zeros((len(A_t), n_app_s))
+            self.app_matrix_ = np.zeros((len(A_t), n_app_s))
+            self.target_sd_app_ = sd_at.copy()
+            app_scale = np.ones(len(A_t))
+            app_captured = np.full(n_app_s, np.nan)
+        self.extra_app_modes_ = app_extra
+
+        self.n_shape_source_, self.n_app_source_ = len(S_s), n_app_s
+        self.n_shape_target_, self.n_app_target_ = len(S_t), len(A_t)
+        self.source_neutral_ = self._neutral(source, self.source_neutral, "source_neutral")
+        self.target_neutral_ = self._neutral(target, self.target_neutral, "target_neutral")
+        self.source_similarity_ = np.asarray(
+            getattr(source, "default_similarity", np.zeros(4)), float).copy()
+        self.target_similarity_ = np.asarray(
+            getattr(target, "default_similarity", np.zeros(4)), float).copy()
+        self.alignment_ = {"scale": a, "rotation_deg": float(np.degrees(
+            np.arctan2(rot[1, 0], rot[0, 0]))), "shift": shift.tolist()}
+
+        def weighted(cap, sd):
+            cap, w = np.nan_to_num(cap), np.asarray(sd, float) ** 2
+            return float((cap * w).sum() / w.sum()) if w.sum() > 0 else float("nan")
+
+        self.report_ = {
+            "source": sname, "target": tname,
+            "n_shape": {"source": len(S_s), "target": len(S_t), "extra": len(shape_extra)},
+            "n_app": {"source": n_app_s, "target": len(A_t), "extra": len(app_extra)},
+            "target_fewer_modes": bool(len(S_t) < len(S_s) or len(A_t) < n_app_s),
+            "shape_captured": shape_captured.tolist(),
+            "app_captured": app_captured.tolist(),
+            "shape_captured_variance": weighted(shape_captured, sd_s),
+            "app_captured_variance": weighted(app_captured, sd_as),
+            "shape_scale": shape_scale.tolist(), "app_scale": app_scale.tolist(),
+            "alignment": self.alignment_, "scaling": self.scaling,
+        }
+        return self
+
+    def _scaled(self, geo, extra_geo, sd_s, sd_t, a):
+        """``D R`` (stacked with the extras' rows) and the clamp sd's; see the module doc."""
+        extra_sd = np.sqrt(((extra_geo * sd_s) ** 2).sum(1))
+        if self.scaling == "geometric":
+            scale = np.ones(len(geo))
+        else:
+            reach = np.sqrt(((geo * sd_s) ** 2).sum(1))
+            with np.errstate(divide="ignore", invalid="ignore"):
+                scale = np.where(reach > 0, sd_t / reach, self.max_sd_ratio)
+            scale = np.clip(scale, 1.0 / self.max_sd_ratio, self.max_sd_ratio)
+        matrix = np.vstack([geo * scale[:, None], extra_geo])
+        return matrix, np.concatenate([sd_t, extra_sd]), scale
+
+    # --- transform ----------------------------------------------------------------------
+    def _check_fitted(self):
+        if not hasattr(self, "shape_matrix_"):
+            raise InputError("Retargeting: not fitted yet (call fit(source, target) or load)")
+
+    @property
+    def n_params_source(self):
+        self._check_fitted()
+        return 4 + self.n_shape_source_ + self.n_app_source_
+
+    @property
+    def n_shape_out(self):
+        self._check_fitted()
+        return len(self.shape_matrix_)
+
+    @property
+    def n_app_out(self):
+        self._check_fitted()
+        return len(self.app_matrix_)
+
+    @property
+    def n_params_target(self):
+        return 4 + self.n_shape_out + self.n_app_out
+
+    def transform(self, params, *, source_neutral=None):
+        """Map source AAMParams to target AAMParams.
+
+        Parameters
+        ----------
+        params : np.ndarray [shape=(n_params_s,) or (T, n_params_s)]
+            Similarity (4), shape p, appearance lambda of the source model.
+        source_neutral : np.ndarray [shape=(n_params_s,)], optional
+            Overrides the fitted source neutral (e.g. a frame of the stream being mapped).
+
+        Returns
+        -------
+        np.ndarray [shape=(n_params_t,) or (T, n_params_t)]
+            In the target layout (with extra modes after each block when ``append_missing``).
+        """
+        self._check_fitted()
+        x = np.asarray(params, float)
+        single = x.ndim == 1
+        x = x[None] if single else x
+        if x.ndim != 2 or x.shape[1] != self.n_params_source:
+            raise InputError(f"Retargeting.transform: expected parameters of length "
+                             f"{self.n_params_source} (the source layout 4 + "
+                             f"{self.n_shape_source_} + {self.n_app_source_}), got shape "
+                             f"{np.shape(params)}")
+        ns = self.n_shape_source_
+        neutral_s = self.source_neutral_ if source_neutral is None else np.asarray(
+            source_neutral, float)
+        dev = x - neutral_s
+        nt_shape, nt_app = self.n_shape_target_, self.n_app_target_
+        base_shape = np.concatenate([self.target_neutral_[4:4 + nt_shape],
+                                     np.zeros(len(self.shape_matrix_) - nt_shape)])
+        base_app = np.concatenate([self.target_neutral_[4 + nt_shape:],
+                                   np.zeros(len(self.app_matrix_) - nt_app)])
+        gain = float(self.gain)
+        shape = base_shape + gain * dev[:, 4:4 + ns] @ self.shape_matrix_.T
+        if self.appearance:
+            app = base_app + gain * dev[:, 4 + ns:] @ self.app_matrix_.T
+        else:
+            app = np.broadcast_to(base_app, (len(x), len(base_app)))
+        if self.clamp is not None and np.isfinite(float(self.clamp)):
+            k = float(self.clamp)
+            shape = np.clip(shape, -k * self.target_sd_shape_, k * self.target_sd_shape_)
+            app = np.clip(app, -k * self.target_sd_app_, k * self.target_sd_app_)
+        sim = np.broadcast_to(self.target_neutral_[:4], (len(x), 4)).copy()
+        if self.pose == "follow":
+            sim = self._follow_pose(x[:, :4], neutral_s[:4])
+        out = np.hstack([sim, shape, app])
+        return out[0] if single else out
+
+    def _follow_pose(self, sim_s, neutral_sim_s):
+        """Apply the source's similarity relative to its neutral to the target's neutral.
+
+        The similarity vector is read as ``(a, b, tx, ty)``: ``x' = (1 + a) x - b y + tx``,
+        ``y' = b x + (1 + a) y + ty`` (Matthews & Baker's parametrisation). The relative motion
+        ``T_s0^-1 T_s`` is re-expressed about the target's default position, with the
+        translation scaled by the ratio of the two faces' scales.
+        """
+        def mat(q):
+            q = np.atleast_2d(q)
+            m = np.zeros((len(q), 3, 3))
+            m[:, 0, 0] = m[:, 1, 1] = 1 + q[:, 0]
+            m[:, 0, 1], m[:, 1, 0] = -q[:, 1], q[:, 1]
+            m[:, 0, 2], m[:, 1, 2], m[:, 2, 2] = q[:, 2], q[:, 3], 1
+            return m
+
+        t0 = mat(self.target_neutral_[:4])[0]
+        s0 = mat(neutral_sim_s)[0]
+        rel = np.linalg.inv(s0) @ mat(sim_s)    # the source's motion, in its model frame
+        rel[:, :2, 2] *= self.alignment_["scale"]  # source reference pixels -> target's
+        out = t0 @ rel
+        return np.column_stack([out[:, 0, 0] - 1, out[:, 1, 0], out[:, 0, 2], out[:, 1, 2]])
+
+    def augment_target(self, target):
+        """A copy of ``target`` with the appended extra modes (``append_missing``), so it renders
+        the parameters :meth:`transform` returns. Without extras, ``target`` itself."""
+        self._check_fitted()
+        if not len(self.extra_shape_modes_) and not len(self.extra_app_modes_):
+            return target
+        out = copy.copy(target)
+        out.shape_modes = np.vstack([target.shape_modes, self.extra_shape_modes_])
+        out.shape_sd = self.target_sd_shape_.copy()
+        out.app_modes = np.vstack([target.app_modes, self.extra_app_modes_]).astype(
+            np.asarray(target.app_modes).dtype)
+        out.app_sd = self.target_sd_app_.copy()
+        return out
+
+    # --- persistence (JSON + npz, no pickle) --------------------------------------------
+    _ARRAYS = ("shape_matrix_", "app_matrix_", "shape_inner_", "app_inner_",
+               "extra_shape_modes_", "extra_app_modes_", "target_sd_shape_", "target_sd_app_",
+               "source_neutral_", "target_neutral_", "source_similarity_", "target_similarity_")
+    _INTS = ("n_shape_source_", "n_app_source_", "n_shape_target_", "n_app_target_")
+    _PARAMS = ("clamp", "gain", "scaling", "max_sd_ratio", "appearance", "append_missing",
+               "min_missing", "pose")
+
+    def save(self, folder):
+        """Write ``folder/retargeting.json`` and ``folder/arrays.npz`` atomically (the folder is
+        built aside and renamed into place)."""
+        self._check_fitted()
+        folder = Path(folder)
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+        try:
+            np.savez(tmp / "arrays.npz", **{k: getattr(self, k) for k in self._ARRAYS})
+            manifest = {"format": "facegraph.retargeting", "version": FORMAT_VERSION,
+                        "params": {k: getattr(self, k) for k in self._PARAMS},
+                        "counts": {k: int(getattr(self, k)) for k in self._INTS},
+                        "alignment": self.alignment_, "report": self.report_}
+            (tmp / "retargeting.json").write_text(json.dumps(manifest, indent=1))
+            if folder.exists():
+                old = folder.with_name(f".{folder.name}.old.{os.getpid()}")
+                os.replace(folder, old)
+                os.replace(tmp, folder)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(tmp, folder)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return folder
+
+    @classmethod
+    def load(cls, folder):
+        """Read a folder written by :meth:`save` (``allow_pickle=False``)."""
+        folder = Path(folder)
+        try:
+            manifest = json.loads((folder / "retargeting.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{folder}: not a retargeting folder ({exc})") from None
+        if manifest.get("format") != "facegraph.retargeting":
+            raise InputError(f"{folder}/retargeting.json: not a facegraph retargeting manifest")
+        if manifest.get("version", 0) > FORMAT_VERSION:
+            raise InputError(f"{folder}: format version {manifest['version']} is newer than "
+                             f"this facegraph reads ({FORMAT_VERSION})")
+        self = cls(**manifest["params"])
+        try:
+            with np.load(folder / "arrays.npz", allow_pickle=False) as z:
+                for k in cls._ARRAYS:
+                    setattr(self, k, z[k])
+        except (OSError, KeyError, ValueError) as exc:
+            raise InputError(f"{folder}/arrays.npz: unreadable ({exc})") from None
+        for k, v in manifest["counts"].items():
+            setattr(self, k, int(v))
+        self.alignment_ = manifest["alignment"]
+        self.report_ = manifest["report"]
+        return self
