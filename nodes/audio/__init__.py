@@ -1,1 +1,20 @@
-"""The ``audio`` node family."""
+"""The ``audio`` node family: framing aligned to video, per-frame features, CCA.
+
+Library surface (usable without the runtime)::
+
+    from facegraph.nodes.audio import frame_audio, clip_features, CCA
+
+Node types (``nodes_features.py``, ``nodes_cca.py``): ``audio.frames``, ``audio.mfcc``,
+``audio.lpc``, ``audio.lsf``, ``audio.formants``, ``audio.energy``, ``audio.deltas``,
+``audio.cca_analysis``.
+"""
+
+from .features import (KINDS, clip_features, deltas, energy, feature_names, formants,
+                       frame_audio, frame_features, frame_features_many, frame_times_us, lpc,
+                       lpc_to_lsf, lsf, lsf_to_lpc, mfcc, n_video_frames, to_mono)
+
+__all__ = [
+    "KINDS", "clip_features", "deltas", "energy", "feature_names", "formants", "frame_audio",
+    "frame_features", "frame_features_many", "frame_times_us", "lpc", "lpc_to_lsf", "lsf",
+    "lsf_to_lpc", "mfcc", "n_video_frames", "to_mono",
+]
