@@ -9,6 +9,9 @@ Environment:
     Comma-separated entry-point names (or distribution names) not to load.
 ``FACEGRAPH_STRICT_PLUGINS``
     When set to ``1``, a broken plugin is fatal (raises :class:`PluginError`).
+``FACEGRAPH_PLUGINS``
+    Comma-separated extra plugin modules to load without an installed entry point
+    (``module`` or ``name=module``), e.g. a plugin under development.
 """
 
 from __future__ import annotations
@@ -108,11 +111,38 @@ class Environment:
     migrations: dict = field(default_factory=dict)
     problems: list = field(default_factory=list)
     plugins: list = field(default_factory=list)  # names loaded
+    extra: list = field(default_factory=list)  # (name, module name, folder) of direct plugins
+
+    def spec(self):
+        """What another process (a Dask worker) needs to load the same plugins."""
+        return {"extra": list(self.extra)}
 
 
 def _disabled():
     raw = os.environ.get("FACEGRAPH_DISABLE_PLUGINS", "")
     return {s.strip() for s in raw.split(",") if s.strip()}
+
+
+def _env_plugins():
+    out = []
+    for item in os.environ.get("FACEGRAPH_PLUGINS", "").split(","):
+        item = item.strip()
+        if item:
+            name, _, mod = item.rpartition("=")
+            out.append((name or mod, mod))
+    return out
+
+
+def load_spec(spec) -> Environment:
+    """The environment :meth:`Environment.spec` describes (in another process)."""
+    import sys
+    extra = []
+    for name, modname, folder in (spec or {}).get("extra", []):
+        if folder and folder not in sys.path:
+            sys.path.insert(0, folder)
+        extra.append((name, modname))
+    known = {m for _, m in _env_plugins()}
+    return load_environment(extra_plugins=[e for e in extra if e[1] not in known])
 
 
 def _strict():
@@ -143,9 +173,19 @@ def load_environment(extra_plugins=(), use_entry_points=True) -> Environment:
             if ep.name in disabled or dist in disabled:
                 continue
             candidates.append((ep.name, dist, ep.load))
+    extra_plugins = list(extra_plugins) + _env_plugins()
     for name, obj in extra_plugins:
         if name in disabled:
             continue
+        modname = obj if isinstance(obj, str) else getattr(obj, "__name__", None)
+        folder = None
+        if not isinstance(obj, str) and getattr(obj, "__file__", None):
+            folder = os.path.dirname(os.path.abspath(obj.__file__))
+            if "." in modname:  # a package module: the folder holding the top package
+                for _ in modname.split(".")[1:]:
+                    folder = os.path.dirname(folder)
+        if modname:
+            env.extra.append((name, modname, folder))
         candidates.append((name, "(registered directly)",
                            (lambda o=obj: importlib.import_module(o) if isinstance(o, str) else o)))
 

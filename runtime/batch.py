@@ -1,0 +1,238 @@
+"""The batch scheduler: whole streams as one chunk, value outputs cached on disk.
+
+``BatchScheduler(env).run(graph)`` pulls from the graph's sinks (or the ``targets`` given):
+
+1. every node gets a signature (:func:`facegraph.runtime.cache.signatures`);
+2. walking from the targets upstream, a node is **cached** when nothing needs its stream
+   outputs and the cache holds an entry for its signature (for a node that writes files, while
+   those files still exist), **run** when a running node or a target needs an output it cannot
+   load, and **skipped** otherwise; so a fully cached graph executes nothing;
+3. the nodes to run execute in dependency order on a thread pool (independent branches in
+   parallel: numpy, OpenCV and PyAV release the GIL), each exactly as
+   :func:`facegraph.runtime.node.run_node` runs it (same context padding), and their value
+   outputs are stored in the cache.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .cache import Cache, signatures
+from .errors import FacegraphError, NodeError
+from .events import NullEvents
+from .node import RunContext, run_node
+from .paths import cache_root, data_root
+
+
+@dataclass
+class RunResult:
+    """What a run produced.
+
+    Attributes
+    ----------
+    values : dict
+        ``(node id, port) -> object`` for every value output computed or loaded.
+    streams : dict
+        ``(node id, port) -> Chunk`` for stream outputs still held (targets' streams).
+    executed, cached : list of str
+        Node ids that ran, and that came from the cache.
+    seconds : dict
+        Node id -> seconds it took (0 for cached nodes).
+    """
+
+    graph: object
+    values: dict = field(default_factory=dict)
+    streams: dict = field(default_factory=dict)
+    executed: list = field(default_factory=list)
+    cached: list = field(default_factory=list)
+    seconds: dict = field(default_factory=dict)
+    signatures: dict = field(default_factory=dict)
+    stats: dict = field(default_factory=dict)  # streaming: per-node statistics
+
+    def outputs(self, node_id):
+        """Port -> value or chunk for one node's outputs that this run holds."""
+        out = {p: v for (n, p), v in self.values.items() if n == node_id}
+        out.update({p: c for (n, p), c in self.streams.items() if n == node_id})
+        return out
+
+    def summary(self):
+        """A JSON-able digest: executed/cached nodes and the sinks' value outputs."""
+        from .events import _jsonable
+        sinks = {}
+        for nid in self.graph.sinks():
+            vals = {p: v for p, v in self.outputs(nid).items()
+                    if isinstance(v, (str, int, float, bool)) or v is None}
+            if vals:
+                sinks[nid] = vals
+        return _jsonable({"graph": self.graph.name, "executed": self.executed,
+                          "cached": self.cached, "seconds": self.seconds, "outputs": sinks,
+                          "stats": self.stats})
+
+
+def _wrap_error(spec, exc, t_us=None):
+    """A :class:`NodeError` naming the node for any exception a node raised."""
+    if isinstance(exc, NodeError) and exc.node_id == spec.id:
+        return exc
+    what = str(exc) if isinstance(exc, FacegraphError) else f"{type(exc).__name__}: {exc}"
+    at = f" at packet t={t_us} us" if t_us is not None else ""
+    err = NodeError(f"node {spec.id!r} ({spec.type}){at}: {what}", spec.id, t_us)
+    err.__cause__ = exc
+    return err
+
+
+class BatchScheduler:
+    """Runs validated graphs in batch mode.
+
+    Parameters
+    ----------
+    env : Environment
+        From :func:`facegraph.runtime.load_environment`.
+    events : Events, optional
+    use_cache : bool
+        ``False`` (``--no-cache``) runs every needed node and stores nothing.
+    cache_dir : path, optional
+        Default :func:`facegraph.runtime.paths.cache_root`.
+    workers : int, optional
+        Threads for independent branches (default: the CPU count, at most 4).
+    """
+
+    def __init__(self, env, events=None, use_cache=True, cache_dir=None, workers=None):
+        self.env = env
+        self.events = events if events is not None else NullEvents()
+        self.use_cache = use_cache
+        self.cache = Cache(cache_root(cache_dir), env.types)
+        self.workers = workers or max(1, min(4, os.cpu_count() or 1))
+
+    def context(self, spec, graph, mode="batch"):
+        work = self.cache.root / "work" / spec.type
+        return RunContext(node_id=spec.id, mode=mode, data_root=str(data_root(graph.data)),
+                          cache_dir=str(work), emit=self.events.emit)
+
+    def plan(self, graph, sigs, targets):
+        """``{node id: "run" | "cached" | "skip"}`` and the ports each node must provide."""
+        state, need = {}, {n: set() for n in graph.nodes}
+        targets = set(targets)
+        for nid in reversed(graph.order()):
+            spec = graph.nodes[nid]
+            if nid not in targets and not need[nid]:
+                state[nid] = "skip"
+                continue
+            stream_needed = any(spec.cls.outputs[p].kind == "stream" for p in need[nid])
+            if (self.use_cache and not stream_needed
+                    and self.cache.valid(sigs[nid], spec)):
+                state[nid] = "cached"
+                continue
+            state[nid] = "run"
+            for port, (src, sport) in spec.inputs.items():
+                need[src].add(sport)
+        return state, need
+
+    def run(self, graph, targets=None, keep_streams=False) -> RunResult:
+        """Run ``graph`` (or only what ``targets`` need); raises NodeError on a node failure."""
+        targets = list(targets) if targets is not None else graph.sinks()
+        sigs = signatures(graph)
+        state, need = self.plan(graph, sigs, targets)
+        result = RunResult(graph, signatures=sigs)
+        run_nodes = [n for n in graph.order() if state[n] == "run"]
+        load_lock = threading.Lock()
+        stream_refs = {}  # (nid, port) -> number of running consumers still to read it
+        for n in run_nodes:
+            for port, (src, sport) in graph.nodes[n].inputs.items():
+                if graph.nodes[src].cls.outputs[sport].kind == "stream":
+                    stream_refs[(src, sport)] = stream_refs.get((src, sport), 0) + 1
+
+        def value_of(src, sport):
+            key = (src, sport)
+            with load_lock:
+                if key not in result.values:
+                    result.values[key] = self.cache.load(sigs[src], graph.nodes[src], sport)
+                return result.values[key]
+
+        for nid in graph.order():
+            if state[nid] == "cached":
+                result.cached.append(nid)
+                result.seconds[nid] = 0.0
+                self.events.emit("node_done", node=nid, type=graph.nodes[nid].type,
+                                 cached=True, seconds=0.0)
+
+        def execute(nid):
+            spec = graph.nodes[nid]
+            inputs = {}
+            for port, (src, sport) in spec.inputs.items():
+                if spec.cls.inputs[port].kind == "value":
+                    inputs[port] = value_of(src, sport)
+                else:
+                    inputs[port] = result.streams.get((src, sport))
+            self.events.emit("node_start", node=nid, type=spec.type)
+            t0 = time.perf_counter()
+            try:
+                out = run_node(spec.cls, spec.params, inputs, self.context(spec, graph))
+            except Exception as exc:
+                raise _wrap_error(spec, exc) from exc
+            seconds = time.perf_counter() - t0
+            values = {p: out[p] for p, port in spec.cls.outputs.items()
+                      if port.kind == "value" and p in out}
+            streams = {p: out[p] for p, port in spec.cls.outputs.items()
+                       if port.kind == "stream" and p in out}
+            if self.use_cache:
+                why = self.cache.save(sigs[nid], spec, values, seconds)
+                if why:
+                    self.events.emit("warning", node=nid, message=f"not cached: {why}")
+            with load_lock:
+                result.values.update({(nid, p): v for p, v in values.items()})
+                result.streams.update({(nid, p): c for p, c in streams.items()})
+                for port, (src, sport) in spec.inputs.items():
+                    key = (src, sport)
+                    if key in stream_refs:
+                        stream_refs[key] -= 1
+                        if stream_refs[key] == 0 and not keep_streams and src not in targets:
+                            result.streams.pop(key, None)
+            self.events.emit("node_done", node=nid, type=spec.type, cached=False,
+                             seconds=round(seconds, 6))
+            return seconds
+
+        deps = {n: {src for src, _ in graph.nodes[n].inputs.values() if state[src] == "run"}
+                for n in run_nodes}
+        ready = [n for n in run_nodes if not deps[n]]
+        futures, error = {}, None
+        with ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="facegraph") as pool:
+            while (ready and error is None) or futures:
+                while ready and error is None:
+                    n = ready.pop(0)
+                    futures[pool.submit(execute, n)] = n
+                done, _ = wait(list(futures), return_when=FIRST_COMPLETED)
+                for f in done:
+                    n = futures.pop(f)
+                    exc = f.exception()
+                    if exc is not None:
+                        if error is None:
+                            error = exc
+                            self.events.emit("error", node=n, message=str(exc))
+                        continue
+                    result.executed.append(n)
+                    result.seconds[n] = f.result()
+                    for m in run_nodes:
+                        if n in deps[m]:
+                            deps[m].discard(n)
+                            if not deps[m]:
+                                ready.append(m)
+        if error is not None:
+            raise error
+        # targets' cached values are part of the result (small: paths, numbers, models)
+        for nid in targets:
+            if state.get(nid) == "cached":
+                for p, port in graph.nodes[nid].cls.outputs.items():
+                    if port.kind == "value":
+                        value_of(nid, p)
+        result.executed.sort(key=graph.order().index)
+        return result
+
+
+def run_graph(graph, env, **options):
+    """Shorthand: ``BatchScheduler(env, **options).run(graph)``."""
+    return BatchScheduler(env, **options).run(graph)

@@ -1,0 +1,243 @@
+"""The batch scheduler's on-disk cache of value outputs, keyed by node signature.
+
+A node's **signature** is a SHA-256 over its type and version, its parameters, the contents of
+its input files (``Param("path")``: the bytes of a file; for a folder, the names, sizes and
+modification times of everything under it) and, for each input, the producer's signature and
+port. Change one parameter and only that node and what depends on it get new signatures.
+
+An entry is a folder ``<cache root>/<sig[:2]>/<sig>/`` holding ``manifest.json`` and one
+sub-folder per value output, written by the port type's codec (``types.add(..., save=, load=)``,
+looked up along the type's ancestors) or by the built-in codec: numpy arrays and JSON-able data
+(dicts, lists, numbers, strings, with numpy arrays anywhere inside) as ``value.json`` plus
+``arrays.npz`` (loaded with ``allow_pickle=False``). Entries are written into a temporary folder
+and renamed into place, so a crash never leaves a half-written entry and two processes computing
+the same node do not clash. Stream outputs are not cached: a node whose stream output is needed
+runs again. Nodes that write files (``Param("outpath")``) count as cached only while those files
+still exist.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+import threading
+import time
+import uuid
+from pathlib import Path
+
+import numpy as np
+
+CACHE_FORMAT = 1
+_digest_memo = {}
+_memo_lock = threading.Lock()
+
+
+# --- signatures ----------------------------------------------------------------------------
+
+def path_digest(path) -> str:
+    """Content digest of an input: file bytes (SHA-256), or for a folder its entries' relative
+    names, sizes and mtimes. Memoised per (path, size, mtime) within the process."""
+    p = Path(path)
+    try:
+        st = p.stat()
+    except OSError:
+        return "missing"
+    key = (str(p), st.st_size, st.st_mtime_ns, p.is_dir())
+    with _memo_lock:
+        if key in _digest_memo:
+            return _digest_memo[key]
+    h = hashlib.sha256()
+    if p.is_dir():
+        for root, dirs, files in os.walk(p):
+            dirs.sort()
+            for name in sorted(files):
+                f = Path(root, name)
+                try:
+                    s = f.stat()
+                except OSError:
+                    continue
+                h.update(f"{f.relative_to(p)}\0{s.st_size}\0{s.st_mtime_ns}\n".encode())
+        digest = "dir:" + h.hexdigest()
+    else:
+        with open(p, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 20), b""):
+                h.update(block)
+        digest = "file:" + h.hexdigest()
+    with _memo_lock:
+        _digest_memo[key] = digest
+    return digest
+
+
+def _canonical(v):
+    try:
+        return json.dumps(v, sort_keys=True, separators=(",", ":"), default=str)
+    except (TypeError, ValueError):
+        return repr(v)
+
+
+def signatures(graph, salt=""):
+    """``{node id: hex signature}`` for every node of a validated graph."""
+    sigs = {}
+    for nid in graph.order():
+        spec = graph.nodes[nid]
+        params = dict(spec.params)
+        for name, path in spec.input_paths.items():
+            params[name] = {"name": Path(path).name, "digest": path_digest(path)}
+        body = {
+            "format": CACHE_FORMAT, "type": spec.type, "version": str(spec.cls.version),
+            "params": params, "salt": salt,
+            "in": {port: [sigs[src], sport] for port, (src, sport) in sorted(spec.inputs.items())},
+        }
+        sigs[nid] = hashlib.sha256(_canonical(body).encode()).hexdigest()
+    return sigs
+
+
+# --- the built-in codec --------------------------------------------------------------------
+
+class NotCacheable(Exception):
+    """A value that neither its type's codec nor the built-in codec can store."""
+
+
+def _encode(v, arrays):
+    if isinstance(v, np.ndarray):
+        if v.dtype.hasobject:
+            raise NotCacheable("a numpy array of Python objects")
+        key = f"a{len(arrays)}"
+        arrays[key] = v
+        return {"__array__": key}
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, (str, int, float, bool)) or v is None:
+        return v
+    if isinstance(v, Path):
+        return str(v)
+    if isinstance(v, (list, tuple)):
+        return [_encode(x, arrays) for x in v]
+    if isinstance(v, dict):
+        if not all(isinstance(k, str) for k in v):
+            raise NotCacheable("a dict with non-string keys")
+        if "__array__" in v:
+            raise NotCacheable("a dict with the reserved key '__array__'")
+        return {k: _encode(x, arrays) for k, x in v.items()}
+    raise NotCacheable(f"a {type(v).__name__} (give its port type a codec: "
+                       "types.add(name, parent, save=fn(obj, folder), load=fn(folder)))")
+
+
+def _decode(v, arrays):
+    if isinstance(v, dict):
+        if set(v) == {"__array__"}:
+            return arrays[v["__array__"]]
+        return {k: _decode(x, arrays) for k, x in v.items()}
+    if isinstance(v, list):
+        return [_decode(x, arrays) for x in v]
+    return v
+
+
+def save_builtin(obj, folder):
+    arrays = {}
+    tree = _encode(obj, arrays)
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "value.json").write_text(json.dumps(tree))
+    if arrays:
+        np.savez(folder / "arrays.npz", **arrays)
+
+
+def load_builtin(folder):
+    folder = Path(folder)
+    tree = json.loads((folder / "value.json").read_text())
+    arrays = {}
+    if (folder / "arrays.npz").exists():
+        with np.load(folder / "arrays.npz", allow_pickle=False) as z:
+            arrays = {k: z[k] for k in z.files}
+    return _decode(tree, arrays)
+
+
+def codec_for(types, type_name):
+    """``(name, save, load)``: the nearest ancestor's codec, else the built-in one."""
+    if type_name in types:
+        for t in types.ancestors(type_name):
+            pt = types[t]
+            if pt.save is not None and pt.load is not None:
+                return t, pt.save, pt.load
+    return "builtin", save_builtin, load_builtin
+
+
+# --- the store -----------------------------------------------------------------------------
+
+class Cache:
+    """Value outputs on disk under ``root``, one entry per node signature."""
+
+    def __init__(self, root, types):
+        self.root = Path(root)
+        self.types = types
+
+    def entry(self, sig) -> Path:
+        return self.root / sig[:2] / sig
+
+    def valid(self, sig, spec) -> bool:
+        """An entry exists for ``sig`` and the node's output files (if any) still exist."""
+        manifest = self.entry(sig) / "manifest.json"
+        if not manifest.exists():
+            return False
+        try:
+            m = json.loads(manifest.read_text())
+        except (OSError, ValueError):
+            return False
+        wanted = [n for n, p in spec.cls.outputs.items() if p.kind == "value"]
+        if not m.get("complete") or any(n not in m.get("outputs", {}) for n in wanted):
+            return False
+        return all(Path(p).exists() for p in spec.output_paths.values())
+
+    def load(self, sig, spec, port):
+        m = json.loads((self.entry(sig) / "manifest.json").read_text())
+        codec = m["outputs"][port]["codec"]
+        if codec == "builtin":
+            load = load_builtin
+        else:
+            _, _, load = codec_for(self.types, codec)
+        return load(self.entry(sig) / port)
+
+    def save(self, sig, spec, values, seconds=0.0):
+        """Store a node's value outputs; returns None, or the reason it could not (the entry
+        is then not written at all, so the node runs again next time)."""
+        final = self.entry(sig)
+        if final.exists():
+            return None
+        final.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{sig[:8]}-{uuid.uuid4().hex[:6]}-",
+                                    dir=final.parent))
+        try:
+            outputs = {}
+            for port, p in spec.cls.outputs.items():
+                if p.kind != "value":
+                    continue
+                if port not in values:
+                    return f"output {port!r} was not produced"
+                codec, save, _ = codec_for(self.types, p.type)
+                try:
+                    save(values[port], tmp / port)
+                except NotCacheable as exc:
+                    return f"output {port!r} holds {exc}"
+                except Exception as exc:  # a broken codec must not fail the run
+                    return f"output {port!r}: codec {codec!r} failed: {type(exc).__name__}: {exc}"
+                outputs[port] = {"codec": codec, "type": p.type}
+            manifest = {"format": CACHE_FORMAT, "node": spec.id, "type": spec.type,
+                        "version": str(spec.cls.version), "outputs": outputs,
+                        "output_paths": spec.output_paths, "seconds": seconds,
+                        "created": time.time(), "complete": True}
+            (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, default=str))
+            try:
+                os.rename(tmp, final)
+            except OSError:  # someone else stored the same signature first: theirs is as good
+                pass
+            return None
+        finally:
+            if tmp.exists():
+                shutil.rmtree(tmp, ignore_errors=True)
+
+    def clear(self):
+        shutil.rmtree(self.root, ignore_errors=True)

@@ -1,0 +1,280 @@
+"""The ``facegraph`` command.
+
+    facegraph run GRAPH [--set k=v ...] [--mode batch|stream] [--executor local|dask]
+                        [--scheduler ADDR] [--map name=a,b,c] [--events FILE] [--no-cache]
+                        [--data DIR] [--cache DIR] [--json]
+    facegraph validate GRAPH [--set k=v ...] [--json]
+    facegraph nodes [TYPE] [--json]
+    facegraph schema
+    facegraph dot GRAPH [--set k=v ...]
+    facegraph plugins [--json]
+
+Exit codes: 0 success; 1 a graph with problems, a failing node or item; 2 bad input (a graph
+file that cannot be read or parsed, a bad option); 130 interrupted (Ctrl-C). Errors print one
+clear message, never a traceback (set ``FACEGRAPH_DEBUG=1`` to see one for a node's error).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+import traceback
+
+from .errors import FacegraphError, GraphError, InputError, NodeError
+
+
+def _env():
+    from .plugins import default_environment
+    return default_environment()
+
+
+def _load(args, env):
+    from .graphfile import load_graph_doc
+    return load_graph_doc(args.graph, sets=args.set or [], data=getattr(args, "data", None),
+                          migrations=env.migrations)
+
+
+def _print(obj):
+    print(json.dumps(obj, indent=2, default=str))
+
+
+def cmd_validate(args):
+    from .validate import Problem, check_graph
+    env = _env()
+    try:
+        gdoc = _load(args, env)
+        graph, problems = check_graph(gdoc, env)
+    except InputError as exc:
+        problems = [Problem("bad_file", None, None, "", str(exc), "")]
+    if args.json:
+        _print([p.to_dict() for p in problems])
+    elif problems:
+        print(f"{args.graph}: {len(problems)} problem(s)")
+        for p in problems:
+            print(f"  [{p.code}] {p.path}: {p.message}")
+            if p.hint:
+                print(f"      hint: {p.hint}")
+    else:
+        print(f"{args.graph}: valid ({len(graph.nodes)} nodes, {graph.nx.number_of_edges()} "
+              f"connections, mode {graph.mode})")
+    return 1 if problems else 0
+
+
+def cmd_run(args):
+    from .events import Events
+    from .mapping import map_request, run_mapped
+    from .validate import build_graph
+    env = _env()
+    gdoc = _load(args, env)
+    events = Events(path=args.events, tty=None if not args.quiet else False)
+    t0 = time.perf_counter()
+    mode = args.mode or gdoc.doc.get("mode") or "batch"
+    events.emit("run_start", graph=str(args.graph), mode=mode, executor=args.executor,
+                pid=os.getpid())
+    ok = False
+    try:
+        request = map_request(gdoc, args.map)
+        if request is not None:
+            name, items, from_cli = request
+            results = run_mapped(gdoc, env, name, items, from_cli, executor=args.executor,
+                                 scheduler=args.scheduler, events=events,
+                                 use_cache=not args.no_cache, cache_dir=args.cache, mode=mode)
+            failed = [r for r in results if not r["ok"]]
+            ok = not failed
+            if args.json:
+                _print(results)
+            else:
+                for r in results:
+                    state = "ok" if r["ok"] else "FAILED"
+                    detail = (f"{len(r.get('executed', []))} ran, {len(r.get('cached', []))} "
+                              "cached") if r["ok"] else r["message"].splitlines()[0]
+                    print(f"{r['item']}: {state} ({detail})")
+                print(f"{len(results) - len(failed)} of {len(results)} items ok")
+                for r in failed:
+                    print(f"\nitem {r['item']} failed:\n{r['message']}", file=sys.stderr)
+            return 0 if ok else 1
+        graph = build_graph(gdoc, env)
+        if mode == "stream":
+            from .stream import StreamScheduler
+            result = StreamScheduler(env, events=events, use_cache=not args.no_cache,
+                                     cache_dir=args.cache).run(graph)
+        else:
+            from .batch import BatchScheduler
+            result = BatchScheduler(env, events=events, use_cache=not args.no_cache,
+                                    cache_dir=args.cache).run(graph)
+        ok = True
+        summary = result.summary()
+        if args.json:
+            _print(summary)
+        else:
+            secs = time.perf_counter() - t0
+            print(f"{graph.name}: {len(result.executed)} node(s) ran, {len(result.cached)} "
+                  f"cached, {secs:.2f} s")
+            for nid, outs in summary["outputs"].items():
+                for port, v in outs.items():
+                    print(f"  {nid}.{port} = {v}")
+            for nid, st in (result.stats or {}).items():
+                print(f"  {nid:<16} packets {st['packets']:>6}  drops {st['drops']:>5}  "
+                      f"errors {st['errors']:>3}  latency mean {st['latency_mean_ms']:.2f} ms  "
+                      f"p95 {st['latency_p95_ms']:.2f} ms")
+        return 0
+    finally:
+        events.emit("run_done", ok=ok, seconds=round(time.perf_counter() - t0, 4))
+        events.close()
+
+
+def cmd_nodes(args):
+    env = _env()
+    if args.type:
+        cls = env.nodes.get(args.type)
+        if cls is None:
+            close = env.nodes.closest(args.type)
+            raise InputError(f"unknown node type {args.type!r}" +
+                             (f"; did you mean {', '.join(close)}?" if close else ""))
+        d = cls.describe()
+        d["plugin"] = env.nodes.provider.get(args.type)
+        if args.json:
+            _print(d)
+            return 0
+        print(f"{d['type']} (version {d['version']}, plugin {d['plugin']})")
+        if d["doc"]:
+            print("\n  " + d["doc"].replace("\n", "\n  ") + "\n")
+        for kind in ("inputs", "outputs"):
+            print(f"  {kind}:")
+            for k, p in d[kind].items():
+                opt = " (optional)" if p["optional"] else ""
+                print(f"    {k:<14} {p['type']} {p['kind']}{opt}  {p['doc']}")
+        print("  params:")
+        for k, p in d["params"].items():
+            extra = "required" if p["required"] else f"default {json.dumps(p['default'], default=str)}"
+            if "range" in p:
+                extra += f", range {p['range']}"
+            if "choices" in p:
+                extra += f", one of {p['choices']}"
+            print(f"    {k:<14} {p['type']}  {extra}  {p['doc']}")
+        if any(d["context"]):
+            print(f"  context: {d['context'][0]} before, {d['context'][1]} after")
+        return 0
+    if args.json:
+        _print([{**env.nodes[n].describe(), "plugin": env.nodes.provider.get(n)}
+                for n in env.nodes.names()])
+        return 0
+    for n in env.nodes.names():
+        doc = env.nodes[n].doc().splitlines()
+        print(f"{n:<28} {doc[0] if doc else ''}")
+    if env.problems:
+        print(f"\n{len(env.problems)} plugin problem(s): see `facegraph plugins`", file=sys.stderr)
+    return 0
+
+
+def cmd_schema(args):
+    from .schema import graph_schema
+    _print(graph_schema(_env()))
+    return 0
+
+
+def cmd_dot(args):
+    from .validate import build_graph
+    env = _env()
+    sys.stdout.write(build_graph(_load(args, env), env).to_dot())
+    return 0
+
+
+def cmd_plugins(args):
+    env = _env()
+    counts = {}
+    for n in env.nodes.names():
+        counts[env.nodes.provider[n]] = counts.get(env.nodes.provider[n], 0) + 1
+    if args.json:
+        _print({"plugins": [{"name": p, "nodes": counts.get(p, 0)} for p in env.plugins],
+                "problems": [vars(p) for p in env.problems]})
+        return 0
+    for p in env.plugins:
+        print(f"{p:<20} {counts.get(p, 0)} node type(s)")
+    for p in env.problems:
+        print(f"PROBLEM: {p}")
+    return 0
+
+
+def build_parser():
+    ap = argparse.ArgumentParser(prog="facegraph", description="Run and inspect facegraph graphs.")
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    def graph_args(p):
+        p.add_argument("graph", help="a graph JSON file")
+        p.add_argument("--set", action="append", metavar="K=V",
+                       help="override a graph parameter (name=value) or a node parameter "
+                            "(node.param=value); values are JSON when they parse")
+        p.add_argument("--data", metavar="DIR", help="the data root (default $FACEGRAPH_DATA "
+                                                     "or ../shared/data)")
+
+    p = sub.add_parser("run", help="run a graph")
+    graph_args(p)
+    p.add_argument("--mode", choices=["batch", "stream"],
+                   help="default: the graph's 'mode' key, else batch")
+    p.add_argument("--executor", choices=["local", "dask"], default="local",
+                   help="mapped runs: item by item here, or one Dask task per item")
+    p.add_argument("--scheduler", metavar="ADDR", help="join this Dask scheduler (tcp://...)")
+    p.add_argument("--map", metavar="NAME=ITEMS",
+                   help="run once per item: name=a,b,c | name=@file | name=stem:PATTERN")
+    p.add_argument("--events", metavar="FILE", help="append JSON-lines events to FILE")
+    p.add_argument("--no-cache", action="store_true", help="run every node, store nothing")
+    p.add_argument("--cache", metavar="DIR", help="cache folder (default $FACEGRAPH_CACHE or "
+                                                  ".facegraph_cache)")
+    p.add_argument("--json", action="store_true", help="print the run summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress display")
+    p.set_defaults(fn=cmd_run)
+
+    p = sub.add_parser("validate", help="check a graph without running it")
+    graph_args(p)
+    p.add_argument("--json", action="store_true", help="print problems as a JSON list")
+    p.set_defaults(fn=cmd_validate)
+
+    p = sub.add_parser("nodes", help="list node types, or describe one")
+    p.add_argument("type", nargs="?")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=cmd_nodes)
+
+    p = sub.add_parser("schema", help="print the JSON Schema of graph files")
+    p.set_defaults(fn=cmd_schema)
+
+    p = sub.add_parser("dot", help="print the graph as Graphviz DOT")
+    graph_args(p)
+    p.set_defaults(fn=cmd_dot)
+
+    p = sub.add_parser("plugins", help="list loaded plugins and plugin problems")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(fn=cmd_plugins)
+    return ap
+
+
+def main(argv=None):
+    args = build_parser().parse_args(argv)
+    try:
+        return args.fn(args)
+    except GraphError as exc:
+        print(f"facegraph: {exc}", file=sys.stderr)
+        return 1
+    except NodeError as exc:
+        print(f"facegraph: error: {exc}", file=sys.stderr)
+        if os.environ.get("FACEGRAPH_DEBUG") and exc.__cause__ is not None:
+            traceback.print_exception(exc.__cause__)
+        return 1
+    except InputError as exc:
+        print(f"facegraph: error: {exc}", file=sys.stderr)
+        return 2
+    except FacegraphError as exc:
+        print(f"facegraph: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("facegraph: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,111 @@
+"""Run events: JSON lines for programs (``--events FILE``), progress lines on a terminal.
+
+Every scheduler reports through one :class:`Events` object by calling ``emit(name, **fields)``.
+Event names: ``run_start``, ``node_start``, ``node_done`` (``cached``: true/false, ``seconds``),
+``progress`` (``done``, ``total``, ``what``; from ``ctx.progress``), ``warning``, ``drop``
+(streaming: a packet the flow limiter dropped), ``error``, ``item_done`` (mapped runs),
+``run_done``. Each line also has ``event`` (the name) and ``t`` (seconds since the epoch).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import threading
+import time
+
+import numpy as np
+
+
+def _jsonable(v):
+    if isinstance(v, dict):
+        return {str(k): _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.generic):
+        return v.item()
+    if isinstance(v, (str, int, float, bool)) or v is None:
+        return v
+    return str(v)
+
+
+class Events:
+    """Event sink: writes JSON lines to ``path`` (if given), progress to ``stream`` (a TTY by
+    default; ``tty=False`` turns the terminal display off), and keeps the events in ``log``
+    (``keep=True``) for tests and summaries. Thread-safe."""
+
+    def __init__(self, path=None, stream=None, tty=None, keep=True, listeners=()):
+        self.stream = stream if stream is not None else sys.stderr
+        self.tty = self.stream.isatty() if tty is None and hasattr(self.stream, "isatty") else bool(tty)
+        self._file = open(path, "a", encoding="utf-8") if path else None
+        self._lock = threading.Lock()
+        self.keep = keep
+        self.log = []
+        self.listeners = list(listeners)
+        self._drops = {}
+        self._bar_open = False
+
+    def emit(self, name, **fields):
+        rec = {"event": name, "t": round(time.time(), 6), **_jsonable(fields)}
+        with self._lock:
+            if self.keep:
+                self.log.append(rec)
+            if self._file is not None:
+                self._file.write(json.dumps(rec) + "\n")
+                self._file.flush()
+            if self.tty:
+                self._show(rec)
+        for fn in self.listeners:
+            fn(rec)
+        return rec
+
+    # --- terminal display --------------------------------------------------------------------
+    def _line(self, text, final):
+        if self._bar_open and not final:
+            self.stream.write("\r\033[K" + text)
+        else:
+            if self._bar_open:
+                self.stream.write("\r\033[K")
+            self.stream.write(text + ("\n" if final else ""))
+        self._bar_open = not final
+        self.stream.flush()
+
+    def _show(self, rec):
+        ev = rec["event"]
+        if ev == "progress" and rec.get("total"):
+            frac = min(1.0, rec["done"] / rec["total"])
+            bar = "#" * int(frac * 30)
+            self._line(f"  {rec.get('node', '')} [{bar:<30}] {rec['done']}/{rec['total']} "
+                       f"{rec.get('what', '')}", final=False)
+        elif ev == "node_done":
+            how = "cached" if rec.get("cached") else f"{rec.get('seconds', 0):.2f} s"
+            self._line(f"  {rec['node']:<20} {rec.get('type', ''):<24} {how}", final=True)
+        elif ev in ("warning", "error"):
+            self._line(f"  {ev}: {rec.get('node', '')}: {rec.get('message', '')}", final=True)
+        elif ev == "drop":
+            n = self._drops[rec.get("node")] = self._drops.get(rec.get("node"), 0) + 1
+            if n == 1 or n % 25 == 0:
+                self._line(f"  {rec.get('node')}: {n} packet(s) dropped to keep up", final=True)
+        elif ev == "item_done":
+            status = "ok" if rec.get("ok") else f"FAILED: {rec.get('message', '')}"
+            self._line(f"  item {rec.get('item')}: {status}", final=True)
+
+    def count(self, name, **match):
+        return sum(1 for r in self.log if r["event"] == name
+                   and all(r.get(k) == v for k, v in match.items()))
+
+    def close(self):
+        with self._lock:
+            if self._bar_open:
+                self.stream.write("\n")
+                self._bar_open = False
+            if self._file is not None:
+                self._file.close()
+                self._file = None
+
+
+class NullEvents(Events):
+    """Events that go nowhere except ``log``."""
+
+    def __init__(self):
+        super().__init__(path=None, stream=sys.stderr, tty=False, keep=True)

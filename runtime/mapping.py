@@ -1,0 +1,190 @@
+"""Running one graph once per item of a list (clips, speakers), locally or on Dask.
+
+The mapped item is a graph parameter. Say which, and the items, in the graph file::
+
+    "params": {"clip": "bbaf2n"},
+    "map": {"clip": ["bbaf2n", "bbal6n", "bbas1s"]}
+
+or with ``"stem:data:grid_s1/video/*.mpg"`` (file names without suffix) or ``"glob:PATTERN"``
+(full paths), or on the command line: ``--map clip=bbaf2n,bbal6n``, ``--map clip=@list.txt``
+(one item per line), ``--map 'clip=stem:data:grid_s1/video/b*.mpg'``.
+
+Items run one after another (``executor="local"``) or as one task per item on Dask
+(``executor="dask"``): an embedded ``distributed.LocalCluster`` on 127.0.0.1 (two worker
+processes, no dashboard) unless ``scheduler="tcp://host:port"`` names a running one. Each item
+shares the on-disk cache, so upstream values that do not depend on the item (a model) are built
+once and loaded by every other item. A failing item is reported (event ``item_done`` with
+``ok: false``) and the others finish.
+"""
+
+from __future__ import annotations
+
+import glob as _glob
+import os
+import time
+import uuid
+from pathlib import Path
+
+from .errors import FacegraphError, InputError
+from .graphfile import GraphDoc, JsonObject, parse_cli_value
+from .paths import resolve_input_path
+
+
+def parse_map_option(text):
+    """``"name=a,b,c"`` (or ``name=@file``, ``name=glob:...``, ``name=stem:...``)."""
+    if "=" not in text:
+        raise InputError(f"--map {text!r}: expected name=item1,item2,... ")
+    name, spec = text.split("=", 1)
+    name = name.strip()
+    if spec.startswith(("glob:", "stem:")):
+        return name, spec
+    if spec.startswith("@"):
+        try:
+            lines = Path(spec[1:]).read_text().splitlines()
+        except OSError as exc:
+            raise InputError(f"--map {name}: cannot read item list {spec[1:]}: {exc}") from None
+        return name, [parse_cli_value(s.strip()) for s in lines if s.strip()]
+    return name, [parse_cli_value(s.strip()) for s in spec.split(",") if s.strip()]
+
+
+def expand_items(spec, base_dir, data=None):
+    """The list of items a map spec stands for."""
+    if isinstance(spec, list):
+        return list(spec)
+    how, _, pattern = spec.partition(":")
+    full = resolve_input_path(pattern, base_dir, data)
+    paths = sorted(_glob.glob(str(full)))
+    if not paths:
+        raise InputError(f"map {spec!r}: no file matches {full}")
+    return [Path(p).stem for p in paths] if how == "stem" else paths
+
+
+def map_request(gdoc: GraphDoc, cli_map=None):
+    """``(name, items, from_cli)`` for a mapped run, or ``None`` for a single run."""
+    if cli_map:
+        name, spec = parse_map_option(cli_map)
+        return name, expand_items(spec, Path.cwd(), gdoc.data), True
+    spec = gdoc.doc.get("map")
+    if isinstance(spec, dict) and len(spec) == 1:
+        (name, items), = spec.items()
+        return name, expand_items(items, gdoc.base_dir, gdoc.data), False
+    return None
+
+
+def item_doc(gdoc: GraphDoc, name, item, from_cli):
+    """The graph document for one item: the mapped parameter set to ``item``."""
+    doc = JsonObject(gdoc.doc.items())
+    doc.pop("map", None)
+    sets = [s for s in gdoc.sets if s[0] != name]
+    if from_cli:
+        sets.append((name, item))
+    else:
+        doc["params"] = {**(doc.get("params") or {}), name: item}
+    return GraphDoc(doc, gdoc.path, sets, gdoc.data)
+
+
+def run_item(gdoc, env, events, use_cache=True, cache_dir=None, workers=None, mode="batch"):
+    """Validate and run one item's graph; returns a JSON-able summary, never raises for the
+    item's own failures (``ok: false`` and ``message``)."""
+    from .batch import BatchScheduler
+    from .validate import build_graph
+    t0 = time.perf_counter()
+    try:
+        graph = build_graph(gdoc, env)
+        if mode == "stream":
+            from .stream import StreamScheduler
+            res = StreamScheduler(env, events=events, use_cache=use_cache,
+                                  cache_dir=cache_dir).run(graph)
+        else:
+            res = BatchScheduler(env, events=events, use_cache=use_cache, cache_dir=cache_dir,
+                                 workers=workers).run(graph)
+        out = {"ok": True, "message": "", **res.summary()}
+    except FacegraphError as exc:
+        out = {"ok": False, "message": str(exc), "error": type(exc).__name__}
+    except Exception as exc:  # a runtime bug in one item must not stop the others
+        out = {"ok": False, "message": f"{type(exc).__name__}: {exc}", "error": type(exc).__name__}
+    out["seconds_total"] = round(time.perf_counter() - t0, 4)
+    return out
+
+
+def _dask_task(doc, path, sets, data, env_spec, use_cache, cache_dir, cwd, mode):
+    """One item on a Dask worker: rebuild the plugin environment, run, return the summary and
+    the item's events (the client re-emits them)."""
+    from .events import NullEvents
+    from .plugins import load_spec
+    if cwd and os.path.isdir(cwd):
+        os.chdir(cwd)  # outpaths are relative to the submitting process's working directory
+    env = load_spec(env_spec)
+    events = NullEvents()
+    gdoc = GraphDoc(JsonObject(doc.items()), Path(path) if path else None, list(sets), data)
+    out = run_item(gdoc, env, events, use_cache, cache_dir, workers=1, mode=mode)
+    out["events"] = events.log
+    out["worker_pid"] = os.getpid()
+    return out
+
+
+def local_cluster(n_workers=2):
+    """An embedded Dask cluster on the loopback interface only, dashboard off."""
+    from distributed import LocalCluster
+    return LocalCluster(host="127.0.0.1", dashboard_address=None, processes=True,
+                        n_workers=n_workers, threads_per_worker=1, scheduler_port=0,
+                        silence_logs=40)
+
+
+def run_mapped(gdoc, env, name, items, from_cli=False, executor="local", scheduler=None,
+               events=None, use_cache=True, cache_dir=None, workers=None, mode="batch"):
+    """Run the graph once per item; returns a list of per-item summaries (with ``item``)."""
+    from .events import NullEvents
+    events = events if events is not None else NullEvents()
+    docs = [item_doc(gdoc, name, item, from_cli) for item in items]
+    results = []
+    if executor == "local" and not scheduler:
+        for item, d in zip(items, docs):
+            out = run_item(d, env, events, use_cache, cache_dir, workers, mode)
+            out["item"] = item
+            events.emit("item_done", item=item, ok=out["ok"], message=out["message"])
+            results.append(out)
+        return results
+    if executor not in ("dask", "local"):
+        raise InputError(f"unknown executor {executor!r}: use local or dask")
+    from distributed import Client, as_completed
+    cluster = None
+    try:
+        if scheduler:
+            try:
+                client = Client(scheduler, timeout="10s")
+            except OSError as exc:
+                raise InputError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+        else:
+            cluster = local_cluster()
+            client = Client(cluster)
+        try:
+            tag = uuid.uuid4().hex[:8]
+            futures = {}
+            for i, (item, d) in enumerate(zip(items, docs)):
+                f = client.submit(_dask_task, dict(d.doc), str(d.path) if d.path else None,
+                                  d.sets, d.data, env.spec(), use_cache,
+                                  str(cache_dir) if cache_dir else None, os.getcwd(), mode,
+                                  key=f"facegraph-{tag}-{i}", pure=False)
+                futures[f] = (i, item)
+            by_index = {}
+            for f in as_completed(list(futures)):
+                i, item = futures[f]
+                try:
+                    out = f.result()
+                except Exception as exc:  # the worker died or the task could not run
+                    out = {"ok": False, "message": f"{type(exc).__name__}: {exc}",
+                           "error": type(exc).__name__, "events": []}
+                for rec in out.pop("events", []):
+                    fields = {k: v for k, v in rec.items() if k not in ("event", "t")}
+                    events.emit(rec["event"], item=item, **fields)
+                out["item"] = item
+                events.emit("item_done", item=item, ok=out["ok"], message=out["message"])
+                by_index[i] = out
+            results = [by_index[i] for i in sorted(by_index)]
+        finally:
+            client.close()
+    finally:
+        if cluster is not None:
+            cluster.close()
+    return results
