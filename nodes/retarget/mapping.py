@@ -133,7 +133,30 @@ def _signed_areas(points, triangles):
             - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1]))
 
 
-def reference_warp_matrix(src_shape, src_pixels, src_size, dst_shape, dst_pixels, triangles):
+def _piecewise_affine_positions(src_shape, dst_shape, dst_pixels, tri):
+    """Where each destination pixel (row, col) lies in ``src_shape``'s frame (x, y): (n, 2)."""
+    h_d = int(dst_pixels[:, 0].max()) + 2
+    w_d = int(dst_pixels[:, 1].max()) + 2
+    # Which triangle covers each destination pixel: rasterise the labels (OpenCV fills each
+    # triangle), then give uncovered edge pixels the label of the nearest covered pixel.
+    labels = np.zeros((h_d, w_d), np.int32)
+    for k, t in enumerate(tri):
+        cv2.fillConvexPoly(labels, np.round(dst_shape[t]).astype(np.int32), int(k + 1))
+    if (labels == 0).all():
+        raise InputError("the destination reference frame has no triangle inside it")
+    _, (ir, ic) = distance_transform_edt(labels == 0, return_indices=True)
+    lab = labels[ir, ic][dst_pixels[:, 0], dst_pixels[:, 1]] - 1
+    # Barycentric coordinates of each destination pixel in its triangle.
+    v = dst_shape[tri[lab]]                                           # (n, 3, 2)
+    xy = dst_pixels[:, ::-1].astype(float)                            # (x, y)
+    m = np.stack([v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]], axis=2)      # (n, 2, 2)
+    uv = np.linalg.solve(m, (xy - v[:, 0])[..., None])[..., 0]
+    bary = np.column_stack([1 - uv.sum(1), uv])
+    return np.einsum("nk,nkd->nd", bary, src_shape[tri[lab]])
+
+
+def reference_warp_matrix(src_shape, src_pixels, src_size, dst_shape, dst_pixels, triangles,
+                          dst_reference=None):
     """The sparse matrix that warps an image sampled at ``src_pixels`` onto ``dst_pixels``.
 
     A piecewise-affine warp over ``triangles`` (the same vertex indices in both shapes): each
@@ -154,6 +177,9 @@ def reference_warp_matrix(src_shape, src_pixels, src_size, dst_shape, dst_pixels
     src_size : (h, w)
         The source reference frame's size.
     triangles : np.ndarray [shape=(n_tri, 3), dtype=int]
+    dst_reference : facegraph.nodes.aam.warp.ReferenceFrame, optional
+        The destination model's reference frame: when given, its precomputed triangles and
+        barycentric coordinates are used (the AAM's own warp); otherwise they are computed here.
 
     Returns
     -------
@@ -164,24 +190,14 @@ def reference_warp_matrix(src_shape, src_pixels, src_size, dst_shape, dst_pixels
     tri = np.asarray(triangles, int)
     dst_pixels = np.asarray(dst_pixels, int)
     src_pixels = np.asarray(src_pixels, int)
-    h_d = int(dst_pixels[:, 0].max()) + 2
-    w_d = int(dst_pixels[:, 1].max()) + 2
-    # Which triangle covers each destination pixel: rasterise the labels (OpenCV fills each
-    # triangle), then give uncovered edge pixels the label of the nearest covered pixel.
-    labels = np.zeros((h_d, w_d), np.int32)
-    for k, t in enumerate(tri):
-        cv2.fillConvexPoly(labels, np.round(dst_shape[t]).astype(np.int32), int(k + 1))
-    if (labels == 0).all():
-        raise InputError("the destination reference frame has no triangle inside it")
-    _, (ir, ic) = distance_transform_edt(labels == 0, return_indices=True)
-    lab = labels[ir, ic][dst_pixels[:, 0], dst_pixels[:, 1]] - 1
-    # Barycentric coordinates of each destination pixel in its triangle.
-    v = dst_shape[tri[lab]]                                           # (n, 3, 2)
-    xy = dst_pixels[:, ::-1].astype(float)                            # (x, y)
-    m = np.stack([v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]], axis=2)      # (n, 2, 2)
-    uv = np.linalg.solve(m, (xy - v[:, 0])[..., None])[..., 0]
-    bary = np.column_stack([1 - uv.sum(1), uv])
-    src_xy = np.einsum("nk,nkd->nd", bary, src_shape[tri[lab]])
+    if dst_reference is not None:
+        # facegraph.nodes.aam.warp.ReferenceFrame: its per-pixel triangles and barycentric
+        # coordinates give where each destination pixel lies in a face of shape src_shape.
+        mx, my = dst_reference.maps(src_shape)
+        src_xy = np.column_stack([mx[dst_pixels[:, 0], dst_pixels[:, 1]],
+                                  my[dst_pixels[:, 0], dst_pixels[:, 1]]]).astype(float)
+    else:
+        src_xy = _piecewise_affine_positions(src_shape, dst_shape, dst_pixels, tri)
     # Bilinear sampling with edge extension to the nearest sampled source pixel.
     h_s, w_s = int(src_size[0]), int(src_size[1])
     index = np.full((h_s, w_s), -1, np.int64)
@@ -426,7 +442,8 @@ class Retargeting:
         n_app_s = len(source.app_modes)
         if self.appearance and n_app_s and len(A_t):
             warp = reference_warp_matrix(s0_s, source.ref_pixels, source.ref_size, s0_t,
-                                         target.ref_pixels, tri)
+                                         target.ref_pixels, tri,
+                                         getattr(target, "reference", None))
             _, A_s_w = warp_appearance_basis(warp, source.app_mean, source.app_modes)
             norms = np.maximum(np.linalg.norm(A_s_w, axis=1), 1e-12)
             geo = A_t @ A_s_w.T
@@ -563,25 +580,29 @@ class Retargeting:
     def _follow_pose(self, sim_s, neutral_sim_s):
         """Apply the source's similarity relative to its neutral to the target's neutral.
 
-        The similarity vector is read as ``(a, b, tx, ty)``: ``x' = (1 + a) x - b y + tx``,
-        ``y' = b x + (1 + a) y + ty`` (Matthews & Baker's parametrisation). The relative motion
-        ``T_s0^-1 T_s`` is re-expressed about the target's default position, with the
-        translation scaled by the ratio of the two faces' scales.
+        A similarity ``(a, b, tx, ty)`` maps reference-frame points to frame pixels:
+        ``x' = a x - b y + tx``, ``y' = b x + a y + ty`` (facegraph.nodes.aam.shape). The source's
+        relative motion ``S0^-1 S`` (in its reference frame) is carried into the target's
+        reference frame by the mean-shape alignment ``A`` and applied to the target's default:
+        ``T = T0 A S0^-1 S A^-1``.
         """
         def mat(q):
             q = np.atleast_2d(q)
             m = np.zeros((len(q), 3, 3))
-            m[:, 0, 0] = m[:, 1, 1] = 1 + q[:, 0]
+            m[:, 0, 0] = m[:, 1, 1] = q[:, 0]
             m[:, 0, 1], m[:, 1, 0] = -q[:, 1], q[:, 1]
             m[:, 0, 2], m[:, 1, 2], m[:, 2, 2] = q[:, 2], q[:, 3], 1
             return m
 
-        t0 = mat(self.target_neutral_[:4])[0]
-        s0 = mat(neutral_sim_s)[0]
-        rel = np.linalg.inv(s0) @ mat(sim_s)    # the source's motion, in its model frame
-        rel[:, :2, 2] *= self.alignment_["scale"]  # source reference pixels -> target's
-        out = t0 @ rel
-        return np.column_stack([out[:, 0, 0] - 1, out[:, 1, 0], out[:, 0, 2], out[:, 1, 2]])
+        al = self.alignment_
+        ang = np.radians(al["rotation_deg"])
+        A = np.eye(3)
+        A[:2, :2] = al["scale"] * np.array([[np.cos(ang), -np.sin(ang)],
+                                            [np.sin(ang), np.cos(ang)]])
+        A[:2, 2] = al["shift"]
+        rel = np.linalg.inv(mat(neutral_sim_s)[0]) @ mat(sim_s)
+        out = mat(self.target_neutral_[:4])[0] @ A @ rel @ np.linalg.inv(A)
+        return np.column_stack([out[:, 0, 0], out[:, 1, 0], out[:, 0, 2], out[:, 1, 2]])
 
     def augment_target(self, target):
         """A copy of ``target`` with the appended extra modes (``append_missing``), so it renders
@@ -589,6 +610,20 @@ class Retargeting:
         self._check_fitted()
         if not len(self.extra_shape_modes_) and not len(self.extra_app_modes_):
             return target
+        if hasattr(target, "_arrays") and hasattr(target, "manifest"):
+            # facegraph.nodes.aam.AAM: rebuild from its arrays so every derived table (and its
+            # saved folder) agrees with the extended bases.
+            arrays = dict(target._arrays)
+            arrays.update(shape_modes=np.vstack([target.shape_modes, self.extra_shape_modes_]),
+                          shape_sd=self.target_sd_shape_.copy(),
+                          app_modes=np.vstack([target.app_modes, self.extra_app_modes_]).astype(
+                              np.asarray(target.app_modes).dtype),
+                          app_sd=self.target_sd_app_.copy())
+            manifest = dict(target.manifest)
+            manifest["retarget_extra_modes"] = {"shape": len(self.extra_shape_modes_),
+                                                "app": len(self.extra_app_modes_),
+                                                "from": self.report_.get("source")}
+            return type(target)(arrays, manifest)
         out = copy.copy(target)
         out.shape_modes = np.vstack([target.shape_modes, self.extra_shape_modes_])
         out.shape_sd = self.target_sd_shape_.copy()

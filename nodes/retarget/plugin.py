@@ -5,9 +5,22 @@ from facegraph.nodes.common import register_face_types
 from facegraph.runtime import hookimpl
 
 
+def _save_retargeting(obj, folder):
+    obj.save(folder)
+
+
+def _load_retargeting(folder):
+    from facegraph.nodes.retarget.mapping import Retargeting
+    return Retargeting.load(folder)
+
+
 @hookimpl
 def facegraph_register_types(types):
     register_face_types(types)
+    types.add("Retargeting", parent="Model",
+              doc="an expression-cloning map from a source AAM to a target AAM "
+                  "(facegraph.nodes.retarget.Retargeting)",
+              save=_save_retargeting, load=_load_retargeting)
 
 
 @hookimpl

@@ -1,0 +1,162 @@
+"""Nodes of the ``retarget`` family: thin adapters over :mod:`facegraph.nodes.retarget.mapping`.
+
+``retarget.build``  source and target AAMModel values -> a Retargeting value (and the target
+                    model to render with: extended by the appended modes when asked).
+``retarget.map``    AAMParams stream of the source -> AAMParams (and Landmarks) of the target.
+"""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+
+from facegraph.nodes.io.pts import read_pts
+from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
+
+from .mapping import POSES, SCALINGS, Retargeting
+
+
+class RetargetBuild(Node):
+    """Expression cloning, set up once: the mapping from a source AAM's parameters to a target
+    AAM's (shape and appearance bases in one space, R from their inner products, scaled by the
+    models' standard deviations, clamped). Its report says how much of each source mode the
+    target captures."""
+
+    type_name = "retarget.build"
+    version = "1"
+    inputs = {"source": value("AAMModel", "the performer's model (e.g. GRID s1)"),
+              "target": value("AAMModel", "the face to animate")}
+    outputs = {"retargeting": value("Retargeting", "the fitted mapping"),
+               "target": value("AAMModel", "the target to render the mapped parameters with "
+                                           "(with the appended modes when append_missing)"),
+               "report": value("Json", "captured fraction per source mode, mode counts")}
+    params = {
+        "clamp": Param(float, 3.0, range=(0.1, None),
+                       doc="clamp mapped parameters to +-clamp target standard deviations"),
+        "gain": Param(float, 1.0, range=(0, 10), doc="exaggerate (>1) or attenuate (<1)"),
+        "scaling": Param(str, "sd", choices=SCALINGS,
+                         doc="sd: match each person's range of motion; geometric: same pixels"),
+        "appearance": Param(bool, True, doc="map appearance too"),
+        "append_missing": Param(bool, False,
+                                doc="append source directions the target lacks as extra modes"),
+        "min_missing": Param(float, 0.2, range=(0.01, 0.99),
+                             doc="energy fraction outside the target above which to append"),
+        "pose": Param(str, "fixed", choices=POSES,
+                      doc="fixed: target at its default place; follow: copy head motion"),
+        "source_neutral": Param("path", None, doc=".pts of the source's neutral face"),
+        "target_neutral": Param("path", None, doc=".pts of the target's neutral face"),
+        "source_name": Param(str, "source", doc="name of the source model in messages"),
+        "target_name": Param(str, "target", doc="name of the target model in messages"),
+    }
+
+    def setup(self, values):
+        self.values = values
+        for port in ("source", "target"):
+            if values.get(port) is None:
+                raise InputError(f"{self.ctx.node_id}: input {port!r} (AAMModel) is missing")
+
+    def finish(self):
+        p = self.p
+        neutrals = {k: (read_pts(p[k]) if p[k] else None)
+                    for k in ("source_neutral", "target_neutral")}
+        r = Retargeting(clamp=p["clamp"], gain=p["gain"], scaling=p["scaling"],
+                        appearance=p["appearance"], append_missing=p["append_missing"],
+                        min_missing=p["min_missing"], pose=p["pose"], **neutrals)
+        r.fit(self.values["source"], self.values["target"], source_name=p["source_name"],
+              target_name=p["target_name"])
+        rep = r.report_
+        if rep["target_fewer_modes"]:
+            self.ctx.warn(f"target {rep['target']!r} has fewer modes than source "
+                          f"{rep['source']!r} (shape {rep['n_shape']['target']} < "
+                          f"{rep['n_shape']['source']} or appearance {rep['n_app']['target']} < "
+                          f"{rep['n_app']['source']}); it captures "
+                          f"{rep['shape_captured_variance']:.0%} of the source's shape variance")
+        return {"retargeting": r, "target": r.augment_target(self.values["target"]),
+                "report": rep}
+
+
+class RetargetMap(Node):
+    """Map a stream of source AAM parameters onto the target model, frame by frame. A frame
+    that did not converge (flag false, or non-finite parameters) holds the last good target
+    frame; such frames are counted (value output ``stats``)."""
+
+    type_name = "retarget.map"
+    version = "1"
+    stateful = True
+    inputs = {"params": Port("AAMParams", doc="source parameters (T, 4 + n_shape + n_app)"),
+              "converged": Port("Flags", doc="per-frame convergence of the source fit",
+                                optional=True),
+              "retargeting": value("Retargeting", "from retarget.build"),
+              "target": value("AAMModel", "the target model (for landmarks and frame size)",
+                              optional=True)}
+    outputs = {"params": Port("AAMParams", doc="target parameters"),
+               "landmarks": Port("Landmarks", doc="target landmarks, 0-based frame pixels "
+                                                  "(when the target is connected)"),
+               "stats": value("Json", "frames mapped and frames held")}
+    params = {
+        "neutral_frame": Param(int, -1, range=(-1, None),
+                               doc="source frame index taken as the neutral face (-1: the "
+                                   "retargeting's neutral)"),
+        "gain": Param(float, None, range=(0, 10), doc="override the retargeting's gain"),
+    }
+
+    def setup(self, values):
+        self.values = values
+        r = values.get("retargeting")
+        if r is None:
+            raise InputError(f"{self.ctx.node_id}: input 'retargeting' is missing")
+        if self.p["gain"] is not None:  # a shallow copy: the cached value stays as built
+            r = copy.copy(r)
+            r.gain = self.p["gain"]
+        self.r = r
+        self.target = values.get("target")
+        self.last = None
+        self.neutral = None
+        self.seen = 0
+        self.held = 0
+
+    def process(self, chunks):
+        c = chunks["params"]
+        x = np.asarray(c.data, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.r.n_params_source:
+            raise InputError(f"{self.ctx.node_id}: params have shape {x.shape}, the "
+                             f"retargeting's source has {self.r.n_params_source} parameters")
+        ok = np.all(np.isfinite(x), axis=1)
+        flags = chunks.get("converged")
+        if flags is not None:
+            f = np.asarray(flags.data, dtype=bool).reshape(-1)
+            if len(f) != len(x):
+                raise InputError(f"{self.ctx.node_id}: {len(f)} converged flags for "
+                                 f"{len(x)} parameter rows")
+            ok &= f
+        k = self.p["neutral_frame"]
+        if (k >= 0 and self.neutral is None and self.seen <= k < self.seen + len(x)
+                and ok[k - self.seen]):
+            self.neutral = x[k - self.seen].copy()
+        out = np.empty((len(x), self.r.n_params_target))
+        if ok.any():
+            out[ok] = self.r.transform(x[ok], source_neutral=self.neutral)
+        if self.last is None:  # nothing good yet: the target's neutral face
+            self.last = self.r.transform(
+                self.r.source_neutral_ if self.neutral is None else self.neutral)
+        for t in range(len(x)):  # hold the last good frame over the bad ones
+            if ok[t]:
+                self.last = out[t]
+            else:
+                out[t] = self.last
+        self.seen += len(x)
+        self.held += int((~ok).sum())
+        meta = dict(c.meta, n_shape=self.r.n_shape_out, n_app=self.r.n_app_out)
+        result = {}
+        if self.target is not None:
+            meta["frame_size"] = tuple(self.target.frame_size)
+            result["landmarks"] = Chunk(self.target.landmarks(out), c.t_us, dict(meta))
+        result["params"] = Chunk(out, c.t_us, meta)
+        return result
+
+    def finish(self):
+        if self.held:
+            self.ctx.warn(f"{self.held} of {self.seen} source frames did not converge; "
+                          f"the last good target frame was held")
+        return {"stats": {"frames": self.seen, "held": self.held}}
