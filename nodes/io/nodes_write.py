@@ -1,0 +1,162 @@
+"""Output nodes: MP4 video with sound, per-frame tracks (NPZ/CSV), numbered PNG frames.
+
+Each writes as its input arrives (one chunk in batch, one packet at a time when streaming) and
+moves finished files into place atomically; its value output is the path it wrote.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from facegraph.runtime import InputError, Node, Param, Port, value
+
+from . import writers as W
+from ._util import out_path
+
+
+class WriteVideo(Node):
+    """Write a frame stream (and an optional Audio value) as MP4: H.264 (yuv420p) + AAC.
+    Frames are encoded as they arrive, so it works in streaming mode; the file appears when the
+    stream ends."""
+
+    type_name = "io.write_video"
+    version = "1"
+    inputs = {
+        "frames": Port("Frames", doc="uint8 (T, H, W, 3) RGB"),
+        "audio": value("Audio", "sound for the file (all of it is written)", optional=True),
+    }
+    outputs = {"path": value("File", "the MP4 written")}
+    params = {
+        "path": Param("outpath", doc="MP4 file to write"),
+        "fps": Param(float, None, range=(0.1, 1000.0),
+                     doc="frame rate (default: the stream's fps, else 25)"),
+        "crf": Param(int, 18, range=(0, 51), doc="x264 quality: lower is better and larger"),
+        "preset": Param(str, "veryfast", choices=("ultrafast", "superfast", "veryfast", "faster",
+                                                  "fast", "medium", "slow"),
+                        doc="x264 speed preset"),
+    }
+    stateful = True
+
+    def setup(self, values):
+        self.audio = values.get("audio")
+        self.writer = None
+
+    def process(self, chunks):
+        c = chunks["frames"]
+        if c is None or len(c) == 0:
+            return {}
+        if self.writer is None:
+            fps = self.p["fps"] or c.meta.get("fps") or 25.0
+            self.writer = W.Mp4Writer(out_path(self, "path"), float(fps), self.audio,
+                                      crf=self.p["crf"], preset=self.p["preset"])
+        self.writer.write(c.data, c.t_us)
+        return {}
+
+    def finish(self):
+        if self.writer is None:
+            raise InputError(f"{self.ctx.node_id}: no frames arrived, nothing to write to "
+                             f"{self.p['path']}")
+        path = self.writer.close()
+        self.writer = None
+        return {"path": str(path)}
+
+    def close(self):
+        if getattr(self, "writer", None) is not None:
+            self.writer.abort()
+            self.writer = None
+
+
+class WriteTrack(Node):
+    """Write per-frame landmarks / parameters / convergence flags as a track NPZ (``landmarks``
+    (T, n, 2) 0-based pixels, ``params``, ``timestamps_us``, ``converged``) and optionally CSV
+    (always when the path ends in .csv; the NPZ then goes beside it)."""
+
+    type_name = "io.write_track"
+    version = "1"
+    inputs = {
+        "landmarks": Port("Landmarks", doc="float (T, n, 2) 0-based pixels", optional=True),
+        "params": Port("AAMParams", doc="float (T, n_params)", optional=True),
+        "converged": Port("Flags", doc="bool (T,)", optional=True),
+    }
+    outputs = {"path": value("File", "the track file written (path as given)")}
+    params = {
+        "path": Param("outpath", doc="track file: .npz, or .csv for CSV plus an NPZ beside"),
+        "csv": Param(bool, False, doc="also write CSV beside the NPZ"),
+    }
+    stateful = True
+
+    def setup(self, values):
+        self.parts = {k: [] for k in self.stream_inputs()}
+        self.times = {k: [] for k in self.stream_inputs()}
+        self.frame_size = None
+
+    def process(self, chunks):
+        for k, c in chunks.items():
+            if c is None:
+                continue
+            self.parts[k].append(np.asarray(c.data))
+            self.times[k].append(c.t_us)
+            if self.frame_size is None and c.meta.get("frame_size"):
+                self.frame_size = np.asarray(c.meta["frame_size"], np.int64)
+        return {}
+
+    def finish(self):
+        got = [k for k in self.parts if self.parts[k]]
+        if not ("landmarks" in got or "params" in got):
+            raise InputError(f"{self.ctx.node_id}: connect 'landmarks' or 'params' (nothing "
+                             f"to write to {self.p['path']})")
+        track = {k: np.concatenate(self.parts[k]) for k in got}
+        times = {k: np.concatenate(self.times[k]) for k in got}
+        t = times[got[0]]
+        for k in got[1:]:
+            if len(times[k]) != len(t) or np.any(times[k] != t):
+                raise InputError(f"{self.ctx.node_id}: inputs {got[0]!r} and {k!r} have "
+                                 f"different timestamps ({len(t)} and {len(times[k])} packets)")
+        track["timestamps_us"] = t
+        if self.frame_size is not None:
+            track["frame_size"] = self.frame_size
+        path = out_path(self, "path")
+        if path.suffix.lower() == ".csv":
+            W.write_track_csv(path, track)
+            W.write_track(path.with_suffix(".npz"), track)
+        else:
+            W.write_track(path, track)
+            if self.p["csv"]:
+                W.write_track_csv(path.with_suffix(".csv"), track)
+        return {"path": str(path)}
+
+
+class WritePng(Node):
+    """Write a frame stream as numbered PNG files in a folder (000000.png, 000001.png, ...)."""
+
+    type_name = "io.write_png"
+    version = "1"
+    inputs = {"frames": Port("Frames", doc="uint8 (T, H, W, 3) RGB")}
+    outputs = {"path": value("File", "the folder written")}
+    params = {
+        "path": Param("outpath", doc="folder to write into (created)"),
+        "pattern": Param(str, "{:06d}.png", doc="file name pattern, formatted with the number"),
+        "start": Param(int, 0, range=(0, None), doc="number of the first file"),
+    }
+    stateful = True
+
+    def setup(self, values):
+        try:
+            self.p["pattern"].format(0)
+        except (IndexError, KeyError, ValueError) as exc:
+            raise InputError(f"{self.ctx.node_id}: bad pattern {self.p['pattern']!r} "
+                             f"({exc})") from None
+        self.n = self.p["start"]
+
+    def process(self, chunks):
+        c = chunks["frames"]
+        if c is not None and len(c):
+            W.write_pngs(out_path(self, "path"), c.data, self.n, self.p["pattern"])
+            self.n += len(c)
+        return {}
+
+    def finish(self):
+        if self.n == self.p["start"]:
+            raise InputError(f"{self.ctx.node_id}: no frames arrived, nothing written to "
+                             f"{self.p['path']}")
+        return {"path": str(out_path(self, "path"))}
