@@ -1,0 +1,423 @@
+"""The non-linear voice-to-face map: a three-layer network from audio features with context to
+AAM parameters (the paper's section 3.2.2).
+
+The network reads standardised per-frame audio features (MFCC by default) of frames
+``t - C .. t + C`` stacked into one vector and predicts the standardised AAM shape and appearance
+parameters of video frame ``t``::
+
+    x_t = [f_{t-C}, ..., f_t, ..., f_{t+C}]        (2C+1) * D inputs
+    h_t = g(W1 x_t + b1)                            H hidden units, g = tanh by default
+    y_t = W2 h_t + b2                               K outputs (n_shape + n_app)
+
+Why a hand-written numpy network and not scikit-learn's ``MLPRegressor``: measured on the GRID s1
+sample (see ``benchmarks/bench_speech.py`` and the study in ``docs/speech_network.md``), both
+reach the same held-out quality for the same size, but MLPRegressor offers early stopping only
+for its stochastic solvers and only on a random split of *frames*: neighbouring frames of one clip
+then land on both sides, the validation loss is optimistic and training does not stop in time.
+Here the network is small (a few thousand weights) and the data a few tens of thousands of frames,
+so one full-batch L-BFGS step costs a millisecond or two; we train with ``scipy.optimize``'s
+L-BFGS on the exact gradient, measure the loss on held-out *whole clips* after every iteration,
+and keep the weights with the best validation loss (early stopping with patience). Full-batch
+L-BFGS with a fixed seed is also exactly reproducible, which stochastic minibatches are not
+without care.
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import scipy.optimize
+import threadpoolctl
+
+from facegraph.runtime import InputError
+
+from .common import load_model_folder, save_model_folder, stack_context, stack_context_valid
+
+KIND = "voice_network"   # manifest "kind" of the model folder (common.save_model_folder)
+
+# Activation functions and their derivatives written in terms of the activation's output a.
+ACTIVATIONS = {
+    "tanh": (np.tanh, lambda a: 1.0 - a * a),
+    "relu": (lambda z: np.maximum(z, 0.0), lambda a: (a > 0).astype(a.dtype)),
+    "logistic": (lambda z: 0.5 * (1.0 + np.tanh(0.5 * z)), lambda a: a * (1.0 - a)),
+}
+
+
+def n_weights(n_in, hidden, n_out):
+    """Number of trainable weights (and biases) of the network."""
+    return (n_in + 1) * hidden + (hidden + 1) * n_out
+
+
+class VoiceNetwork:
+    """Audio features with context -> AAM parameters, a one-hidden-layer network.
+
+    Parameters
+    ----------
+    hidden : int
+        Hidden units (the paper uses about 10).
+    context : int
+        Frames of context on each side (C); the input is ``(2C + 1) * D`` wide.
+    activation : {"tanh", "relu", "logistic"}
+    alpha : float
+        L2 penalty on the weights (not the biases), as in scikit-learn: the loss is
+        ``mean((y - f(x))**2) / 2 + alpha * ||W||^2 / (2 n_frames)`` over standardised outputs.
+    max_iter : int
+        Maximum L-BFGS iterations (the training length).
+    validation_fraction : float
+        Fraction of the training *clips* held back for early stopping (0 turns it off).
+    patience : int
+        Stop after this many iterations without a better validation loss; the best weights are
+        kept.
+    articulation : {"match", "none"}
+        A least-squares map shrinks towards the mean where it is unsure, so its trajectories are
+        flatter than real ones. ``"match"`` scales each output's deviation from the mean by
+        ``std(real) / std(predicted)`` measured on the validation clips (never on test clips),
+        the gain limited to [1, ``max_gain``]: correlations are unchanged, the mouth moves as
+        much as a real one. ``"none"`` keeps the raw least-squares output.
+    max_gain : float
+        Upper limit of the articulation gain.
+    random_state : int
+        Seed for the weight initialisation and the validation split: same seed, same data ->
+        the same network, bit for bit.
+
+    Attributes
+    ----------
+    x_mean_, x_scale_ : np.ndarray [shape=(D,)]
+        Input feature standardisation.
+    x_lo_, x_hi_ : np.ndarray [shape=(D,)]
+        Range of the standardised training features; inputs are clipped to it, so audio unlike
+        anything in training (digital silence, clipping) cannot drive the face to extremes.
+    y_mean_, y_scale_ : np.ndarray [shape=(K,)]
+        Output standardisation.
+    y_lo_, y_hi_ : np.ndarray [shape=(K,)]
+        Range of the training outputs (unstandardised); predictions are clipped to it.
+    gain_ : np.ndarray [shape=(K,)]
+        Articulation gain per output (ones with ``articulation="none"``).
+    W1_ : (n_in, H), b1_ : (H,), W2_ : (H, K), b2_ : (K,)
+    n_iter_ : int
+        Iterations run.
+    best_iter_ : int
+        Iteration whose weights were kept.
+    loss_curve_, val_curve_ : list of float
+        Training and validation loss after each iteration.
+    train_clips_, val_clips_ : list of int
+        Indices of the clips used for fitting and for early stopping.
+    train_s_ : float
+        Training time in seconds.
+    meta : dict
+        JSON-able facts the caller attaches (feature kind and options, AAM layout, ...); saved
+        with the model.
+    """
+
+    def __init__(self, hidden=10, context=4, *, activation="tanh", alpha=1.0, max_iter=400,
+                 validation_fraction=0.15, patience=25, articulation="match", max_gain=2.0,
+                 random_state=0):
+        self.hidden = hidden
+        self.context = context
+        self.activation = activation
+        self.alpha = alpha
+        self.max_iter = max_iter
+        self.validation_fraction = validation_fraction
+        self.patience = patience
+        self.articulation = articulation
+        self.max_gain = max_gain
+        self.random_state = random_state
+        self.meta = {}
+
+    _PARAMS = ("hidden", "context", "activation", "alpha", "max_iter", "validation_fraction",
+               "patience", "articulation", "max_gain", "random_state")
+
+    def get_params(self):
+        return {k: getattr(self, k) for k in self._PARAMS}
+
+    def _validate_params(self):
+        def bad(name, what):
+            raise InputError(f"VoiceNetwork: {name} must be {what}, got {getattr(self, name)!r}")
+
+        for name, lo in (("hidden", 1), ("context", 0), ("max_iter", 1), ("patience", 1)):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                bad(name, f"an integer >= {lo}")
+        if self.activation not in ACTIVATIONS:
+            bad("activation", f"one of {sorted(ACTIVATIONS)}")
+        if self.articulation not in ("match", "none"):
+            bad("articulation", "'match' or 'none'")
+        if not (self.alpha >= 0):
+            bad("alpha", ">= 0")
+        if not (self.max_gain >= 1):
+            bad("max_gain", ">= 1")
+        if not (0 <= self.validation_fraction < 1):
+            bad("validation_fraction", "in [0, 1)")
+
+    # --- training --------------------------------------------------------------------------
+    def fit(self, X_clips, Y_clips, masks=None):
+        """Train on whole clips.
+
+        Parameters
+        ----------
+        X_clips : list of np.ndarray [shape=(T_i, D)]
+            Per-frame audio features of each clip, row t aligned with video frame t.
+        Y_clips : list of np.ndarray [shape=(T_i, K)]
+            The visual parameters (AAM shape p then appearance lambda) of the same frames.
+        masks : list of np.ndarray [shape=(T_i,), dtype=bool] or None
+            Frames to learn from (the AAM track converged); context is still taken from every
+            frame of the clip.
+
+        Returns
+        -------
+        self
+        """
+        self._validate_params()
+        X_clips, Y_clips, masks = _check_clips(X_clips, Y_clips, masks)
+        C, H = int(self.context), int(self.hidden)
+        D, K = X_clips[0].shape[1], Y_clips[0].shape[1]
+        rng = np.random.RandomState(self.random_state)
+
+        # Whole clips for validation, chosen by the seed.
+        n = len(X_clips)
+        n_val = 0
+        if self.validation_fraction > 0:
+            n_val = max(1, int(round(self.validation_fraction * n)))
+        order = rng.permutation(n)
+        val, train = sorted(order[:n_val].tolist()), sorted(order[n_val:].tolist())
+        n_train_frames = int(sum(masks[i].sum() for i in train))
+        need = n_weights((2 * C + 1) * D, H, K)
+        if not train or n_train_frames < need:
+            per_clip = np.mean([m.sum() for m in masks])
+            clips = int(np.ceil(need / max(per_clip, 1) / (1 - self.validation_fraction)))
+            raise InputError(
+                f"too little training data for a network with {H} hidden units and {C} frames "
+                f"of context on each side ({need} weights): {len(train)} training clips with "
+                f"{n_train_frames} usable frames (after {n_val} clips for early stopping). It "
+                f"needs at least {need} training frames (one per weight): about {clips} clips "
+                f"of {per_clip:.0f} frames. Give more clips, or fewer hidden units or less "
+                f"context.")
+
+        # Standardisation from the fitting clips only.
+        Xt = np.concatenate([X_clips[i] for i in train])
+        Yt = np.concatenate([Y_clips[i][masks[i]] for i in train])
+        self.x_mean_ = Xt.mean(0)
+        self.x_scale_ = _safe_scale(Xt.std(0))
+        self.y_mean_ = Yt.mean(0)
+        self.y_scale_ = _safe_scale(Yt.std(0))
+        Zt = (Xt - self.x_mean_) / self.x_scale_
+        self.x_lo_, self.x_hi_ = Zt.min(0), Zt.max(0)
+        self.y_lo_, self.y_hi_ = Yt.min(0), Yt.max(0)
+
+        # The design matrices are float32: the two big products per evaluation run about four
+        # times faster than in float64 on one core, while the optimiser (L-BFGS state, weights,
+        # loss sums) stays float64; the result is still deterministic.
+        def design(idx):
+            if not idx:
+                return None, None, None
+            xs = [stack_context(self._standardise(X_clips[i]), C, C)[masks[i]] for i in idx]
+            ys = [(Y_clips[i][masks[i]] - self.y_mean_) / self.y_scale_ for i in idx]
+            clip = np.concatenate([np.full(len(y), j) for j, y in enumerate(ys)])
+            return (np.concatenate(xs).astype(np.float32),
+                    np.concatenate(ys).astype(np.float32), clip)
+
+        Xtr, Ytr, ctr = design(train)
+        Xva, Yva, cva = design(val)
+        n_in = Xtr.shape[1]
+        shapes = [(n_in, H), (H,), (H, K), (K,)]
+        sizes = [int(np.prod(s)) for s in shapes]
+
+        def unpack(theta):
+            out, i = [], 0
+            for s, k in zip(shapes, sizes):
+                out.append(theta[i:i + k].reshape(s))
+                i += k
+            return out
+
+        def glorot(fan_in, fan_out):  # Glorot-uniform, as scikit-learn's MLP
+            bound = np.sqrt(6.0 / (fan_in + fan_out))
+            return rng.uniform(-bound, bound, (fan_in, fan_out))
+
+        theta0 = np.concatenate([glorot(n_in, H).ravel(), np.zeros(H),
+                                 glorot(H, K).ravel(), np.zeros(K)])
+        act, dact = ACTIVATIONS[self.activation]
+        N, alpha, f32 = len(Xtr), float(self.alpha), np.float32
+
+        def forward(theta, X):
+            W1, b1, W2, b2 = unpack(theta)
+            A = act(X @ W1.astype(f32) + b1.astype(f32))
+            return A, A @ W2.astype(f32) + b2.astype(f32)
+
+        def loss_grad(theta):
+            W1, _, W2, _ = unpack(theta)
+            A, out = forward(theta, Xtr)
+            E = out - Ytr
+            loss = (0.5 * np.mean(E * E, dtype=np.float64)
+                    + 0.5 * alpha * (np.sum(W1 * W1) + np.sum(W2 * W2)) / N)
+            G = E / f32(E.size)                        # d loss / d output
+            gW2 = (A.T @ G).astype(np.float64) + alpha * W2 / N
+            gb2 = G.sum(0, dtype=np.float64)
+            GA = (G @ W2.astype(f32).T) * dact(A)
+            gW1 = (Xtr.T @ GA).astype(np.float64) + alpha * W1 / N
+            gb1 = GA.sum(0, dtype=np.float64)
+            return loss, np.concatenate([gW1.ravel(), gb1, gW2.ravel(), gb2])
+
+        state = {"best": np.inf, "theta": theta0.copy(), "it": 0, "since": 0}
+        self.loss_curve_, self.val_curve_ = [], []
+
+        def callback(intermediate_result):
+            theta = intermediate_result.x
+            self.loss_curve_.append(float(intermediate_result.fun))
+            it = len(self.loss_curve_)
+            if Xva is None:
+                state.update(theta=theta.copy(), it=it)
+                return
+            E = forward(theta, Xva)[1] - Yva
+            v = 0.5 * float(np.mean(E * E, dtype=np.float64))
+            self.val_curve_.append(v)
+            if v < state["best"] - 1e-9:
+                state.update(best=v, theta=theta.copy(), it=it, since=0)
+            else:
+                state["since"] += 1
+                if state["since"] >= self.patience:
+                    raise StopIteration
+
+        t0 = time.perf_counter()
+        # One BLAS thread: these products are too small to gain from threads, and on a shared
+        # machine OpenBLAS threads cost several times more than they save (measured: 3 ms vs
+        # 16 ms per evaluation on 17k frames).
+        with threadpoolctl.threadpool_limits(1, user_api="blas"):
+            res = scipy.optimize.minimize(
+                loss_grad, theta0, jac=True, method="L-BFGS-B", callback=callback,
+                options={"maxiter": int(self.max_iter), "maxcor": 20, "gtol": 1e-7,
+                         "ftol": 1e-10})
+        self.train_s_ = time.perf_counter() - t0
+        theta = state["theta"] if self.loss_curve_ else res.x
+        self.W1_, self.b1_, self.W2_, self.b2_ = [a.copy() for a in unpack(theta)]
+        self.n_iter_ = len(self.loss_curve_)
+        self.best_iter_ = state["it"]
+        self.train_clips_, self.val_clips_ = train, val
+        self.n_features_in_, self.n_outputs_ = D, K
+
+        # Articulation gain from the clips the weights were not fitted to.
+        self.gain_ = np.ones(K)
+        if self.articulation == "match":
+            Xg, Yg, cg = (Xva, Yva, cva) if Xva is not None else (Xtr, Ytr, ctr)
+            Pg = forward(theta, Xg)[1].astype(np.float64)
+            # Per clip, as the articulation figure is measured (movement within an utterance).
+            sd_pred = np.mean([Pg[cg == j].std(0) for j in np.unique(cg)], axis=0)
+            sd_real = np.mean([Yg[cg == j].astype(np.float64).std(0) for j in np.unique(cg)], 0)
+            self.gain_ = np.clip(sd_real / np.maximum(sd_pred, 1e-9), 1.0, self.max_gain)
+        return self
+
+    # --- prediction ------------------------------------------------------------------------
+    def _standardise(self, X):
+        Z = (np.asarray(X, dtype=np.float64) - self.x_mean_) / self.x_scale_
+        return np.clip(Z, self.x_lo_, self.x_hi_) if hasattr(self, "x_lo_") else Z
+
+    def _check_fitted(self):
+        if not hasattr(self, "W1_"):
+            raise InputError("this VoiceNetwork is not trained yet: call fit() or load()")
+
+    def predict(self, X, *, padded=False):
+        """Visual parameters for each frame.
+
+        Parameters
+        ----------
+        X : np.ndarray [shape=(T, D)]
+            Audio features, one row per video frame.
+        padded : bool
+            False: ``X`` is a whole clip; its ends are padded by repeating the first and last
+            rows, output T rows. True: ``X`` carries ``context`` extra rows at each end (a
+            chunk with ``pad == (C, C)``, as a node with context receives), output ``T - 2C``.
+
+        Returns
+        -------
+        np.ndarray [shape=(T or T - 2C, K), dtype=float64]
+            Shape then appearance parameters in the AAM's units, within the training range.
+        """
+        self._check_fitted()
+        X = np.asarray(X)
+        if X.ndim != 2 or X.shape[1] != self.n_features_in_:
+            raise InputError(f"the network expects features of shape (frames, "
+                             f"{self.n_features_in_}), got {X.shape}")
+        if not np.all(np.isfinite(X)):
+            raise InputError("audio features contain NaN or infinite values")
+        C = int(self.context)
+        Z = self._standardise(X)
+        Z = stack_context_valid(Z, C, C) if padded else stack_context(Z, C, C)
+        act = ACTIVATIONS[self.activation][0]
+        Y = (act(Z @ self.W1_ + self.b1_) @ self.W2_ + self.b2_) * self.gain_
+        return np.clip(Y * self.y_scale_ + self.y_mean_, self.y_lo_, self.y_hi_)
+
+    # --- model folder ----------------------------------------------------------------------
+    _ARRAYS = ("x_mean_", "x_scale_", "x_lo_", "x_hi_", "y_mean_", "y_scale_", "y_lo_", "y_hi_",
+               "gain_", "W1_", "b1_", "W2_", "b2_")
+
+    def save(self, folder):
+        """Write the model folder (``manifest.json`` + ``arrays.npz``) atomically."""
+        self._check_fitted()
+        manifest = {
+            "kind": KIND, "built_by": f"{__name__}.VoiceNetwork", "params": self.get_params(),
+            "n_features_in": int(self.n_features_in_), "n_outputs": int(self.n_outputs_),
+            "training": {"n_iter": int(self.n_iter_), "best_iter": int(self.best_iter_),
+                         "train_s": float(getattr(self, "train_s_", 0.0)),
+                         "train_clips": [int(i) for i in self.train_clips_],
+                         "val_clips": [int(i) for i in self.val_clips_],
+                         "final_loss": self.loss_curve_[-1] if self.loss_curve_ else None,
+                         "best_val_loss": min(self.val_curve_) if self.val_curve_ else None},
+            "meta": self.meta,
+        }
+        return save_model_folder(folder, manifest,
+                                 {k.rstrip("_"): getattr(self, k) for k in self._ARRAYS})
+
+    @classmethod
+    def load(cls, folder):
+        """Read a model folder written by :meth:`save` (checksums checked, no pickle)."""
+        manifest, arrays = load_model_folder(folder, expect_kind=KIND)
+        try:
+            self = cls(**manifest["params"])
+            for k in cls._ARRAYS:
+                setattr(self, k, np.asarray(arrays[k.rstrip("_")], dtype=np.float64))
+            self.n_features_in_ = int(manifest["n_features_in"])
+            self.n_outputs_ = int(manifest["n_outputs"])
+        except (KeyError, TypeError) as exc:
+            raise InputError(f"{folder}: incomplete voice network model ({exc!r})") from None
+        self._validate_params()
+        tr = manifest.get("training", {})
+        self.n_iter_, self.best_iter_ = tr.get("n_iter", 0), tr.get("best_iter", 0)
+        self.train_s_ = tr.get("train_s", 0.0)
+        self.train_clips_, self.val_clips_ = tr.get("train_clips", []), tr.get("val_clips", [])
+        self.loss_curve_, self.val_curve_ = [], []
+        self.meta = manifest.get("meta", {})
+        return self
+
+
+def _safe_scale(sd):
+    sd = np.asarray(sd, dtype=np.float64)
+    return np.where(sd > 1e-12, sd, 1.0)
+
+
+def _check_clips(X_clips, Y_clips, masks):
+    if isinstance(X_clips, np.ndarray) or isinstance(Y_clips, np.ndarray):
+        raise InputError("fit() takes lists of per-clip arrays (whole clips), not one array")
+    X_clips = [np.asarray(x, dtype=np.float64) for x in X_clips]
+    Y_clips = [np.asarray(y, dtype=np.float64) for y in Y_clips]
+    if len(X_clips) != len(Y_clips):
+        raise InputError(f"{len(X_clips)} feature clips but {len(Y_clips)} parameter clips")
+    if len(X_clips) < 2:
+        raise InputError(f"training needs at least 2 clips (one for early stopping), "
+                         f"got {len(X_clips)}")
+    if masks is None:
+        masks = [np.ones(len(y), bool) for y in Y_clips]
+    masks = [np.asarray(m, bool).reshape(-1) for m in masks]
+    for i, (x, y, m) in enumerate(zip(X_clips, Y_clips, masks)):
+        if x.ndim != 2 or y.ndim != 2:
+            raise InputError(f"clip {i}: features and parameters must be 2-D (frames, dims), "
+                             f"got {x.shape} and {y.shape}")
+        if len(x) != len(y) or len(m) != len(y):
+            raise InputError(f"clip {i}: {len(x)} feature frames, {len(y)} parameter frames "
+                             f"and {len(m)} mask entries")
+        if x.shape[1] != X_clips[0].shape[1] or y.shape[1] != Y_clips[0].shape[1]:
+            raise InputError(f"clip {i}: dimensions {x.shape[1]}/{y.shape[1]} differ from clip "
+                             f"0's {X_clips[0].shape[1]}/{Y_clips[0].shape[1]}")
+        if not np.all(np.isfinite(x)):
+            raise InputError(f"clip {i}: NaN or infinite audio features")
+        m &= np.isfinite(y).all(1)
+    return X_clips, Y_clips, masks
