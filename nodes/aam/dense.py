@@ -1,0 +1,574 @@
+"""The generic dense face mesh, Gaussian RBF scattered-data interpolation, and the dense 2D+3D AAM.
+
+The generic mesh is MediaPipe's 468-vertex canonical face (``mesh/canonical_face_model.obj`` in
+the data root) with the 68-to-468 index map ``mesh/ibug68_to_mediapipe468.json``. Following
+Pighin et al. (1998), a sparse shape (68 landmarks, 2D or 3D) is made dense by
+
+1. aligning the generic mesh to the sparse shape with a similarity transform (least squares over
+   the 68 mapped vertices), then
+2. interpolating the residual displacement of the mapped vertices over the whole mesh with
+   Gaussian radial basis functions: solve ``(Phi + reg I) c = u`` over the constrained vertices
+   and displace every vertex by ``f(x) = sum_i c_i phi(||x - x_i||)``.
+
+The RBF system depends only on the generic mesh, so it is factorised once
+(:class:`RBFMeshFitter`); fitting one shape is then a similarity estimate and one
+(468 x 68) @ (68 x d) product.
+
+Coordinates. Everything here uses image-like axes: x to the right, y **down**, z towards the
+camera (the OBJ's y axis is flipped on loading), so a sparse 2D shape in pixels and the x, y of
+a 3D shape live in the same frame.
+
+:class:`DenseAAM` is the dense 2D+3D model: a fixed mesh topology, dense 2D shape modes (one per
+AAM shape parameter), a dense 3D mean and modes (from non-rigid structure from motion), a linear
+map from the AAM shape parameters to the 3D coefficients, and texture coordinates of every
+dense vertex in the AAM's reference (appearance) frame.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import scipy.linalg
+import scipy.spatial
+
+from facegraph.runtime import InputError
+from facegraph.runtime.paths import data_root as _data_root
+
+MESH_OBJ = "mesh/canonical_face_model.obj"
+MESH_MAP = "mesh/ibug68_to_mediapipe468.json"
+FORMAT = "facegraph.dense_aam"
+FORMAT_VERSION = 1
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry helpers
+# --------------------------------------------------------------------------------------------
+def similarity_fit(src, dst, *, reflection=False):
+    """Least-squares similarity ``dst ~ s * src @ R.T + t`` (Umeyama 1991), any dimension d.
+
+    Parameters
+    ----------
+    src, dst : np.ndarray [shape=(n, d)]
+        Corresponding points.
+    reflection : bool
+        Allow ``det(R) = -1``.
+
+    Returns
+    -------
+    s : float
+    R : np.ndarray [shape=(d, d)]
+    t : np.ndarray [shape=(d,)]
+    """
+    src = np.asarray(src, float)
+    dst = np.asarray(dst, float)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    a, b = src - mu_s, dst - mu_d
+    var = (a * a).sum()
+    if var <= 0:
+        raise InputError("similarity_fit: the source points all coincide")
+    U, S, Vt = np.linalg.svd(b.T @ a)
+    D = np.ones(len(S))
+    if not reflection and np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[-1] = -1
+    R = (U * D) @ Vt
+    s = float((S * D).sum() / var)
+    return s, R, mu_d - s * mu_s @ R.T
+
+
+def apply_similarity(points, s, R, t):
+    """``s * points @ R.T + t`` for points (..., n, d)."""
+    return s * np.asarray(points) @ R.T + t
+
+
+def procrustes_error(estimate, truth):
+    """Relative shape error after similarity alignment.
+
+    Parameters
+    ----------
+    estimate, truth : np.ndarray [shape=(n, d) or (T, n, d)]
+
+    Returns
+    -------
+    float
+        ``||align(estimate) - truth|| / ||truth - centroid(truth)||`` (Frobenius norms), averaged
+        over the T shapes when given a stack.
+    """
+    est, tru = np.asarray(estimate, float), np.asarray(truth, float)
+    if est.ndim == 2:
+        est, tru = est[None], tru[None]
+    errs = []
+    for e, g in zip(est, tru):
+        s, R, t = similarity_fit(e, g)
+        errs.append(np.linalg.norm(apply_similarity(e, s, R, t) - g)
+                    / np.linalg.norm(g - g.mean(0)))
+    return float(np.mean(errs))
+
+
+# --------------------------------------------------------------------------------------------
+# The generic mesh
+# --------------------------------------------------------------------------------------------
+@dataclass
+class FaceMesh:
+    """A triangle mesh with per-vertex texture coordinates and a landmark map.
+
+    Attributes
+    ----------
+    vertices : np.ndarray [shape=(n_vertices, 3)]
+        x right, y down, z towards the camera (OBJ units: cm for the canonical face).
+    uv : np.ndarray [shape=(n_vertices, 2)]
+        The OBJ's texture coordinates (u right, v up, 0..1).
+    triangles : np.ndarray [shape=(n_triangles, 3), dtype=int]
+        0-based vertex indices.
+    landmark_index : np.ndarray [shape=(n_landmarks,), dtype=int]
+        For each sparse landmark, its mesh vertex.
+    source : str
+    """
+
+    vertices: np.ndarray
+    uv: np.ndarray
+    triangles: np.ndarray
+    landmark_index: np.ndarray
+    source: str = ""
+
+    @property
+    def n_vertices(self):
+        return len(self.vertices)
+
+    @property
+    def landmarks(self):
+        """(n_landmarks, 3) the mapped vertices."""
+        return self.vertices[self.landmark_index]
+
+
+def read_obj(path):
+    """Vertices, texture coordinates (per vertex) and triangles of a Wavefront OBJ.
+
+    Written by hand because the file is tiny and every vertex keeps one texture coordinate
+    (checked): pyvista's reader would split or reorder vertices by texture seams.
+
+    Returns
+    -------
+    vertices : (n, 3) float, as in the file (y up)
+    uv : (n, 2) float or None
+    triangles : (m, 3) int, 0-based
+    """
+    path = Path(path)
+    try:
+        lines = path.read_text().splitlines()
+    except OSError as exc:
+        raise InputError(f"cannot read mesh {path}: {exc}") from exc
+    verts, tex, faces, face_uv = [], [], [], []
+    for no, line in enumerate(lines, 1):
+        parts = line.split()
+        if not parts:
+            continue
+        try:
+            if parts[0] == "v":
+                verts.append([float(x) for x in parts[1:4]])
+            elif parts[0] == "vt":
+                tex.append([float(x) for x in parts[1:3]])
+            elif parts[0] == "f":
+                corners = [p.split("/") for p in parts[1:]]
+                idx = [int(c[0]) - 1 for c in corners]
+                uvi = [int(c[1]) - 1 if len(c) > 1 and c[1] else -1 for c in corners]
+                for k in range(1, len(idx) - 1):  # fan-triangulate polygons
+                    faces.append([idx[0], idx[k], idx[k + 1]])
+                    face_uv.append([uvi[0], uvi[k], uvi[k + 1]])
+        except (ValueError, IndexError) as exc:
+            raise InputError(f"{path}:{no}: cannot parse {line!r}") from exc
+    vertices = np.asarray(verts, float)
+    triangles = np.asarray(faces, int)
+    if len(vertices) == 0 or len(triangles) == 0:
+        raise InputError(f"{path}: no vertices or no faces")
+    if triangles.max() >= len(vertices) or triangles.min() < 0:
+        raise InputError(f"{path}: a face refers to a vertex that does not exist")
+    uv = None
+    if tex:
+        tex = np.asarray(tex, float)
+        face_uv = np.asarray(face_uv, int)
+        uv = np.full((len(vertices), 2), np.nan)
+        ok = face_uv >= 0
+        uv[triangles[ok]] = tex[face_uv[ok]]
+        if np.isnan(uv).any():
+            uv = None
+    return vertices, uv, triangles
+
+
+def load_face_mesh(data_root=None, *, n_landmarks=68):
+    """The generic dense face: MediaPipe's canonical mesh with the iBUG-68 landmark map.
+
+    Parameters
+    ----------
+    data_root : path or None
+        The sample-data root (default: :func:`facegraph.runtime.paths.data_root`).
+    n_landmarks : int
+        The sparse scheme's landmark count; a map of another length is an :class:`InputError`.
+
+    Returns
+    -------
+    FaceMesh
+    """
+    root = Path(data_root) if data_root else _data_root()
+    obj, mp = root / MESH_OBJ, root / MESH_MAP
+    vertices, uv, triangles = read_obj(obj)
+    try:
+        index = np.asarray(json.loads(mp.read_text())["ibug68_to_mesh468"], int)
+    except (OSError, ValueError, KeyError) as exc:
+        raise InputError(f"cannot read the landmark map {mp}: {exc}") from exc
+    mesh = FaceMesh(vertices * [1.0, -1.0, 1.0], uv, triangles, index, str(obj))
+    check_landmark_map(mesh, n_landmarks, where=str(mp))
+    return mesh
+
+
+def check_landmark_map(mesh, n_landmarks, where="landmark map"):
+    """Raise :class:`InputError` unless ``mesh.landmark_index`` has one valid vertex per landmark."""
+    idx = np.asarray(mesh.landmark_index)
+    if idx.ndim != 1 or len(idx) != n_landmarks:
+        raise InputError(
+            f"{where}: the mesh map has {idx.size} entries but the shapes have {n_landmarks} "
+            f"landmarks; a 68-to-468 map needs 68-point (iBUG) shapes")
+    if idx.min() < 0 or idx.max() >= mesh.n_vertices:
+        raise InputError(f"{where}: the mesh map refers to vertices outside 0..{mesh.n_vertices - 1}")
+
+
+# --------------------------------------------------------------------------------------------
+# RBF fitting
+# --------------------------------------------------------------------------------------------
+class RBFMeshFitter:
+    """Fits a generic mesh to sparse shapes: similarity alignment + Gaussian RBF of the residual.
+
+    Parameters
+    ----------
+    mesh : FaceMesh
+    width : float
+        Gaussian kernel width ``sigma`` relative to the mesh size (RMS radius of the mapped
+        vertices): ``phi(r) = exp(-(r / (width * size))**2)``.
+    reg : float
+        Tikhonov regularisation added to the kernel matrix's diagonal (its diagonal is 1), which
+        keeps the solve stable when constrained vertices are close together. 0 interpolates
+        exactly (when the kernel matrix is invertible).
+
+    Attributes
+    ----------
+    interp_ : np.ndarray [shape=(n_vertices, n_landmarks)]
+        ``Phi_all @ (Phi + reg I)^-1``: dense displacement = ``interp_ @ sparse displacement``.
+    size_ : float
+        The mesh size used to scale ``width``.
+    condition_ : float
+        Condition number of the regularised kernel matrix.
+    """
+
+    def __init__(self, mesh, *, width=0.35, reg=1e-6):
+        if width <= 0:
+            raise InputError(f"RBF width must be > 0, got {width}")
+        if reg < 0:
+            raise InputError(f"RBF reg must be >= 0, got {reg}")
+        self.mesh = mesh
+        self.width = width
+        self.reg = reg
+        self._factorise()
+
+    def _factorise(self):
+        V = self.mesh.vertices
+        C = self.mesh.landmarks
+        self.size_ = float(np.sqrt(((C - C.mean(0)) ** 2).sum(1).mean()))
+        sigma = self.width * self.size_
+        K = np.exp(-scipy.spatial.distance.cdist(C, C, "sqeuclidean") / sigma ** 2)
+        K[np.diag_indices_from(K)] += self.reg
+        self.condition_ = float(np.linalg.cond(K))
+        A = np.exp(-scipy.spatial.distance.cdist(V, C, "sqeuclidean") / sigma ** 2)
+        # One-off: interp_ = A K^-1 via a Cholesky (K is SPD for a Gaussian kernel + reg).
+        try:
+            cf = scipy.linalg.cho_factor(K)
+            self.interp_ = scipy.linalg.cho_solve(cf, A.T).T
+        except np.linalg.LinAlgError:  # singular without reg (duplicate constraints)
+            self.interp_ = A @ np.linalg.pinv(K)
+        self._mean2 = C[:, :2].mean(0)
+        self._mean3 = C.mean(0)
+
+    def fit(self, shape):
+        """Dense vertices for one sparse shape.
+
+        Parameters
+        ----------
+        shape : np.ndarray [shape=(n_landmarks, 2) or (n_landmarks, 3)]
+            A 2D shape (pixels, y down) or a 3D shape (x, y down, z towards the camera).
+
+        Returns
+        -------
+        np.ndarray [shape=(n_vertices, 3)]
+            In the shape's frame. For a 2D shape, z is the generic mesh's depth scaled by the
+            alignment (the RBF displaces x and y only).
+        """
+        X = np.asarray(shape, float)
+        idx = self.mesh.landmark_index
+        if X.ndim != 2 or X.shape[0] != len(idx) or X.shape[1] not in (2, 3):
+            raise InputError(f"RBF fit: expected a ({len(idx)}, 2|3) shape, got {X.shape}")
+        d = X.shape[1]
+        V = self.mesh.vertices
+        C = V[idx, :d]
+        s, R, t = similarity_fit(C, X)
+        # Interpolate in the generic mesh's frame (where the kernel was factorised): map the
+        # target into it, displace, map back.
+        Xm = (X - t) @ R / s
+        out = V.copy()
+        out[:, :d] += self.interp_ @ (Xm - C)
+        out[:, :d] = apply_similarity(out[:, :d], s, R, t)
+        if d == 2:
+            out[:, 2] *= s
+        return out
+
+    def fit_many(self, shapes):
+        """:meth:`fit` for a stack (T, n_landmarks, d) -> (T, n_vertices, 3)."""
+        return np.stack([self.fit(x) for x in np.asarray(shapes, float)])
+
+    def displace(self, displacement):
+        """The dense displacement field of sparse displacements in the mesh frame.
+
+        Parameters
+        ----------
+        displacement : np.ndarray [shape=(..., n_landmarks, d)]
+
+        Returns
+        -------
+        np.ndarray [shape=(..., n_vertices, d)]
+        """
+        return np.einsum("vl,...ld->...vd", self.interp_, displacement)
+
+
+# --------------------------------------------------------------------------------------------
+# The dense 2D+3D AAM
+# --------------------------------------------------------------------------------------------
+class DenseAAM:
+    """A dense 2D+3D shape model on the generic mesh, textured by an AAM's appearance frame.
+
+    Built with :meth:`build`; saved and loaded as a model folder (``manifest.json`` +
+    ``arrays.npz``).
+
+    Attributes
+    ----------
+    triangles : (n_tri, 3) int
+    mean2d : (n_vertices, 2) dense mean shape in the AAM reference frame (pixels)
+    modes2d : (n_shape, n_vertices, 2) dense image of each AAM shape mode (not orthonormal:
+        ``mean2d + sum_i p_i modes2d[i]`` is the dense shape for AAM shape parameters p)
+    mean3d : (n_vertices, 3) dense 3D mean, reference-frame units (x, y down, z to the camera)
+    modes3d : (n_modes, n_vertices, 3) dense 3D modes (from NRSfM)
+    p_to_c : (n_shape + 1, n_modes) least-squares map ``c = [p, 1] @ p_to_c`` from the AAM
+        shape parameters to the 3D coefficients (fitted on the tracked training frames)
+    uv : (n_vertices, 2) texture coordinates in the reference frame, 0..1 (u = col / (w-1),
+        v = 1 - row / (h-1)), clamped
+    ref_size : (h, w)
+    info : dict, JSON-able facts (what built it, errors, fallbacks)
+    """
+
+    ARRAYS = ("triangles", "mean2d", "modes2d", "mean3d", "modes3d", "p_to_c", "uv")
+
+    def __init__(self, triangles, mean2d, modes2d, mean3d, modes3d, p_to_c, uv, ref_size,
+                 info=None):
+        self.triangles = np.asarray(triangles, np.int64)
+        self.mean2d = np.asarray(mean2d, float)
+        self.modes2d = np.asarray(modes2d, float)
+        self.mean3d = np.asarray(mean3d, float)
+        self.modes3d = np.asarray(modes3d, float)
+        self.p_to_c = np.asarray(p_to_c, float)
+        self.uv = np.asarray(uv, float)
+        self.ref_size = tuple(int(x) for x in ref_size)
+        self.info = dict(info or {})
+
+    # -- properties ----------------------------------------------------------------------
+    @property
+    def n_vertices(self):
+        return len(self.mean2d)
+
+    @property
+    def n_shape(self):
+        return len(self.modes2d)
+
+    @property
+    def n_modes3d(self):
+        return len(self.modes3d)
+
+    # -- building ------------------------------------------------------------------------
+    @classmethod
+    def build(cls, aam, basis, *, shape_params=None, coefs=None, mesh=None, width=0.35,
+              reg=1e-6, data_root=None):
+        """Make an AAM dense and 3D.
+
+        Parameters
+        ----------
+        aam : facegraph.nodes.aam.AAM
+            Uses ``shape_mean``, ``shape_modes``, ``ref_size``, ``n_points``.
+        basis : NRSfM or dict
+            A fitted :class:`facegraph.nodes.aam.nrsfm.NRSfM` (or its ``to_dict()``): ``mean_``
+            (n_points, 3), ``modes_`` (K, n_points, 3).
+        shape_params : np.ndarray [shape=(T, n_shape)] or None
+            The AAM shape parameters of the frames NRSfM was fitted on, with ``coefs``
+            (T, K) their 3D coefficients: used to fit the p -> c map. Without them, the map
+            projects the 2D image of each 3D mode on the AAM's shape modes.
+        mesh : FaceMesh or None
+            Default: :func:`load_face_mesh`.
+        width, reg : float
+            RBF kernel width and regularisation (:class:`RBFMeshFitter`).
+        """
+        from .nrsfm import NRSfM  # local: nrsfm imports this module
+
+        if isinstance(basis, dict):
+            basis = NRSfM.from_dict(basis)
+        n = int(aam.n_points)
+        mesh = mesh or load_face_mesh(data_root, n_landmarks=n)
+        check_landmark_map(mesh, n, where="dense model")
+        if basis.mean_.shape != (n, 3):
+            raise InputError(f"dense model: the 3D basis has {basis.mean_.shape[0]} points, the "
+                             f"AAM {n}")
+        fitter = RBFMeshFitter(mesh, width=width, reg=reg)
+        s0 = np.asarray(aam.shape_mean, float)
+        S = np.asarray(aam.shape_modes, float).reshape(-1, n, 2)
+        h, w = (int(x) for x in aam.ref_size)
+
+        # Dense 2D: the fit with the alignment held at the mean shape is linear, so the dense
+        # image of every training shape s0 + S p is mean2d + sum p_i modes2d[i]: fitting every
+        # training shape and running PCA would span the same space.
+        dense0 = fitter.fit(s0)
+        sc, R, _ = similarity_fit(mesh.landmarks[:, :2], s0)
+        modes2d = np.stack([sc * fitter.displace(m @ R / sc) @ R.T for m in S]) if len(S) else \
+            np.zeros((0, mesh.n_vertices, 2))
+        mean2d = dense0[:, :2]
+
+        # Texture coordinates in the reference frame: the dense mean's pixel positions
+        # (extrapolated outside the sparse hull by the RBF), clamped to the frame.
+        col = np.clip(mean2d[:, 0], 0, w - 1)
+        row = np.clip(mean2d[:, 1], 0, h - 1)
+        uv = np.stack([col / max(w - 1, 1), 1.0 - row / max(h - 1, 1)], axis=1)
+
+        # Dense 3D: the NRSfM mean aligned to the AAM mean (x, y), fitted; modes mapped alike.
+        m3 = basis.mean_
+        s3, R2, t2 = similarity_fit(m3[:, :2], s0)
+        R3 = np.eye(3)
+        R3[:2, :2] = R2
+        mean3 = s3 * m3 @ R3.T
+        mean3[:, :2] += t2
+        mean3[:, 2] -= mean3[:, 2].mean()
+        modes3 = s3 * np.asarray(basis.modes_, float) @ R3.T
+        dense3 = fitter.fit(mean3)
+        sm, Rm, _ = similarity_fit(mesh.landmarks, mean3)
+        modes3d = np.stack([sm * fitter.displace(m @ Rm / sm) @ Rm.T for m in modes3]) \
+            if len(modes3) else np.zeros((0, mesh.n_vertices, 3))
+
+        # p -> c: least squares on the training frames when given, else by projection.
+        K = len(modes3)
+        if K == 0:
+            p_to_c = np.zeros((len(S) + 1, 0))
+            how = "no 3D modes"
+        elif shape_params is not None and coefs is not None and len(shape_params) > len(S) + 1:
+            P = np.column_stack([np.asarray(shape_params, float), np.ones(len(shape_params))])
+            p_to_c = np.linalg.lstsq(P, np.asarray(coefs, float), rcond=None)[0]
+            how = f"least squares over {len(P)} training frames"
+        else:
+            M2 = modes3[:, :, :2].reshape(K, -1)              # 2D image of each 3D mode
+            Sf = S.reshape(len(S), -1)
+            p_to_c = np.vstack([(Sf @ M2.T) @ np.linalg.pinv(M2 @ M2.T), np.zeros((1, K))])
+            how = "projection of the 2D modes on the 3D modes' images"
+        info = {"rbf_width": width, "rbf_reg": reg, "rbf_condition": fitter.condition_,
+                "p_to_c": how, "n_points": n, "mesh": mesh.source,
+                "nrsfm": dict(getattr(basis, "info_", {}) or {})}
+        return cls(mesh.triangles, mean2d, modes2d, dense3, modes3d, p_to_c, uv,
+                   (h, w), info)
+
+    # -- instances -----------------------------------------------------------------------
+    def coefs3d(self, p):
+        """3D coefficients (T, n_modes) for AAM shape parameters p (T, n_shape)."""
+        p = np.atleast_2d(np.asarray(p, float))
+        return np.column_stack([p, np.ones(len(p))]) @ self.p_to_c
+
+    def vertices2d(self, p):
+        """Dense 2D shapes (T, n_vertices, 2) in the reference frame for p (T, n_shape)."""
+        p = np.atleast_2d(np.asarray(p, float))
+        return self.mean2d + np.einsum("tk,kvd->tvd", p, self.modes2d)
+
+    def vertices3d(self, p=None, *, coefs=None):
+        """Dense 3D shapes (T, n_vertices, 3), reference-frame units, for AAM shape parameters
+        p (T, n_shape) through the p -> c map, or for 3D coefficients ``coefs`` (T, n_modes)."""
+        if coefs is None:
+            coefs = self.coefs3d(p)
+        coefs = np.atleast_2d(np.asarray(coefs, float))
+        return self.mean3d + np.einsum("tk,kvd->tvd", coefs, self.modes3d)
+
+    # -- persistence ---------------------------------------------------------------------
+    def to_dict(self):
+        """JSON-able facts and numpy arrays (the form graph values take)."""
+        d = {k: getattr(self, k) for k in self.ARRAYS}
+        d["ref_size"] = np.asarray(self.ref_size, np.int64)
+        d["info"] = json.dumps(self.info)
+        return d
+
+    @classmethod
+    def from_dict(cls, d):
+        if isinstance(d, DenseAAM):
+            return d
+        try:
+            arrays = {k: np.asarray(d[k]) for k in cls.ARRAYS}
+            info = d.get("info", "{}")
+            info = json.loads(str(info)) if not isinstance(info, dict) else info
+            return cls(ref_size=tuple(np.asarray(d["ref_size"]).tolist()), info=info, **arrays)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"not a dense model: {exc}") from exc
+
+    def save(self, folder):
+        """Write ``folder`` (manifest.json + arrays.npz) atomically (a sibling temp folder is
+        renamed into place)."""
+        folder = Path(folder)
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+        try:
+            arrays = {k: getattr(self, k) for k in self.ARRAYS}
+            np.savez(tmp / "arrays.npz", **arrays)
+            digest = hashlib.sha256((tmp / "arrays.npz").read_bytes()).hexdigest()
+            manifest = {"format": FORMAT, "format_version": FORMAT_VERSION,
+                        "ref_size": list(self.ref_size), "n_vertices": self.n_vertices,
+                        "n_shape": self.n_shape, "n_modes3d": self.n_modes3d,
+                        "arrays_sha256": digest, "info": self.info}
+            (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
+            if folder.exists():
+                old = folder.with_name(f".{folder.name}.old")
+                shutil.rmtree(old, ignore_errors=True)
+                os.replace(folder, old)
+                os.replace(tmp, folder)
+                shutil.rmtree(old, ignore_errors=True)
+            else:
+                os.replace(tmp, folder)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+        return folder
+
+    @classmethod
+    def load(cls, folder):
+        folder = Path(folder)
+        try:
+            manifest = json.loads((folder / "manifest.json").read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{folder}: not a dense model folder ({exc})") from exc
+        if manifest.get("format") != FORMAT or manifest.get("format_version", 0) > FORMAT_VERSION:
+            raise InputError(f"{folder}/manifest.json: not a {FORMAT} v{FORMAT_VERSION} model")
+        npz = folder / "arrays.npz"
+        if hashlib.sha256(npz.read_bytes()).hexdigest() != manifest.get("arrays_sha256"):
+            raise InputError(f"{npz}: checksum does not match the manifest")
+        with np.load(npz, allow_pickle=False) as z:
+            arrays = {k: z[k] for k in cls.ARRAYS}
+        return cls(ref_size=manifest["ref_size"], info=manifest.get("info", {}), **arrays)
+
+
+def save_dense_model(model, folder):
+    """Value codec: save a :class:`DenseAAM` (or its dict) to ``folder``."""
+    DenseAAM.from_dict(model).save(folder)
+
+
+def load_dense_model(folder):
+    """Value codec: load a :class:`DenseAAM` from ``folder``."""
+    return DenseAAM.load(folder)
