@@ -1,0 +1,253 @@
+"""Forced alignment of speech to its transcript at phone level, with pocketsphinx.
+
+pocketsphinx 5 (its US-English acoustic model and CMU dictionary ship in the wheel) aligns in
+two passes: ``set_align_text`` and a decode give the word segmentation, ``set_alignment`` and a
+second decode give phones (10 ms frames). A transcript that does not fit the audio either fails
+to align (score 0, no timings invented) or aligns with a poor acoustic fit: the confidence
+compares the forced alignment's acoustic log-likelihood per frame with an unconstrained phone
+loop's (the usual likelihood-ratio confidence), mapped to 0..1 by a logistic calibrated on GRID
+s1 (correct transcripts: ratio median -6, wrong ones: median -19, units of pocketsphinx's
+log base 1.0001 after its score scaling).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from facegraph.runtime import InputError
+
+from .phones import PAUSES, label_pauses, make_track, strip_stress
+
+SR = 16000          # pocketsphinx's model rate
+FRAME_S = 0.01      # pocketsphinx frame period
+GRID_UNIT_S = 1.0 / 25000.0   # GRID .align time unit
+# logistic calibration of the per-frame log-likelihood ratio (see the module docstring)
+CONF_CENTER, CONF_SCALE = -12.0, 2.5
+_LOG_BASE = math.log(1.0001)
+_LOCK = threading.Lock()
+
+
+def to_pcm16(y, sr):
+    """Mono float samples at ``sr`` -> 16 kHz int16 bytes (polyphase resampling)."""
+    from math import gcd
+
+    from scipy.signal import resample_poly
+    y = np.asarray(y, dtype=np.float64).reshape(-1)
+    if sr != SR:
+        g = gcd(int(sr), SR)
+        y = resample_poly(y, SR // g, int(sr) // g)
+    return (np.clip(y, -1.0, 1.0) * 32767.0).astype(np.int16).tobytes()
+
+
+def normalise_transcript(text):
+    """Lower-case words: punctuation dropped (apostrophes inside words kept)."""
+    words = re.findall(r"[a-z0-9]+(?:'[a-z]+)?", text.lower())
+    return words
+
+
+class Aligner:
+    """Phone-level forced aligner (pocketsphinx), reusable across utterances.
+
+    Parameters
+    ----------
+    confidence : bool
+        Also decode with a free phone loop to score the fit (about 0.15 s per 3 s of audio).
+        Without it the score is 1 for any transcript that aligns at all.
+    """
+
+    def __init__(self, confidence=True):
+        self.confidence = confidence
+        self._decoder = None
+        self._loop = None
+
+    def _decoders(self):
+        from pocketsphinx import Decoder, get_model_path
+        if self._decoder is None:
+            # cmn="batch": cepstral mean over the whole utterance, so results do not depend on
+            # which utterances this decoder saw before.
+            self._decoder = Decoder(samprate=SR, bestpath=False, loglevel="FATAL", cmn="batch")
+        if self.confidence and self._loop is None:
+            lm = os.path.join(get_model_path(), "en-us", "en-us-phone.lm.bin")
+            self._loop = Decoder(samprate=SR, allphone=lm, bestpath=False, loglevel="FATAL",
+                                 cmn="batch")
+        return self._decoder, self._loop
+
+    def _add_missing_words(self, words):
+        """Words not in the CMU dictionary get espeak-ng's pronunciation; returns them."""
+        from .espeak import pronounce
+        dec = self._decoder
+        added = []
+        for w in dict.fromkeys(words):
+            if dec.lookup_word(w) is None:
+                phones = pronounce(w)
+                if not phones:
+                    raise InputError(f"text.align: cannot pronounce transcript word {w!r}")
+                dec.add_word(w, " ".join(phones), True)
+                added.append(w)
+        return added
+
+    def align(self, y, sr, transcript, source="audio"):
+        """Align mono samples ``y`` (any rate ``sr``) to ``transcript``.
+
+        Returns
+        -------
+        dict
+            A PhoneTrack (see :mod:`.phones`) with ``score`` (0..1), ``ok`` (bool),
+            ``llr_per_frame`` and ``added_words`` (pronounced by espeak-ng). When the
+            transcript cannot be aligned at all, ``ok`` is False, ``score`` 0 and the phones
+            are empty: no timings are invented.
+        """
+        words = normalise_transcript(transcript)
+        if not words:
+            raise InputError(f"text.align: the transcript for {source} has no words")
+        y = np.asarray(y, dtype=np.float32).reshape(-1)
+        if y.size < sr * 0.1 or not np.all(np.isfinite(y)):
+            raise InputError(f"text.align: {source} is shorter than 0.1 s or not finite")
+        pcm = to_pcm16(y, sr)
+        n_frames = len(pcm) // 2 // int(SR * FRAME_S)
+        with _LOCK:
+            dec, loop = self._decoders()
+            added = self._add_missing_words(words)
+            dec.set_align_text(" ".join(words))
+            dec.start_utt()
+            dec.process_raw(pcm, full_utt=True)
+            dec.end_utt()
+            if dec.hyp() is None:   # no path through the transcript: do not touch the result
+                return _failed(words, added)
+            forced = _seg_loglik(dec)
+            dec.set_alignment()
+            dec.start_utt()
+            dec.process_raw(pcm, full_utt=True)
+            dec.end_utt()
+            alignment = [(w.name, w.start, w.duration, [(p.name, p.start, p.duration)
+                                                        for p in w]) for w in dec.get_alignment()]
+            if loop is not None:
+                loop.start_utt()
+                loop.process_raw(pcm, full_utt=True)
+                loop.end_utt()
+                free = _seg_loglik(loop)
+                llr = (forced - free) / max(n_frames, 1)
+                score = 1.0 / (1.0 + math.exp(-(llr - CONF_CENTER) / CONF_SCALE))
+            else:
+                llr, score = float("nan"), 1.0
+        return _alignment_to_track(alignment, words, score, llr, added)
+
+
+def _seg_loglik(decoder):
+    # seg().ascore comes back through logmath.exp; take it back to log units
+    return sum(math.log(max(s.ascore, 1e-300)) / _LOG_BASE for s in decoder.seg())
+
+
+def _failed(words, added):
+    return make_track([], [], [], words, [], [], [], score=0.0, ok=False,
+                      llr_per_frame=None, added_words=added)
+
+
+def _alignment_to_track(alignment, words, score, llr, added):
+    phones, starts, ends, word_of = [], [], [], []
+    wstart, wend = [], []
+    wi = 0
+    for name, start, dur, plist in alignment:
+        base = re.sub(r"\(\d+\)$", "", name)
+        is_pause = base.startswith("<") or base.startswith("[") or base == "sil"
+        if not is_pause:
+            wstart.append(start * FRAME_S)
+            wend.append((start + dur) * FRAME_S)
+        for pname, pstart, pdur in (plist or [(name, start, dur)]):
+            p = "SIL" if is_pause else strip_stress(pname)
+            if p in PAUSES:
+                p = "_"
+            phones.append(p)
+            starts.append(pstart * FRAME_S)
+            ends.append((pstart + pdur) * FRAME_S)
+            word_of.append(-1 if is_pause or p == "_" else wi)
+        if not is_pause:
+            wi += 1
+    phones = label_pauses(phones, starts, ends)
+    return make_track(phones, starts, ends, words, word_of, wstart, wend, score=float(score),
+                      ok=True, llr_per_frame=None if math.isnan(llr) else float(llr),
+                      added_words=added)
+
+
+# --- GRID corpus -------------------------------------------------------------------------
+
+def read_grid_align(path):
+    """GRID ``.align`` file -> list of ``(start_s, end_s, word)`` (``sil``/``sp`` included)."""
+    path = Path(path)
+    try:
+        rows = [line.split() for line in path.read_text().splitlines() if line.strip()]
+        return [(int(a) * GRID_UNIT_S, int(b) * GRID_UNIT_S, w) for a, b, w in rows]
+    except (OSError, ValueError) as exc:
+        raise InputError(f"{path}: not a GRID .align file ({exc})") from None
+
+
+def grid_transcript(rows):
+    """The words of a GRID alignment without ``sil``/``sp``."""
+    return " ".join(w for _, _, w in rows if w not in ("sil", "sp"))
+
+
+def grid_clips(root):
+    """Sorted clip names of a GRID speaker folder that have both video and alignment."""
+    root = Path(root)
+    if not (root / "align").is_dir() or not (root / "video").is_dir():
+        raise InputError(f"{root}: not a GRID speaker folder (needs video/ and align/)")
+    return sorted(p.stem for p in (root / "align").glob("*.align")
+                  if (root / "video" / f"{p.stem}.mpg").exists())
+
+
+def align_corpus(root, clips=None, *, confidence=False, progress=None, min_score=0.05):
+    """Forced-align GRID clips to their ``.align`` transcripts.
+
+    Parameters
+    ----------
+    root : path
+        A GRID speaker folder (``video/<clip>.mpg``, ``align/<clip>.align``).
+    clips : list of str, optional
+        Clip names (default: all).
+    confidence : bool
+        Compute the likelihood-ratio score (slower); else 1 for every clip that aligns.
+    progress : callable, optional
+        ``progress(done, total)``.
+
+    Returns
+    -------
+    dict
+        JSON-able: ``{"clips": {clip: PhoneTrack}, "grid_words": {clip: [[start_s, end_s,
+        word], ...]}, "failed": [clip, ...], "phone_set": "arpabet-nostress"}``.
+    """
+    from facegraph.nodes.io.media import read_audio
+    root = Path(root)
+    names = grid_clips(root) if clips is None else list(clips)
+    aligner = Aligner(confidence=confidence)
+    out = {"clips": {}, "grid_words": {}, "failed": [], "phone_set": "arpabet-nostress"}
+    for i, name in enumerate(names):
+        rows = read_grid_align(root / "align" / f"{name}.align")
+        wav = read_audio(root / "video" / f"{name}.mpg")
+        track = aligner.align(wav.mono(), wav.sr, grid_transcript(rows), source=name)
+        out["grid_words"][name] = [[a, b, w] for a, b, w in rows if w not in ("sil", "sp")]
+        if track["ok"] and track["score"] >= min_score:
+            out["clips"][name] = track
+        else:
+            out["failed"].append(name)
+        if progress is not None:
+            progress(i + 1, len(names))
+    return out
+
+
+def word_boundary_errors(aligned, grid_words):
+    """Absolute differences (s) between aligned and reference word boundaries.
+
+    ``aligned``: a PhoneTrack; ``grid_words``: ``[[start_s, end_s, word], ...]`` in the same
+    word order. Both the start and the end of every word count. Returns a float array.
+    """
+    a0, a1 = np.asarray(aligned["word_start_s"]), np.asarray(aligned["word_end_s"])
+    if len(a0) != len(grid_words):
+        return np.zeros(0)
+    g = np.asarray([[r[0], r[1]] for r in grid_words], float)
+    return np.abs(np.concatenate([a0 - g[:, 0], a1 - g[:, 1]]))

@@ -1,0 +1,186 @@
+"""Visual similarity of phonemes from the AAM trajectories of their instances.
+
+Coarticulation is taken into account by comparing each phone instance *in its context*: the
+feature trajectory over the left neighbour, the phone and the right neighbour, each segment
+resampled to a fixed number of points (time normalisation), compared by dynamic time warping.
+The distance between two phones is the mean DTW cost over pairs of their instances, less the
+mean of their within-phone costs (an energy-distance style correction, so a phone with much
+variation is not "far" from everything); the similarity is that distance scaled to 0..1
+(1 = identical). Visemes are an average-linkage clustering of the same distances.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .phones import PHONES
+
+# points per segment of an instance's time-normalised trajectory: left, phone, right
+SEGMENT_POINTS = (4, 8, 4)
+
+
+def normalised_trajectories(frames, t_left, t0, t1, t_right, *, fps=25.0,
+                            points=SEGMENT_POINTS):
+    """Resample per-instance feature trajectories over left neighbour, phone, right neighbour.
+
+    Parameters
+    ----------
+    frames : np.ndarray [shape=(n_frames, D)]
+        One clip's per-frame features; frame ``f`` is at ``f / fps`` seconds.
+    t_left, t0, t1, t_right : np.ndarray [shape=(m,)]
+        Start of the left neighbour, start and end of the phone, end of the right neighbour (s).
+    points : (int, int, int)
+        Samples per segment.
+
+    Returns
+    -------
+    np.ndarray [shape=(m, sum(points), D), dtype=float32]
+    """
+    segs = []
+    for (a, b), n in zip(((t_left, t0), (t0, t1), (t1, t_right)), points):
+        u = (np.arange(n) + 0.5) / n
+        segs.append(a[:, None] + u[None, :] * (b - a)[:, None])
+    times = np.concatenate(segs, axis=1)                     # (m, L)
+    pos = np.clip(times * fps, 0, len(frames) - 1)
+    i0 = np.floor(pos).astype(int)
+    i1 = np.minimum(i0 + 1, len(frames) - 1)
+    w = (pos - i0)[..., None]
+    return ((1 - w) * frames[i0] + w * frames[i1]).astype(np.float32)
+
+
+def dtw_costs(a, b):
+    """DTW cost between every trajectory of ``a`` and every one of ``b``, vectorised.
+
+    Written by hand because librosa's ``sequence.dtw`` aligns one pair per call; here the
+    dynamic programme runs once over all ``m * n`` pairs at the same time.
+
+    Parameters
+    ----------
+    a : np.ndarray [shape=(m, L, D)]
+    b : np.ndarray [shape=(n, L2, D)]
+
+    Returns
+    -------
+    np.ndarray [shape=(m, n)]
+        Accumulated Euclidean cost along the best path, divided by ``L + L2`` (per step).
+    """
+    m, la, _ = a.shape
+    n, lb, _ = b.shape
+    # squared distances via |x|^2 + |y|^2 - 2xy, all pairs of points
+    aa = (a ** 2).sum(-1)                                    # (m, la)
+    bb = (b ** 2).sum(-1)                                    # (n, lb)
+    # time axes first so every step of the programme works on contiguous (m, n) planes
+    cross = np.einsum("mid,njd->ijmn", a, b, optimize=True)
+    cost = np.sqrt(np.maximum(aa.T[:, None, :, None] + bb.T[None, :, None, :] - 2 * cross, 0)
+                   ).astype(np.float32)
+    acc = np.full((la + 1, lb + 1, m, n), np.inf, dtype=np.float32)
+    acc[0, 0] = 0.0
+    for i in range(1, la + 1):
+        for j in range(1, lb + 1):
+            best = np.minimum(np.minimum(acc[i - 1, j], acc[i, j - 1]), acc[i - 1, j - 1])
+            acc[i, j] = cost[i - 1, j - 1] + best
+    return acc[la, lb] / (la + lb)
+
+
+def phone_distances(trajectories, phone_ids, *, n_phones=len(PHONES), max_per_phone=20,
+                    random_state=0):
+    """Mean DTW distance between phones from their instance trajectories.
+
+    Parameters
+    ----------
+    trajectories : np.ndarray [shape=(M, L, D)]
+        Time-normalised context trajectories (:func:`normalised_trajectories`).
+    phone_ids : np.ndarray [shape=(M,), dtype=int]
+        Index into :data:`~.phones.PHONES` of each instance's phone.
+    max_per_phone : int
+        At most this many instances per phone (random, reproducible) take part.
+
+    Returns
+    -------
+    distance : np.ndarray [shape=(n_phones, n_phones)]
+        Corrected mean distance (>= 0, 0 on the diagonal); NaN where a phone has no instance.
+    raw : np.ndarray [shape=(n_phones, n_phones)]
+        The mean DTW cost over instance pairs (within-phone pairs exclude self-pairs).
+    counts : np.ndarray [shape=(n_phones,), dtype=int]
+        Instances of each phone in the corpus.
+    """
+    rng = np.random.default_rng(random_state)
+    counts = np.bincount(phone_ids, minlength=n_phones)
+    picks = {}
+    for p in np.flatnonzero(counts):
+        idx = np.flatnonzero(phone_ids == p)
+        if len(idx) > max_per_phone:
+            idx = np.sort(rng.choice(idx, max_per_phone, replace=False))
+        picks[p] = idx
+    present = sorted(picks)
+    allidx = np.concatenate([picks[p] for p in present])
+    owner = np.concatenate([[p] * len(picks[p]) for p in present])
+    raw = np.full((n_phones, n_phones), np.nan)
+    for p in present:
+        c = dtw_costs(trajectories[picks[p]], trajectories[allidx])    # (m_p, total)
+        for q in present:
+            block = c[:, owner == q]
+            if p == q:
+                if block.shape[0] < 2:
+                    raw[p, q] = 0.0
+                    continue
+                mask = ~np.eye(block.shape[0], dtype=bool)
+                raw[p, q] = block[mask].mean()
+            else:
+                raw[p, q] = block.mean()
+    raw = 0.5 * (raw + raw.T)
+    diag = np.diag(raw)
+    dist = np.maximum(raw - 0.5 * (diag[:, None] + diag[None, :]), 0.0)
+    np.fill_diagonal(dist, np.where(np.isnan(diag), np.nan, 0.0))
+    return dist, raw, counts
+
+
+def similarity_from_distance(distance):
+    """0..1 similarity: ``1 - d / max(d)`` over the phones present; NaN stays NaN."""
+    d = np.asarray(distance, float)
+    top = np.nanmax(d) if np.any(np.isfinite(d)) else 1.0
+    return 1.0 - d / (top if top > 0 else 1.0)
+
+
+def top_similar(similarity, *, k=3, phones=PHONES):
+    """Table 1: for each phone present, its ``k`` most similar other phones with scores.
+
+    Returns a list of ``{"phone": str, "similar": [[phone, score], ...]}``.
+    """
+    s = np.asarray(similarity, float)
+    rows = []
+    for i, p in enumerate(phones):
+        if not np.isfinite(s[i, i]):
+            continue
+        cand = [(phones[j], float(s[i, j])) for j in range(len(phones))
+                if j != i and np.isfinite(s[i, j])]
+        cand.sort(key=lambda x: -x[1])
+        rows.append({"phone": p, "similar": [[q, round(v, 3)] for q, v in cand[:k]]})
+    return rows
+
+
+def viseme_clusters(distance, *, n_visemes=12, phones=PHONES):
+    """Average-linkage clustering of the phones present into ``n_visemes`` groups.
+
+    Returns a list of phone lists, largest first (scipy's hierarchical clustering).
+    """
+    from scipy.cluster.hierarchy import fcluster, linkage
+    from scipy.spatial.distance import squareform
+    d = np.asarray(distance, float)
+    present = [i for i in range(len(phones)) if np.isfinite(d[i, i])]
+    if len(present) < 2:
+        return [[phones[i]] for i in present]
+    sub = d[np.ix_(present, present)]
+    sub = 0.5 * (sub + sub.T)
+    np.fill_diagonal(sub, 0.0)
+    z = linkage(squareform(sub, checks=False), method="average")
+    labels = fcluster(z, t=min(n_visemes, len(present)), criterion="maxclust")
+    groups = {}
+    for i, lab in zip(present, labels):
+        groups.setdefault(int(lab), []).append(phones[i])
+    return sorted(groups.values(), key=lambda g: (-len(g), g))
+
+
+def together(groups, members):
+    """True when all ``members`` fall in one group of ``groups``."""
+    return any(set(members) <= set(g) for g in groups)

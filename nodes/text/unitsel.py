@@ -1,0 +1,439 @@
+"""Unit selection: AAM parameter trajectories for a phone sequence from real phone instances.
+
+:class:`UnitIndex` indexes every phone instance of an aligned, tracked corpus with its left and
+right context phones and learns the visual similarity of phones (:mod:`.similarity`). For each
+target phone :meth:`UnitIndex.synthesize` picks the ``k`` instances of that phone whose contexts
+are visually most similar to the target's (and whose durations are closest), warps each to the
+target duration, averages them and cross-fades neighbouring phones over ``smoothing`` seconds
+around each join. Everything per frame is vectorised (one gather and one weighted sum for the
+whole utterance), so synthesis runs far faster than real time.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from facegraph.runtime import InputError
+
+from . import similarity as sim
+from .phones import PHONE_INDEX, PHONES, check_track
+
+# Visual back-off for a phone with no instance, nearest first (place of articulation, lip
+# rounding and opening; the classic viseme groupings). Only used when the learned similarity
+# cannot help because the phone never occurs in the corpus.
+BACKOFF = {
+    "AA": "AH AO AE", "AE": "EH AH AA", "AH": "AA AE EH", "AO": "AA OW AH", "AW": "AA AO OW",
+    "AY": "AA AE EY", "B": "P M", "CH": "JH SH S T", "D": "T N Z", "DH": "TH D Z",
+    "EH": "AE EY IH", "ER": "R AH UH", "EY": "EH IH IY", "F": "V", "G": "K NG", "HH": "AH EH",
+    "IH": "IY EH EY", "IY": "IH EY", "JH": "CH ZH SH Z", "K": "G NG", "L": "N D T", "M": "B P",
+    "N": "D T L", "NG": "N K G", "OW": "UW AO UH", "OY": "AO OW IY", "P": "B M", "R": "ER W",
+    "S": "Z T", "SH": "CH ZH JH S", "T": "D N S", "TH": "DH T", "UH": "UW OW", "UW": "UH OW W",
+    "V": "F", "W": "UW R", "Y": "IY IH", "Z": "S D", "ZH": "SH JH CH Z", "SIL": "SP M",
+    "SP": "SIL M",
+}
+FALLBACK = ("AH", "SIL")   # last resort for any phone
+
+
+class UnitIndex:
+    """An index of phone instances with contexts over a tracked, aligned corpus.
+
+    Parameters
+    ----------
+    max_context : int
+        Context phones stored on each side (synthesis may use fewer).
+    n_shape_features, n_app_features : int or None
+        Leading shape / appearance parameters (each divided by its standard deviation) used as
+        the visual features for similarity; ``None``: all shape, 0 appearance.
+    app_weight : float
+        Weight of the appearance features against the shape features.
+    fps : float
+        Frame rate of the tracks (Hz).
+    random_state : int
+        Seed for the instance sampling of the similarity.
+
+    Attributes
+    ----------
+    frames_ : np.ndarray [shape=(N, n_shape + n_app), dtype=float32]
+        Shape and appearance parameters of every corpus frame, clips concatenated.
+    clip_names_, clip_start_, clip_len_ : clip name, first row in ``frames_``, frame count.
+    inst_phone_ : np.ndarray [shape=(M,), dtype=int]   phone index (:data:`~.phones.PHONES`)
+    inst_clip_ : np.ndarray [shape=(M,), dtype=int]    clip index
+    inst_t0_, inst_t1_ : np.ndarray [shape=(M,)]       start and end (s) within the clip
+    inst_ctx_ : np.ndarray [shape=(M, 2 * max_context), dtype=int]
+        Phone indices of the left context (nearest first) then the right context (nearest
+        first); utterance ends pad with ``SIL``.
+    distance_, similarity_ : np.ndarray [shape=(P, P)]  phone distance and 0..1 similarity
+    counts_ : np.ndarray [shape=(P,)]                   instances per phone
+    n_shape_, n_app_ : int
+    default_similarity_ : np.ndarray [shape=(4,)]
+    """
+
+    def __init__(self, *, max_context=2, n_shape_features=None, n_app_features=5,
+                 app_weight=0.5, fps=25.0, random_state=0):
+        self.max_context = max_context
+        self.n_shape_features = n_shape_features
+        self.n_app_features = n_app_features
+        self.app_weight = app_weight
+        self.fps = fps
+        self.random_state = random_state
+
+    # --- fitting -----------------------------------------------------------------------
+    def fit(self, params, phones, *, n_shape, shape_sd=None, app_sd=None,
+            default_similarity=None, converged=None, progress=None):
+        """Index the instances of ``phones`` over the trajectories ``params``.
+
+        Parameters
+        ----------
+        params : dict clip -> np.ndarray [shape=(T, 4 + n_shape + n_app)]
+            Tracked AAM parameters at ``fps``.
+        phones : dict clip -> PhoneTrack
+            Alignments; only clips in both dicts are used.
+        n_shape : int
+        shape_sd, app_sd : np.ndarray, optional
+            Standard deviations of the parameters (feature scaling).
+        default_similarity : np.ndarray [shape=(4,)], optional
+            Written into the similarity columns of synthesised trajectories (default: the mean
+            over the corpus).
+        converged : dict clip -> bool array (T,), optional
+            Instances touching a frame that did not converge are left out.
+
+        Returns
+        -------
+        self
+        """
+        clips = sorted(set(params) & set(phones))
+        if not clips:
+            raise InputError("text.build_units: no clip has both a track and an alignment")
+        W = self.max_context
+        frames, starts, lens = [], [], []
+        ip, ic, it0, it1, ictx = [], [], [], [], []
+        row = 0
+        for ci, name in enumerate(clips):
+            P = np.asarray(params[name], dtype=np.float64)
+            if P.ndim != 2 or P.shape[1] < 4 + n_shape or not np.all(np.isfinite(P)):
+                raise InputError(f"text.build_units: track of {name} has shape {P.shape} or "
+                                 "non-finite values")
+            frames.append(P[:, 4:].astype(np.float32))
+            starts.append(row)
+            lens.append(len(P))
+            row += len(P)
+            tr = phones[name]
+            ids = np.array([PHONE_INDEX[p] for p in tr["phone"]], dtype=int)
+            t0 = np.asarray(tr["start_s"], float)
+            t1 = np.asarray(tr["end_s"], float)
+            pad = np.full(W, PHONE_INDEX["SIL"])
+            padded = np.concatenate([pad, ids, pad])
+            ok = converged.get(name) if converged is not None else None
+            for j in range(len(ids)):
+                if t1[j] <= t0[j] or t0[j] * self.fps > len(P) - 1:
+                    continue
+                if ok is not None:
+                    f0, f1 = int(t0[j] * self.fps), int(np.ceil(t1[j] * self.fps)) + 1
+                    if not np.all(np.asarray(ok)[f0:min(f1, len(ok))]):
+                        continue
+                left = padded[W + j - np.arange(1, W + 1)]
+                right = padded[W + j + np.arange(1, W + 1)]
+                ip.append(ids[j])
+                ic.append(ci)
+                it0.append(t0[j])
+                it1.append(t1[j])
+                ictx.append(np.concatenate([left, right]))
+        if not ip:
+            raise InputError("text.build_units: the alignments hold no usable phone instance")
+        self.clip_names_ = clips
+        self.frames_ = np.concatenate(frames)
+        self.clip_start_ = np.asarray(starts, dtype=np.int64)
+        self.clip_len_ = np.asarray(lens, dtype=np.int64)
+        self.inst_phone_ = np.asarray(ip, dtype=np.int64)
+        self.inst_clip_ = np.asarray(ic, dtype=np.int64)
+        self.inst_t0_ = np.asarray(it0)
+        self.inst_t1_ = np.asarray(it1)
+        self.inst_ctx_ = np.asarray(ictx, dtype=np.int64).reshape(len(ip), 2 * W)
+        self.n_shape_ = int(n_shape)
+        self.n_app_ = int(self.frames_.shape[1] - n_shape)
+        all_params = np.concatenate([np.asarray(params[c], float) for c in clips])
+        self.default_similarity_ = (np.asarray(default_similarity, float).reshape(4)
+                                    if default_similarity is not None
+                                    else all_params[:, :4].mean(axis=0))
+        self.feature_scale_ = self._feature_scale(shape_sd, app_sd)
+        self._fit_similarity(progress)
+        return self
+
+    def _feature_scale(self, shape_sd, app_sd):
+        """Per-column weights of ``frames_`` for the visual features (0 = unused)."""
+        ns = self.n_shape_ if self.n_shape_features is None else min(self.n_shape_features,
+                                                                      self.n_shape_)
+        na = min(self.n_app_features or 0, self.n_app_)
+        sd = self.frames_.std(axis=0) + 1e-9
+        if shape_sd is not None:
+            sd[:self.n_shape_] = np.asarray(shape_sd, float)[:self.n_shape_] + 1e-9
+        if app_sd is not None and self.n_app_:
+            sd[self.n_shape_:] = np.asarray(app_sd, float)[:self.n_app_] + 1e-9
+        w = np.zeros(self.frames_.shape[1])
+        w[:ns] = 1.0 / sd[:ns]
+        w[self.n_shape_:self.n_shape_ + na] = self.app_weight / sd[self.n_shape_:
+                                                                   self.n_shape_ + na]
+        return w
+
+    def features(self, clip_index):
+        """Visual features of one clip, float32 (T, D_used)."""
+        s, n = self.clip_start_[clip_index], self.clip_len_[clip_index]
+        used = self.feature_scale_ > 0
+        return self.frames_[s:s + n][:, used] * self.feature_scale_[used]
+
+    def _fit_similarity(self, progress=None):
+        """Context trajectories of every instance, then phone distances and visemes."""
+        m = len(self.inst_phone_)
+        traj = None
+        # neighbours' times: an instance's left neighbour starts where the previous instance
+        # of the same clip starts (instances are in clip and time order); ends pad by 0.1 s
+        t_left = np.empty(m)
+        t_right = np.empty(m)
+        same_prev = np.r_[False, self.inst_clip_[1:] == self.inst_clip_[:-1]]
+        same_next = np.r_[self.inst_clip_[:-1] == self.inst_clip_[1:], False]
+        t_left[:] = self.inst_t0_ - 0.1
+        t_left[same_prev] = self.inst_t0_[np.flatnonzero(same_prev) - 1]
+        t_right[:] = self.inst_t1_ + 0.1
+        t_right[same_next] = self.inst_t1_[np.flatnonzero(same_next) + 1]
+        for ci in range(len(self.clip_names_)):
+            sel = np.flatnonzero(self.inst_clip_ == ci)
+            if not len(sel):
+                continue
+            f = self.features(ci)
+            tr = sim.normalised_trajectories(f, t_left[sel], self.inst_t0_[sel],
+                                             self.inst_t1_[sel], t_right[sel], fps=self.fps)
+            if traj is None:
+                traj = np.zeros((m,) + tr.shape[1:], np.float32)
+            traj[sel] = tr
+        self.distance_, self.raw_distance_, self.counts_ = sim.phone_distances(
+            traj, self.inst_phone_, random_state=self.random_state)
+        self.similarity_ = sim.similarity_from_distance(self.distance_)
+
+    # --- querying ----------------------------------------------------------------------
+    def _check_fitted(self):
+        if not hasattr(self, "frames_"):
+            raise InputError("UnitIndex is not fitted: call fit() or load()")
+
+    def present(self, phone):
+        """True when ``phone`` has instances in the index."""
+        return self.counts_[PHONE_INDEX[phone]] > 0
+
+    def backoff(self, phone):
+        """The phone used for ``phone``: itself when present, else the nearest present one."""
+        if self.present(phone):
+            return phone
+        for q in BACKOFF.get(phone, "").split() + list(FALLBACK):
+            if self.present(q):
+                return q
+        return PHONES[int(np.argmax(self.counts_))]
+
+    def _context_similarity(self):
+        """Similarity with NaN (absent phones) replaced through the back-off table."""
+        s = np.array(self.similarity_, float)
+        for i, p in enumerate(PHONES):
+            if not np.isfinite(s[i, i]):
+                j = PHONE_INDEX[self.backoff(p)]
+                s[i, :] = s[j, :]
+                s[:, i] = s[:, j]
+        return np.nan_to_num(s, nan=0.0)
+
+    def select(self, phone_ids, durations, *, k=5, context=1, duration_weight=0.5,
+               decay=0.5):
+        """The ``k`` best instances for each target phone.
+
+        Parameters
+        ----------
+        phone_ids : np.ndarray [shape=(n,), dtype=int]   target phones (after back-off)
+        durations : np.ndarray [shape=(n,)]              target durations (s)
+        k : int
+        context : int            context phones compared on each side (<= max_context)
+        duration_weight : float  weight of ``|log(d_instance / d_target)|`` in the cost
+        decay : float            weight of the context phone ``w`` steps away is decay**(w-1)
+
+        Returns
+        -------
+        np.ndarray [shape=(n, k), dtype=int]
+            Instance indices (a phone with fewer than ``k`` instances repeats its best ones).
+        """
+        self._check_fitted()
+        W = self.max_context
+        context = int(min(max(context, 0), W))
+        s = self._context_similarity()
+        n = len(phone_ids)
+        pad = np.full(W, PHONE_INDEX["SIL"])
+        padded = np.concatenate([pad, phone_ids, pad])
+        out = np.zeros((n, k), dtype=np.int64)
+        inst_dur = self.inst_t1_ - self.inst_t0_
+        order = np.argsort(self.inst_phone_, kind="stable")
+        bounds = np.searchsorted(self.inst_phone_[order], np.arange(len(PHONES) + 1))
+        weights = decay ** np.arange(context)
+        for i in range(n):
+            cand = order[bounds[phone_ids[i]]:bounds[phone_ids[i] + 1]]
+            cost = duration_weight * np.abs(np.log(np.maximum(inst_dur[cand], 1e-3)
+                                                    / max(durations[i], 1e-3)))
+            if context:
+                left = padded[W + i - np.arange(1, context + 1)]
+                right = padded[W + i + np.arange(1, context + 1)]
+                ctx = self.inst_ctx_[cand]
+                cost = cost + ((1 - s[left[None, :], ctx[:, :context]]) * weights).sum(1)
+                cost = cost + ((1 - s[right[None, :], ctx[:, W:W + context]]) * weights).sum(1)
+            if len(cand) > k:
+                best = cand[np.argpartition(cost, k - 1)[:k]]
+            else:
+                best = cand[np.argsort(cost)]
+                best = np.resize(best, k)
+            out[i] = best
+        return out
+
+    def synthesize(self, track, *, k=5, context=1, smoothing=0.06, duration_weight=0.5,
+                   frame_range=None):
+        """AAM parameters for a PhoneTrack at the index's frame rate.
+
+        Parameters
+        ----------
+        track : dict
+            PhoneTrack (times in s). Phones absent from the index back off (:meth:`backoff`).
+        k : int                 instances averaged per phone
+        context : int           context phones compared on each side
+        smoothing : float       cross-fade half-width around each join (s); 0: hard joins
+        duration_weight : float see :meth:`select`
+        frame_range : (int, int), optional
+            Output frames ``[f0, f1)`` only (long text in pieces); default all.
+
+        Returns
+        -------
+        params : np.ndarray [shape=(T, 4 + n_shape + n_app)]
+            Frame ``f`` is at ``f / fps`` s; similarity columns are ``default_similarity_``.
+        report : dict
+            ``backoff``: {phone: used phone} for phones with no instance; ``n_frames``.
+        """
+        self._check_fitted()
+        check_track(track)
+        if not track["phone"]:
+            raise InputError("text.unit_select: the phone track is empty")
+        if k < 1:
+            raise InputError("text.unit_select: k must be >= 1")
+        fps = self.fps
+        used = [self.backoff(p) for p in track["phone"]]
+        report = {"backoff": {p: u for p, u in zip(track["phone"], used) if p != u}}
+        ids = np.array([PHONE_INDEX[u] for u in used], dtype=np.int64)
+        ts = np.asarray(track["start_s"], float)
+        te = np.asarray(track["end_s"], float)
+        n_total = int(np.ceil(te[-1] * fps))
+        f0, f1 = (0, n_total) if frame_range is None else (max(0, frame_range[0]),
+                                                          min(n_total, frame_range[1]))
+        report["n_frames"] = n_total
+        h = max(float(smoothing), 0.0)
+        # which phones touch the requested frames (with their cross-fade margins)
+        t_lo, t_hi = f0 / fps - h, (f1 - 1) / fps + h
+        live = np.flatnonzero((te + h >= t_lo) & (ts - h <= t_hi))
+        sel = self.select(ids[live], (te - ts)[live], k=k, context=context,
+                          duration_weight=duration_weight) if len(live) else np.zeros((0, k), int)
+        # (frame, phone) pairs: every frame within [ts - h, te + h] of a live phone
+        lo = np.maximum(np.ceil((ts[live] - h) * fps - 1e-9).astype(int), f0)
+        hi = np.minimum(np.floor((te[live] + h) * fps - 1e-9).astype(int) + 1, f1)
+        cnt = np.maximum(hi - lo, 0)
+        pair_phone = np.repeat(np.arange(len(live)), cnt)
+        pair_frame = (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+                      + np.repeat(lo, cnt))
+        t = pair_frame / fps
+        ps, pe = ts[live][pair_phone], te[live][pair_phone]
+        # cross-fade weight: 1 inside the phone, raised cosine to 0 over h outside
+        outside = np.maximum(ps - t, 0) + np.maximum(t - pe, 0)
+        w = np.where(outside <= 0, 1.0, 0.5 * (1 + np.cos(np.pi * np.minimum(outside / h, 1.0)))
+                     if h > 0 else 0.0)
+        if h == 0:  # hard joins: each frame from the phone it falls in
+            w = ((t >= ps) & (t < pe)).astype(float)
+            w[(pair_frame == n_total - 1) & (t >= pe)] = 1.0
+        # source times in each selected instance: warped inside, real-time outside
+        inst = sel[pair_phone]                                           # (n_pairs, k)
+        a, b = self.inst_t0_[inst], self.inst_t1_[inst]
+        u = ((t - ps) / np.maximum(pe - ps, 1e-6))[:, None]
+        src = np.where(u < 0, a + (t - ps)[:, None],
+                       np.where(u > 1, b + (t - pe)[:, None], a + u * (b - a)))
+        clip = self.inst_clip_[inst]
+        pos = np.clip(src * fps, 0, self.clip_len_[clip] - 1)
+        i0 = np.floor(pos).astype(np.int64)
+        i1 = np.minimum(i0 + 1, self.clip_len_[clip] - 1)
+        frac = (pos - i0)[..., None]
+        g0, g1 = self.clip_start_[clip] + i0, self.clip_start_[clip] + i1
+        values = ((1 - frac) * self.frames_[g0] + frac * self.frames_[g1]).mean(axis=1)
+        T = f1 - f0
+        acc = np.zeros((T, values.shape[1]))
+        wsum = np.zeros(T)
+        np.add.at(acc, pair_frame - f0, values * w[:, None])
+        np.add.at(wsum, pair_frame - f0, w)
+        empty = wsum <= 0
+        if np.any(empty):  # frames no phone covers (gaps): nearest covered frame
+            idx = np.flatnonzero(~empty)
+            near = idx[np.clip(np.searchsorted(idx, np.flatnonzero(empty)), 0, len(idx) - 1)]
+            acc[empty], wsum[empty] = acc[near], wsum[near]
+        body = acc / wsum[:, None]
+        out = np.empty((T, 4 + body.shape[1]))
+        out[:, :4] = self.default_similarity_
+        out[:, 4:] = body
+        return out, report
+
+    # --- reporting ---------------------------------------------------------------------
+    def similarity_report(self, *, n_visemes=12, top=3):
+        """Table 1 (top ``top`` similar phones with scores), viseme clusters and the checks
+        the paper reports (/p b m/ and /f v/ in one viseme)."""
+        self._check_fitted()
+        groups = sim.viseme_clusters(self.distance_, n_visemes=n_visemes)
+        present = [p for p in PHONES if self.present(p)]
+        return {
+            "phones": present,
+            "counts": {p: int(self.counts_[PHONE_INDEX[p]]) for p in present},
+            "table": sim.top_similar(self.similarity_, k=top),
+            "visemes": groups,
+            "pbm_together": sim.together(groups, [p for p in ("P", "B", "M") if p in present]),
+            "fv_together": sim.together(groups, [p for p in ("F", "V") if p in present]),
+            "similarity": [[None if not np.isfinite(self.similarity_[i, j]) else
+                            round(float(self.similarity_[i, j]), 4)
+                            for j in range(len(PHONES))] for i in range(len(PHONES))],
+            "phone_set": list(PHONES),
+        }
+
+    # --- persistence (no pickle) --------------------------------------------------------
+    _ARRAYS = ("frames_", "clip_start_", "clip_len_", "inst_phone_", "inst_clip_", "inst_t0_",
+               "inst_t1_", "inst_ctx_", "distance_", "raw_distance_", "similarity_", "counts_",
+               "default_similarity_", "feature_scale_")
+    _PARAMS = ("max_context", "n_shape_features", "n_app_features", "app_weight", "fps",
+               "random_state")
+
+    def save(self, folder):
+        """Write ``units.npz`` and ``units.json`` into ``folder`` atomically (each file)."""
+        self._check_fitted()
+        folder = Path(folder)
+        folder.mkdir(parents=True, exist_ok=True)
+        tmp = folder / "units.tmp.npz"
+        np.savez(tmp, **{k: getattr(self, k) for k in self._ARRAYS})
+        os.replace(tmp, folder / "units.npz")
+        meta = {"format": 1, "params": {k: getattr(self, k) for k in self._PARAMS},
+                "clip_names": self.clip_names_, "n_shape": self.n_shape_, "n_app": self.n_app_,
+                "phone_set": list(PHONES)}
+        tmpj = folder / "units.json.tmp"
+        tmpj.write_text(json.dumps(meta))
+        os.replace(tmpj, folder / "units.json")
+
+    @classmethod
+    def load(cls, folder):
+        folder = Path(folder)
+        try:
+            meta = json.loads((folder / "units.json").read_text())
+            with np.load(folder / "units.npz", allow_pickle=False) as z:
+                arrays = {k: z[k] for k in cls._ARRAYS}
+        except (OSError, ValueError, KeyError) as exc:
+            raise InputError(f"{folder}: not a unit index folder ({exc})") from None
+        if meta.get("phone_set") != list(PHONES):
+            raise InputError(f"{folder}: unit index uses a different phone set")
+        obj = cls(**meta["params"])
+        for k, v in arrays.items():
+            setattr(obj, k, v)
+        obj.clip_names_ = meta["clip_names"]
+        obj.n_shape_, obj.n_app_ = meta["n_shape"], meta["n_app"]
+        return obj
