@@ -1,0 +1,544 @@
+"""The streaming scheduler: packets through bounded queues, one thread per stream node.
+
+``StreamScheduler(env).run(graph)``:
+
+1. **Values first.** The nodes that compute the value inputs of stream nodes (and everything
+   they depend on), plus the graph's pure-value branches, run through the batch scheduler, so
+   they come from the on-disk cache when present.
+2. **Then packets.** Every node with a stream port gets a thread and an inbox (a bounded
+   ``queue.Queue``: a full inbox blocks its producers, which is the back-pressure). A source
+   yields chunks; each is split into packets (chunks of length 1) with int64 microsecond
+   timestamps. A node with several stream inputs joins packets by timestamp (a packet whose
+   timestamp another input has passed can never be matched: it is dropped and counted). A node
+   with ``context = (b, a)`` sees a sliding window of ``b + 1 + a`` packets with the stream ends
+   padded by repeating the first and last packet, exactly as :func:`facegraph.runtime.pad_edges`
+   pads in batch mode, so both modes give the same numbers; it is thereby delayed by ``a``
+   packets. (Padding packets' timestamps use the first interval of the stream; batch uses the
+   median interval; only padding timestamps can differ.)
+3. **Paced sources** (``node.paced()``: a camera, real-time playback) release each packet at its
+   timestamp against the wall clock. A flow limiter admits at most ``max_in_flight`` packets of
+   a paced source into the graph at once (a packet leaves when every packet derived from it has
+   been processed by the graph); a packet that comes due while the graph is still busy is dropped
+   rather than queued, so latency stays bounded instead of growing. Every drop is counted and
+   reported (event ``drop``). Free-running sources run as fast as back-pressure allows.
+4. **Errors.** A node's ``"on_error"`` key in the graph file: ``"fail"`` (default) stops the
+   run and raises :class:`NodeError` naming the node and the packet's timestamp; ``"skip"``
+   reports the packet (event ``error`` with ``skipped: true``) and goes on.
+5. **Stopping.** End of input: sources send an end marker downstream, nodes flush their context,
+   call ``finish`` and pass the marker on. :meth:`StreamScheduler.stop` or Ctrl-C stops the
+   sources and lets the graph drain the same way (a second Ctrl-C or ``drain_timeout`` aborts).
+   Every blocking queue operation has a timeout that checks the stop flags, a consumer that
+   finished early (a join whose other input ended) marks its inbox closed so producers discard
+   instead of blocking, and ``close`` is always called. No thread is left behind.
+6. **Statistics** per node in ``result.stats``: packets in, packets out, drops, skipped errors,
+   mean and 95th-percentile latency (wall time from the source releasing a packet to this node
+   finishing with it).
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from .batch import BatchScheduler, RunResult, _wrap_error
+from .events import NullEvents
+from .node import Chunk, run_node
+
+_END = object()  # the end-of-stream marker on a port
+_TIMEOUT = 0.05  # seconds: how often blocked threads look at the stop flags
+
+
+class _Abort(Exception):
+    """Raised inside node threads when the run is aborted."""
+
+
+class _Packet:
+    __slots__ = ("chunk", "born", "origins")
+
+    def __init__(self, chunk, born, origins):
+        self.chunk, self.born, self.origins = chunk, born, origins
+
+
+class _Inbox:
+    __slots__ = ("q", "closed")
+
+    def __init__(self, size):
+        self.q = queue.Queue(size)
+        self.closed = False
+
+
+def _split(chunk):
+    """A chunk as packets (chunks of length 1); a length-1 chunk is passed as it is."""
+    n = len(chunk)
+    if n == 1:
+        return [chunk.replace() if chunk.pad != (0, 0) else chunk]
+    data, t = chunk.data, chunk.t_us
+    if isinstance(data, np.ndarray):
+        return [Chunk(data[i:i + 1], t[i:i + 1], chunk.meta) for i in range(n)]
+    return [Chunk([data[i]], t[i:i + 1], chunk.meta) for i in range(n)]
+
+
+class _Stats:
+    __slots__ = ("packets", "out", "drops", "errors", "latency")
+
+    def __init__(self):
+        self.packets = self.out = self.drops = self.errors = 0
+        self.latency = []
+
+    def as_dict(self):
+        lat = np.asarray(self.latency) * 1000.0
+        return {"packets": self.packets, "out": self.out, "drops": self.drops,
+                "errors": self.errors,
+                "latency_mean_ms": float(lat.mean()) if lat.size else 0.0,
+                "latency_p95_ms": float(np.percentile(lat, 95)) if lat.size else 0.0,
+                "latency_max_ms": float(lat.max()) if lat.size else 0.0}
+
+
+class StreamScheduler:
+    """Runs validated graphs in streaming mode (see the module docstring).
+
+    Parameters
+    ----------
+    env : Environment
+    events : Events, optional
+    use_cache, cache_dir : as for :class:`BatchScheduler` (the value phase).
+    queue_size : int
+        Packets an inbox holds per stream input before its producers block.
+    max_in_flight : int
+        Flow limiter: packets of one paced source inside the graph at once.
+    drain_timeout : float
+        Seconds to let the graph drain after a stop request before aborting.
+    """
+
+    def __init__(self, env, events=None, use_cache=True, cache_dir=None, queue_size=8,
+                 max_in_flight=1, drain_timeout=10.0):
+        self.env = env
+        self.events = events if events is not None else NullEvents()
+        self.batch = BatchScheduler(env, self.events, use_cache, cache_dir)
+        self.queue_size = queue_size
+        self.max_in_flight = max_in_flight
+        self.drain_timeout = drain_timeout
+        self._stopping = threading.Event()  # graceful: sources end, the graph drains
+        self._abort = threading.Event()  # hard: every thread leaves at once
+
+    def stop(self):
+        """Ask a running graph to stop: sources end, the rest drains and finishes."""
+        self._stopping.set()
+
+    # --- partition --------------------------------------------------------------------------
+    @staticmethod
+    def partition(graph):
+        """``(value_phase, stream_phase)``: node ids run by the batch scheduler first, and the
+        rest (nodes with stream ports and the value nodes downstream of them)."""
+        streaming = {n for n, s in graph.nodes.items()
+                     if s.cls.stream_inputs() or s.cls.stream_outputs()}
+        feeders = {src for n in streaming for port, (src, sport) in graph.nodes[n].inputs.items()
+                   if graph.nodes[src].cls.outputs[sport].kind == "value"}
+        value_phase = graph.upstream(feeders)
+        for n in graph.order():  # pure value nodes not downstream of any stream node
+            if n not in streaming and graph.upstream([n]).isdisjoint(streaming):
+                value_phase.add(n)
+        return value_phase, [n for n in graph.order() if n not in value_phase]
+
+    # --- run ----------------------------------------------------------------------------------
+    def run(self, graph) -> RunResult:
+        self._stopping.clear()
+        self._abort.clear()
+        value_phase, live = self.partition(graph)
+        targets = [n for n in value_phase
+                   if graph.nx.out_degree(n) == 0 or any(c not in value_phase
+                                                         for c, _, _ in graph.consumers(n))]
+        result = self.batch.run(graph, targets=targets) if value_phase else RunResult(graph)
+        result.interrupted = False
+        if not live:
+            return result
+        self._graph, self._result = graph, result
+        self._stats = {n: _Stats() for n in live}
+        self._errors = []  # (node id, NodeError)
+        self._lock = threading.Lock()
+        self._refs, self._in_flight = {}, {}
+        live_set = set(live)
+        streaming = [n for n in live if graph.nodes[n].cls.stream_inputs()
+                     or graph.nodes[n].cls.stream_outputs()]
+        self._inbox = {n: _Inbox(self.queue_size * max(1, len(graph.nodes[n].cls.stream_inputs())))
+                       for n in streaming}
+        # stream consumers of each (node, port): [(consumer id, consumer port)]
+        self._fanout = {}
+        for n in streaming:
+            for c, cport, sport in graph.consumers(n):
+                if c in live_set and graph.nodes[n].cls.outputs[sport].kind == "stream":
+                    self._fanout.setdefault((n, sport), []).append((c, cport))
+        self._paced = set()
+        self._t0 = None
+        nodes = {}
+        try:
+            for n in streaming:  # instantiate and set up every node before any packet flows
+                spec = graph.nodes[n]
+                node = spec.cls(spec.params, self.batch.context(spec, graph, mode="stream"))
+                nodes[n] = node
+                self.events.emit("node_start", node=n, type=spec.type)
+                try:
+                    node.setup(self._values_for(n))
+                except Exception as exc:
+                    raise _wrap_error(spec, exc) from exc
+                if spec.cls.is_source() and node.paced():
+                    self._paced.add(n)
+                    self._in_flight[n] = 0
+            self._track = bool(self._paced)
+            threads = []
+            self._t0 = time.perf_counter()
+            self._started = {}
+            for n in streaming:
+                target = self._source if graph.nodes[n].cls.is_source() else self._worker
+                t = threading.Thread(target=self._guard, args=(target, n, nodes[n]),
+                                     name=f"facegraph:{n}", daemon=True)
+                threads.append(t)
+                self._started[n] = time.perf_counter()
+                t.start()
+            self._join(threads)
+        finally:
+            for n, node in nodes.items():
+                if getattr(node, "_fg_closed", False):
+                    continue
+                try:
+                    node.close()
+                except Exception as exc:
+                    self.events.emit("warning", node=n, message=f"close failed: {exc}")
+        if self._errors:
+            raise self._errors[0][1]
+        # value nodes downstream of stream nodes (e.g. writing a trained model)
+        for n in live:
+            if n in self._inbox:
+                continue
+            spec = graph.nodes[n]
+            self.events.emit("node_start", node=n, type=spec.type)
+            t0 = time.perf_counter()
+            try:
+                out = run_node(spec.cls, spec.params, self._values_for(n),
+                               self.batch.context(spec, graph, mode="stream"))
+            except Exception as exc:
+                raise _wrap_error(spec, exc) from exc
+            result.values.update({(n, p): v for p, v in out.items()})
+            result.seconds[n] = time.perf_counter() - t0
+            result.executed.append(n)
+            self.events.emit("node_done", node=n, type=spec.type, cached=False,
+                             seconds=round(result.seconds[n], 6))
+        result.stats = {n: s.as_dict() for n, s in self._stats.items() if n in self._inbox}
+        result.interrupted = self._stopping.is_set()
+        return result
+
+    def _values_for(self, n):
+        spec, out = self._graph.nodes[n], {}
+        for port, (src, sport) in spec.inputs.items():
+            if spec.cls.inputs[port].kind == "value":
+                key = (src, sport)
+                if key not in self._result.values:
+                    self._result.values[key] = self.batch.cache.load(
+                        self._result.signatures[src], self._graph.nodes[src], sport)
+                out[port] = self._result.values[key]
+        return out
+
+    def _join(self, threads, abort_grace=5.0):
+        drain_deadline = abort_deadline = None
+        while True:
+            alive = [t for t in threads if t.is_alive()]
+            if not alive:
+                return
+            try:
+                alive[0].join(0.1)
+            except KeyboardInterrupt:
+                if self._stopping.is_set():
+                    self._abort.set()  # second Ctrl-C: leave now
+                self._stopping.set()
+                self.events.emit("warning", node=None, message="interrupted: stopping")
+            now = time.perf_counter()
+            if self._stopping.is_set() and drain_deadline is None:
+                drain_deadline = now + self.drain_timeout
+            if drain_deadline is not None and now > drain_deadline:
+                self._abort.set()
+            if self._abort.is_set() and abort_deadline is None:
+                abort_deadline = now + abort_grace
+            if abort_deadline is not None and now > abort_deadline:
+                names = [t.name for t in threads if t.is_alive()]
+                if names:  # stuck inside a node's own code; daemon threads die with us
+                    self.events.emit("warning", node=None,
+                                     message=f"threads still busy after stopping: {names}")
+                return
+
+    # --- threads ----------------------------------------------------------------------------
+    def _guard(self, target, n, node):
+        spec = self._graph.nodes[n]
+        try:
+            target(n, node, spec)
+            if not self._abort.is_set():
+                self._finish(n, node, spec)
+        except _Abort:
+            pass
+        except Exception as exc:  # fail policy, or a setup/finish error
+            err = exc if getattr(exc, "node_id", None) == n else _wrap_error(spec, exc)
+            with self._lock:
+                self._errors.append((n, err))
+            self.events.emit("error", node=n, message=str(err), t_us=getattr(err, "t_us", None))
+            self._abort.set()
+        finally:
+            inbox = self._inbox.get(n)
+            if inbox is not None:
+                inbox.closed = True
+                self._drain(inbox)
+            try:
+                node.close()
+            except Exception as exc:
+                self.events.emit("warning", node=n, message=f"close failed: {exc}")
+            node._fg_closed = True
+
+    def _finish(self, n, node, spec):
+        out = node.finish() or {}
+        for p, port in spec.cls.outputs.items():
+            if port.kind == "value" and p in out:
+                self._result.values[(n, p)] = out[p]
+        for p in spec.cls.stream_outputs():
+            for c, cport in self._fanout.get((n, p), ()):
+                self._put(c, (cport, _END), ())
+        secs = time.perf_counter() - self._started[n]
+        self._result.executed.append(n)
+        self._result.seconds[n] = secs
+        self.events.emit("node_done", node=n, type=spec.type, cached=False,
+                         seconds=round(secs, 6), **self._stats[n].as_dict())
+
+    def _drain(self, inbox):
+        while True:
+            try:
+                item = inbox.q.get_nowait()
+            except queue.Empty:
+                return
+            if item[1] is not _END and self._track:
+                self._release(item[1].origins)
+
+    def _put(self, consumer, item, origins):
+        inbox = self._inbox[consumer]
+        while True:
+            if inbox.closed:
+                if item[1] is not _END and self._track:
+                    self._release(origins)
+                return
+            try:
+                inbox.q.put(item, True, _TIMEOUT)
+                return
+            except queue.Full:
+                if self._abort.is_set():
+                    raise _Abort() from None
+
+    def _emit(self, n, out, born, origins):
+        """Send a node's output chunks downstream, packet by packet."""
+        st = self._stats[n]
+        for port, chunk in out.items():
+            if chunk is None:
+                continue
+            targets = self._fanout.get((n, port))
+            if not targets:
+                continue
+            for pkt in _split(chunk):
+                st.out += 1
+                if self._track and origins:
+                    self._acquire(origins, len(targets))
+                for c, cport in targets:
+                    self._put(c, (cport, _Packet(pkt, born, origins)), origins)
+
+    # reference counts of packets in flight, for the flow limiter
+    def _acquire(self, origins, k):
+        with self._lock:
+            for o in origins:
+                self._refs[o] = self._refs.get(o, 0) + k
+
+    def _release(self, origins):
+        with self._lock:
+            for o in origins:
+                left = self._refs.get(o, 0) - 1
+                if left <= 0:
+                    self._refs.pop(o, None)
+                    self._in_flight[o[0]] -= 1
+                else:
+                    self._refs[o] = left
+
+    def _source(self, n, node, spec):
+        st = self._stats[n]
+        paced = n in self._paced
+        consumers = sum(len(self._fanout.get((n, p), ())) for p in spec.cls.stream_outputs())
+        gen = node.generate()
+        seq, t_first = 0, None
+        try:
+            while not self._stopping.is_set():
+                if self._abort.is_set():
+                    raise _Abort()
+                try:
+                    out = next(gen)
+                except StopIteration:
+                    break
+                except Exception as exc:
+                    if spec.on_error == "skip":  # a broken generator cannot resume: end here
+                        self._skipped(n, st, exc, None)
+                        break
+                    raise _wrap_error(spec, exc) from exc
+                # one packet per timestamp across the source's ports
+                by_t = {}
+                for port, chunk in out.items():
+                    if chunk is None:
+                        continue
+                    for pkt in _split(chunk):
+                        by_t.setdefault(int(pkt.t_us[0]), {})[port] = pkt
+                for t in sorted(by_t):
+                    if paced:
+                        if t_first is None:
+                            t_first = t
+                        due = self._t0 + (t - t_first) / 1e6
+                        delay = due - time.perf_counter()
+                        if delay > 0 and self._stopping.wait(delay):
+                            return
+                        with self._lock:
+                            busy = self._in_flight[n] >= self.max_in_flight
+                            if not busy and consumers:
+                                self._in_flight[n] += 1
+                        if busy:
+                            st.drops += 1
+                            self.events.emit("drop", node=n, t_us=t)
+                            continue
+                    st.packets += 1
+                    born = time.perf_counter()
+                    origins = ((n, seq),) if paced and consumers else ()
+                    seq += 1
+                    if origins:
+                        self._acquire(origins, 0)
+                    self._emit(n, by_t[t], born, origins)
+                    if origins:
+                        with self._lock:  # no consumer took it (all closed): it left already
+                            if self._refs.get(origins[0], 0) <= 0 and origins[0] in self._refs:
+                                self._refs.pop(origins[0])
+                                self._in_flight[n] -= 1
+                    st.latency.append(time.perf_counter() - born)
+        finally:
+            gen.close()
+
+    def _skipped(self, n, st, exc, t_us):
+        st.errors += 1
+        spec = self._graph.nodes[n]
+        err = _wrap_error(spec, exc, t_us)
+        self.events.emit("error", node=n, t_us=t_us, message=str(err), skipped=True)
+
+    def _worker(self, n, node, spec):
+        st = self._stats[n]
+        inbox = self._inbox[n]
+        ports = [p for p in spec.cls.stream_inputs() if p in spec.inputs]
+        missing = {p: None for p in spec.cls.stream_inputs() if p not in spec.inputs}
+        before, after = spec.cls.context
+        window = deque() if (before or after) else None
+        step = [None]
+        buffers = {p: deque() for p in ports}
+        ended = set()
+        single = len(ports) == 1
+        get = inbox.q.get
+
+        def run(chunks, born, origins, t_us):
+            try:
+                out = node.process(chunks) or {}
+            except Exception as exc:
+                if spec.on_error != "skip":
+                    raise _wrap_error(spec, exc, t_us) from exc
+                self._skipped(n, st, exc, t_us)
+                out = {}
+            self._emit(n, out, born, origins)
+
+        def feed(pkts):
+            """One joined set of input packets (port -> _Packet)."""
+            st.packets += 1
+            born = min(p.born for p in pkts.values())
+            origins = tuple(o for p in pkts.values() for o in p.origins) if self._track else ()
+            t_us = int(next(iter(pkts.values())).chunk.t_us[0])
+            if window is None:
+                chunks = {p: k.chunk for p, k in pkts.items()}
+                if missing:
+                    chunks.update(missing)
+                run(chunks, born, origins, t_us)
+            else:
+                push_window({p: k.chunk for p, k in pkts.items()}, born, origins, t_us)
+            if self._track and origins:
+                self._release(origins)
+            st.latency.append(time.perf_counter() - born)
+
+        def push_window(chunks, born, origins, t_us):
+            # entries: (chunks, anchor t_us, k): the packet's timestamp is anchor + k * step,
+            # k = 0 for real packets, -before..-1 for front padding, 1..after for the tail
+            if not window:  # the stream's first packet: pad the front like pad_edges
+                for k in range(before, 0, -1):
+                    window.append((chunks, t_us, -k))
+            elif step[0] is None:
+                step[0] = t_us - window[-1][1]
+            window.append((chunks, t_us, 0))
+            if len(window) == before + 1 + after:
+                process_window(born, origins)
+
+        def process_window(born, origins):
+            frames = list(window)
+            first = frames[0][0]
+            s = step[0] or int(next(iter(first.values())).meta.get("period_us", 40000))
+            ts = np.array([t + k * s for _, t, k in frames], np.int64)
+            chunks = {}
+            for p in first:
+                c = Chunk.concat([f[0][p] for f in frames])
+                chunks[p] = Chunk(c.data, ts, c.meta, pad=(before, after))
+            if missing:
+                chunks.update(missing)
+            run(chunks, born, origins, int(ts[before]))
+            window.popleft()
+
+        def flush_window():
+            if not window:
+                return
+            last, t_last, _ = window[-1]
+            for j in range(1, after + 1):
+                window.append((last, t_last, j))
+                if len(window) == before + 1 + after:
+                    process_window(time.perf_counter(), ())
+
+        if not ports:  # every stream input is optional and unconnected: nothing to process
+            return
+        while True:
+            if self._abort.is_set():
+                raise _Abort()
+            try:
+                port, pkt = get(True, _TIMEOUT)
+            except queue.Empty:
+                continue
+            if single:
+                if pkt is _END:
+                    break
+                feed({port: pkt})
+                continue
+            if pkt is _END:
+                ended.add(port)
+            else:
+                buffers[port].append(pkt)
+            # join by timestamp
+            while all(buffers[p] for p in ports):
+                heads = {p: int(buffers[p][0].chunk.t_us[0]) for p in ports}
+                t_max = max(heads.values())
+                if all(t == t_max for t in heads.values()):
+                    feed({p: buffers[p].popleft() for p in ports})
+                    continue
+                for p in ports:  # these can never be matched: the others have moved past
+                    while buffers[p] and int(buffers[p][0].chunk.t_us[0]) < t_max:
+                        dropped = buffers[p].popleft()
+                        st.drops += 1
+                        self.events.emit("drop", node=n, port=p,
+                                         t_us=int(dropped.chunk.t_us[0]), reason="unmatched")
+                        if self._track:
+                            self._release(dropped.origins)
+            if any(p in ended and not buffers[p] for p in ports):
+                break  # no further joined packet is possible
+        if window is not None:
+            flush_window()
+        inbox.closed = True
+        self._drain(inbox)
