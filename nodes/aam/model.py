@@ -1,0 +1,560 @@
+"""The Active Appearance Model: building, the model folder on disk, shape and appearance
+instances, rendering.
+
+Parameter layout (``AAMParams``, one row per frame): ``(a, b, tx, ty, p_1..p_n_shape,
+lambda_1..lambda_n_app)``. The similarity ``(a, b, tx, ty)`` maps reference-frame pixels to
+frame pixels (:func:`facegraph.nodes.aam.shape.apply_similarity`); the shape in the reference
+frame is ``shape_mean + sum_i p_i shape_modes[i]``; the appearance (RGB, 0..255, at
+``ref_pixels``) is ``app_mean + sum_i lambda_i app_modes[i]``. ``p`` and ``lambda`` are in pixels
+and grey levels along orthonormal modes (divide by ``shape_sd`` / ``app_sd`` for units of
+standard deviations).
+"""
+
+from __future__ import annotations
+
+import datetime
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from facegraph.runtime import InputError
+
+from .shape import (apply_similarity, check_shapes, delaunay, fit_similarity,
+                    generalized_procrustes, invert_similarity, pca, similarity_basis)
+from .warp import ReferenceFrame, render_into
+
+__all__ = ["AAM", "build_aam", "FORMAT_VERSION", "DEFAULTS", "grey_pyramid"]
+
+FORMAT_VERSION = 1
+FORMAT_NAME = "facegraph.aam"
+
+# Build options and their defaults (chosen from benchmarks/bench_aam.py's table; see README).
+DEFAULTS = {
+    "shape_variance": 0.98,   # fraction of the (similarity-free) shape variance kept
+    "max_shape": 20,          # cap on shape modes
+    "app_variance": 0.98,     # fraction of the colour appearance variance kept
+    "max_app": 30,            # cap on colour appearance modes (rendering model)
+    "max_app_fit": 30,        # cap on grey appearance modes per fitting level (project-out)
+    "scales": (0.25, 0.5, 1.0),  # fitting levels, relative to the reference frame (coarse first)
+    "margin": 3,              # pixels around the mean shape in the reference frame
+    "max_app_frames": 2000,   # appearance PCA uses at most this many frames (evenly spread)
+}
+
+
+def grey_pyramid(frame, levels):
+    """float32 grey images of an RGB frame (H, W, 3) uint8: ``[full, half, quarter, ...]``
+    (``levels + 1`` images, ``cv2.pyrDown``)."""
+    g = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY).astype(np.float32)
+    out = [g]
+    for _ in range(levels):
+        out.append(cv2.pyrDown(out[-1]))
+    return out
+
+
+def _pyramid_level(scale):
+    """How many ``pyrDown`` steps suit sampling at ``scale`` (0.5 -> 1, 0.25 -> 2, 1 -> 0)."""
+    return max(int(np.floor(np.log2(1.0 / scale) + 1e-6)), 0)
+
+
+def _check_frames(frames, n, name="frames"):
+    if frames is None:
+        raise InputError(f"{name}: frames are needed")
+    if isinstance(frames, np.ndarray):
+        if frames.ndim != 4 or frames.shape[-1] != 3:
+            raise InputError(f"{name}: expected (N, H, W, 3) RGB frames, got {frames.shape}")
+    if len(frames) != n:
+        raise InputError(f"{name}: {len(frames)} frames for {n} landmark sets")
+    return frames
+
+
+class FitLevel:
+    """One fitting scale: a smaller reference frame with its grey appearance model.
+
+    Attributes
+    ----------
+    scale : float             relative to the model's reference frame
+    pyramid : int             pyrDown steps of the frame sampled at this level
+    ref : ReferenceFrame
+    app_mean : (n_pixels,) float32 grey 0..255
+    app_modes : (k, n_pixels) float32 orthonormal rows
+    """
+
+    def __init__(self, scale, pyramid, points, triangles, size, app_mean, app_modes):
+        self.scale = float(scale)
+        self.pyramid = int(pyramid)
+        self.ref = ReferenceFrame(points, triangles, size)
+        self.app_mean = np.asarray(app_mean, dtype=np.float32)
+        self.app_modes = np.asarray(app_modes, dtype=np.float32)
+
+    @property
+    def points(self):
+        return self.ref.points
+
+    def sample(self, pyramid_images, shape):
+        """Grey pixels (n_pixels,) of a frame (its grey pyramid) whose face has ``shape``."""
+        return self.ref.sample(pyramid_images[self.pyramid], shape, 0.5 ** self.pyramid)
+
+
+class AAM:
+    """An Active Appearance Model (see the module docstring for the parameter layout).
+
+    Build one with :func:`build_aam`, load one with :meth:`AAM.load`. The attributes are those
+    of docs/CONTRACTS.md ("aam"); arrays are read-only in spirit (do not modify them).
+    """
+
+    def __init__(self, arrays, manifest):
+        a = arrays
+        self.manifest = manifest
+        self.shape_mean = np.asarray(a["shape_mean"], dtype=np.float64)
+        self.shape_modes = np.asarray(a["shape_modes"], dtype=np.float64)
+        self.shape_sd = np.asarray(a["shape_sd"], dtype=np.float64)
+        self.sim_basis = similarity_basis(self.shape_mean)
+        self.triangles = np.asarray(a["triangles"], dtype=np.int64)
+        self.ref_size = tuple(int(v) for v in a["ref_size"])
+        self.frame_size = tuple(int(v) for v in a["frame_size"])
+        self.default_similarity = np.asarray(a["default_similarity"], dtype=np.float64)
+        self.reference = ReferenceFrame(self.shape_mean, self.triangles, self.ref_size)
+        self.ref_mask = self.reference.mask
+        self.ref_pixels = self.reference.pixels
+        self.app_mean = np.asarray(a["app_mean"], dtype=np.float32)
+        self.app_modes = np.asarray(a["app_modes"], dtype=np.float32)
+        self.app_sd = np.asarray(a["app_sd"], dtype=np.float64)
+        if self.app_mean.shape != (self.reference.n_pixels, 3):
+            raise InputError(
+                f"model arrays: app_mean has shape {self.app_mean.shape}, expected "
+                f"({self.reference.n_pixels}, 3) for the reference frame")
+        self.detector_calibration = np.asarray(a["detector_calibration"], dtype=np.float64)
+        self.train_residual = np.asarray(a["train_residual"], dtype=np.float64)
+        self.levels = []
+        for i, lv in enumerate(manifest["levels"]):
+            self.levels.append(FitLevel(lv["scale"], lv["pyramid"], a[f"level{i}_points"],
+                                        self.triangles, lv["size"], a[f"level{i}_app_mean"],
+                                        a[f"level{i}_app_modes"]))
+        self._arrays = {k: np.asarray(v) for k, v in a.items()}
+        self._fitter = None
+
+    # --- sizes ------------------------------------------------------------------------
+    @property
+    def n_points(self):
+        return len(self.shape_mean)
+
+    @property
+    def n_shape(self):
+        return len(self.shape_modes)
+
+    @property
+    def n_app(self):
+        return len(self.app_modes)
+
+    @property
+    def n_params(self):
+        return 4 + self.n_shape + self.n_app
+
+    def split_params(self, params):
+        """``(similarity (T, 4), p (T, n_shape), lambda (T, n_app))`` of params (T, n_params)."""
+        params = self.check_params(params)
+        return params[:, :4], params[:, 4:4 + self.n_shape], params[:, 4 + self.n_shape:]
+
+    def check_params(self, params, name="params"):
+        params = np.asarray(params, dtype=np.float64)
+        if params.ndim == 1:
+            params = params[None]
+        if params.ndim != 2 or params.shape[1] != self.n_params:
+            raise InputError(f"{name}: expected (T, {self.n_params}) AAM parameters "
+                             f"(4 + {self.n_shape} shape + {self.n_app} appearance), "
+                             f"got {np.shape(params)}")
+        if not np.all(np.isfinite(params)):
+            raise InputError(f"{name}: contains NaN or infinite values")
+        return params
+
+    # --- instances --------------------------------------------------------------------
+    def shape_instance(self, p):
+        """Shapes in the reference frame: p (n_shape,) or (T, n_shape) -> (n, 2) or (T, n, 2)."""
+        p = np.asarray(p, dtype=np.float64)
+        s = self.shape_mean.ravel() + p @ self.shape_modes
+        return s.reshape(p.shape[:-1] + (self.n_points, 2))
+
+    def appearance_vector(self, lam):
+        """Appearances (..., n_pixels, 3) float32 of lambda (..., n_app), not clipped."""
+        lam = np.asarray(lam, dtype=np.float32)
+        v = self.app_mean.ravel() + lam @ self.app_modes
+        return v.reshape(lam.shape[:-1] + (self.reference.n_pixels, 3))
+
+    def appearance_image(self, lam):
+        """The appearance lambda (n_app,) as an (h, w, 3) uint8 image of the reference frame
+        (pixels outside ``ref_mask`` are black)."""
+        v = np.clip(self.appearance_vector(lam), 0, 255).astype(np.uint8)
+        img = np.zeros(self.ref_size + (3,), np.uint8)
+        img[self.ref_mask] = v
+        return img
+
+    def landmarks(self, params):
+        """Frame landmarks (T, n_points, 2), 0-based pixels, of params (T, n_params)."""
+        sim, p, _ = self.split_params(params)
+        return apply_similarity(sim, self.shape_instance(p))
+
+    def project_shape(self, landmarks):
+        """``(similarity (T, 4), p (T, n_shape))`` of frame landmarks (T, n, 2)."""
+        L = check_shapes(landmarks, "landmarks", self.n_points)
+        sim = fit_similarity(self.shape_mean, L)
+        ref = apply_similarity(invert_similarity(sim), L)
+        p = (ref.reshape(len(L), -1) - self.shape_mean.ravel()) @ self.shape_modes.T
+        return sim, p
+
+    def params_from_landmarks(self, landmarks, frames=None):
+        """AAM parameters (T, n_params) of frame landmarks (T, n_points, 2).
+
+        The similarity and p come from the landmarks (projected onto the shape model); lambda
+        from ``frames`` (T, H, W, 3) RGB when given (the frame warped to the reference frame and
+        projected onto the appearance modes), else 0.
+        """
+        L = check_shapes(landmarks, "landmarks", self.n_points)
+        sim, p = self.project_shape(L)
+        lam = np.zeros((len(L), self.n_app))
+        if frames is not None:
+            frames = _check_frames(frames, len(L))
+            for t in range(len(L)):
+                lam[t] = self.appearance_params(frames[t], L[t])
+        return np.concatenate([sim, p, lam], axis=1)
+
+    def appearance_params(self, frame, shape):
+        """lambda (n_app,) of an RGB frame (H, W, 3) whose face has ``shape`` (n, 2)."""
+        v = self.reference.sample(frame, shape).ravel() - self.app_mean.ravel()
+        return (self.app_modes @ v).astype(np.float64)
+
+    # --- rendering --------------------------------------------------------------------
+    def render(self, params, frame_size=None, background=None, alpha=1.0, feather=0):
+        """Synthesise faces placed by their similarity, as RGB frames.
+
+        Parameters
+        ----------
+        params : np.ndarray [shape=(T, n_params)]
+        frame_size : (H, W) or None
+            Output size; ``None``: the background's size, else the training frames' size.
+        background : np.ndarray [shape=(H, W, 3) or (T, H, W, 3), dtype=uint8] or None
+            Drawn under the face (black when ``None``).
+        alpha : float in [0, 1]
+            Opacity of the face over the background.
+        feather : int
+            Soft edge width in pixels (0: hard edge).
+
+        Returns
+        -------
+        frames : np.ndarray [shape=(T, H, W, 3), dtype=uint8]
+        """
+        params = self.check_params(params)
+        T = len(params)
+        if background is not None:
+            background = np.asarray(background)
+            if background.ndim not in (3, 4) or background.shape[-1] != 3:
+                raise InputError(f"background: expected (H, W, 3) or (T, H, W, 3) RGB, got "
+                                 f"{background.shape}")
+            if background.ndim == 4 and len(background) != T:
+                raise InputError(f"background: {len(background)} frames for {T} parameter rows")
+            frame_size = background.shape[-3:-1]
+        H, W = frame_size if frame_size is not None else self.frame_size
+        shapes = self.landmarks(params)
+        lam = params[:, 4 + self.n_shape:].astype(np.float32)
+        ref_pts = self.shape_instance(params[:, 4:4 + self.n_shape])
+        out = np.empty((T, H, W, 3), np.uint8)
+        if background is None:
+            out[:] = 0
+        else:
+            out[:] = background.astype(np.uint8) if background.ndim == 4 else background[None]
+        rect_mean, rect_modes = self._rect_appearance()
+        h, w = self.ref_size
+        for s in range(0, T, 32):  # appearance synthesis in blocks of frames (one BLAS call)
+            apps = lam[s:s + 32] @ rect_modes
+            apps += rect_mean
+            np.clip(apps, 0, 255, out=apps)
+            apps = apps.astype(np.uint8).reshape(-1, h, w, 3)
+            for j, ref_img in enumerate(apps):
+                t = s + j
+                render_into(out[t], ref_img, ref_pts[t], shapes[t], self.triangles, alpha,
+                            feather)
+        return out
+
+    def _rect_appearance(self):
+        """Mean and modes laid out over the whole reference rectangle (outside pixels copy
+        their nearest inside pixel), so synthesis needs no scatter before the remap."""
+        if getattr(self, "_rect", None) is None:
+            idx = self.reference.fill_index
+            mean = self.app_mean[idx].reshape(-1)
+            modes = self.app_modes.reshape(self.n_app, -1, 3)[:, idx].reshape(self.n_app, -1)
+            self._rect = (np.ascontiguousarray(mean), np.ascontiguousarray(modes))
+        return self._rect
+
+    def render_reference(self, params):
+        """Faces in the reference frame (shape-normalised): (T, h, w, 3) uint8."""
+        params = self.check_params(params)
+        return np.stack([self.appearance_image(lam) for lam in params[:, 4 + self.n_shape:]])
+
+    # --- fitting (see fit.py) -----------------------------------------------------------
+    @property
+    def fitter(self):
+        """The default :class:`facegraph.nodes.aam.fit.Fitter` of this model (precomputed once)."""
+        if self._fitter is None:
+            from .fit import Fitter
+            self._fitter = Fitter(self)
+        return self._fitter
+
+    def fit(self, frame, init=None, **options):
+        """Fit one RGB frame; see :meth:`facegraph.nodes.aam.fit.Fitter.fit`."""
+        from .fit import Fitter
+        fitter = self.fitter if not options else Fitter(self, **options)
+        return fitter.fit(frame, init)
+
+    # --- disk ---------------------------------------------------------------------------
+    def save(self, folder):
+        """Write the model folder (manifest.json + arrays.npz) atomically: into a temporary
+        sibling folder, then renamed over ``folder``."""
+        folder = Path(folder)
+        folder.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+        try:
+            arrays_path = tmp / "arrays.npz"
+            np.savez(arrays_path, **self._arrays)
+            manifest = dict(self.manifest)
+            manifest["arrays"] = {"file": "arrays.npz", "sha256": _sha256(arrays_path)}
+            (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
+            old = None
+            if folder.exists():
+                old = folder.with_name(f".{folder.name}.old.{os.getpid()}")
+                os.replace(folder, old)
+            os.replace(tmp, folder)
+            if old is not None:
+                shutil.rmtree(old, ignore_errors=True)
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
+        return folder
+
+    @classmethod
+    def load(cls, folder):
+        """Read a model folder written by :meth:`save`.
+
+        Raises :class:`InputError` naming the file when the folder or a file is missing, the
+        manifest is not JSON or from a newer format, or the arrays' checksum does not match.
+        """
+        folder = Path(folder)
+        mpath = folder / "manifest.json"
+        if not mpath.is_file():
+            raise InputError(f"{mpath}: no AAM model here (manifest.json missing)")
+        try:
+            manifest = json.loads(mpath.read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{mpath}: not a readable JSON manifest ({exc})") from None
+        if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
+            raise InputError(f"{mpath}: not an AAM model manifest (format is not {FORMAT_NAME!r})")
+        version = manifest.get("format_version")
+        if not isinstance(version, int) or version > FORMAT_VERSION:
+            raise InputError(f"{mpath}: model format version {version!r} is newer than this "
+                             f"facegraph reads ({FORMAT_VERSION}); upgrade facegraph")
+        info = manifest.get("arrays") or {}
+        apath = folder / str(info.get("file", "arrays.npz"))
+        if not apath.is_file():
+            raise InputError(f"{apath}: model arrays file missing")
+        if _sha256(apath) != info.get("sha256"):
+            raise InputError(f"{apath}: checksum mismatch (the file is corrupt or was changed "
+                             "after the model was saved)")
+        try:
+            with np.load(apath, allow_pickle=False) as z:
+                arrays = {k: z[k] for k in z.files}
+        except Exception as exc:
+            raise InputError(f"{apath}: cannot read model arrays ({exc})") from None
+        try:
+            return cls(arrays, manifest)
+        except KeyError as exc:
+            raise InputError(f"{apath}: model array {exc} missing") from None
+
+    def __repr__(self):
+        return (f"AAM(n_points={self.n_points}, n_shape={self.n_shape}, n_app={self.n_app}, "
+                f"ref_size={self.ref_size}, levels={[lv.scale for lv in self.levels]})")
+
+
+def _sha256(path):
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+# --- building -------------------------------------------------------------------------------
+def _even_subset(n, k):
+    """Indices of at most ``k`` of ``n`` items, evenly spread."""
+    if n <= k:
+        return np.arange(n)
+    return np.unique(np.linspace(0, n - 1, k).round().astype(int))
+
+
+def build_aam(landmarks, frames, *, progress=None, **options):
+    """Build an AAM from labelled frames.
+
+    Parameters
+    ----------
+    landmarks : np.ndarray [shape=(N, n_points, 2)]
+        0-based frame pixels.
+    frames : np.ndarray [shape=(N, H, W, 3), dtype=uint8] or sequence of (H, W, 3)
+        RGB frames, or a callable ``frames(i) -> (H, W, 3)`` with ``len``-less use (pass a
+        sequence-like object with ``__getitem__`` and ``__len__`` to avoid holding every frame).
+    progress : callable or None
+        ``progress(done, total, what)``.
+    **options
+        See :data:`DEFAULTS`: ``shape_variance``, ``max_shape``, ``app_variance``, ``max_app``,
+        ``max_app_fit``, ``scales``, ``margin``, ``max_app_frames``.
+
+    Returns
+    -------
+    AAM
+    """
+    unknown = set(options) - set(DEFAULTS)
+    if unknown:
+        raise InputError(f"build_aam: unknown option(s) {sorted(unknown)}; known: {sorted(DEFAULTS)}")
+    opt = {**DEFAULTS, **options}
+    for name in ("shape_variance", "app_variance"):
+        if not 0 < float(opt[name]) <= 1:
+            raise InputError(f"build_aam: {name} must lie in (0, 1], got {opt[name]}")
+    scales = sorted(float(s) for s in opt["scales"])
+    if not scales or scales[0] <= 0 or scales[-1] > 1:
+        raise InputError(f"build_aam: scales must lie in (0, 1], got {opt['scales']}")
+    L = check_shapes(landmarks, "landmarks")
+    N, n = L.shape[:2]
+    if N < 3:
+        raise InputError(f"build_aam: need at least 3 labelled frames, got {N}")
+    frames = _check_frames(frames, N)
+    H, W = np.asarray(frames[0]).shape[:2]
+    margin = int(opt["margin"])
+    report = progress or (lambda *a: None)
+
+    # Shape: Procrustes, reference frame at the average face size, similarity-free PCA.
+    _, mean, gpa_sims = generalized_procrustes(L)
+    size_scale = float(np.mean(1.0 / np.hypot(gpa_sims[:, 0], gpa_sims[:, 1])))
+    s0_raw = mean * size_scale
+    s0_raw -= s0_raw.min(0)
+    s0 = s0_raw + margin
+    ref_size = (int(np.ceil(s0[:, 1].max())) + margin + 1, int(np.ceil(s0[:, 0].max())) + margin + 1)
+    sims = fit_similarity(s0, L)
+    ref_shapes = apply_similarity(invert_similarity(sims), L).reshape(N, -1)
+    Q = similarity_basis(s0)
+    D = ref_shapes - s0.ravel()
+    D -= (D @ Q.T) @ Q  # what a similarity explains is the global transform's job
+    _, modes, ev, _ = pca(D, variance=opt["shape_variance"],
+                          max_modes=opt["max_shape"], dtype=np.float64)
+    modes -= (modes @ Q.T) @ Q
+    qm, _ = np.linalg.qr(modes.T)
+    modes = np.sign(np.sum(qm.T * modes, axis=1, keepdims=True)) * qm.T
+    shape_sd = np.sqrt(np.maximum(ev, 0))
+    triangles = delaunay(s0)
+    ref = ReferenceFrame(s0, triangles, ref_size)
+    report(1, 4, "shape model")
+
+    # Appearance (colour, at the reference frame) and grey models per fitting level.
+    subset = _even_subset(N, int(opt["max_app_frames"]))
+    levels = []
+    for s in scales:
+        pts = s0_raw * s + margin
+        size = (int(np.ceil(pts[:, 1].max())) + margin + 1, int(np.ceil(pts[:, 0].max())) + margin + 1)
+        levels.append({"scale": s, "pyramid": _pyramid_level(s), "size": list(size),
+                       "ref": ReferenceFrame(pts, triangles, size)})
+    n_pyr = max(lv["pyramid"] for lv in levels)
+    colour = np.empty((len(subset), ref.n_pixels * 3), np.float32)
+    grey = [np.empty((len(subset), lv["ref"].n_pixels), np.float32) for lv in levels]
+    for j, i in enumerate(subset):
+        frame = np.asarray(frames[i])
+        if frame.shape[:2] != (H, W) or frame.dtype != np.uint8:
+            raise InputError(f"frames[{i}]: expected ({H}, {W}, 3) uint8 like frames[0], "
+                             f"got {frame.shape} {frame.dtype}")
+        colour[j] = ref.sample(frame, L[i]).ravel()
+        pyr = grey_pyramid(frame, n_pyr)
+        for k, lv in enumerate(levels):
+            grey[k][j] = lv["ref"].sample(pyr[lv["pyramid"]], L[i], 0.5 ** lv["pyramid"])
+        if j % 100 == 0:
+            report(1 + j / len(subset), 4, "sampling appearance")
+    app_mean, app_modes, app_ev, _ = pca(colour, variance=opt["app_variance"],
+                                         max_modes=opt["max_app"])
+    del colour
+    report(3, 4, "appearance model")
+    arrays = {
+        "shape_mean": s0, "shape_modes": modes, "shape_sd": shape_sd,
+        "triangles": triangles, "ref_size": np.array(ref_size), "frame_size": np.array([H, W]),
+        "default_similarity": sims.mean(0),
+        "app_mean": app_mean.reshape(-1, 3), "app_modes": app_modes,
+        "app_sd": np.sqrt(np.maximum(app_ev, 0)),
+    }
+    residual = None
+    for k, lv in enumerate(levels):
+        m, md, _, _ = pca(grey[k], variance=opt["app_variance"], max_modes=opt["max_app_fit"])
+        arrays[f"level{k}_points"] = lv["ref"].points
+        arrays[f"level{k}_app_mean"] = m
+        arrays[f"level{k}_app_modes"] = md
+        if k == len(levels) - 1:  # training residual after project-out, for the lost test
+            e = grey[k] - m
+            e -= (e @ md.T) @ md
+            residual = np.sqrt((e ** 2).mean(1))
+    arrays["train_residual"] = np.percentile(residual, [50, 90, 99, 100])
+    arrays["detector_calibration"] = _calibrate_detector(frames, L, s0, subset[:200])
+    manifest = {
+        "format": FORMAT_NAME, "format_version": FORMAT_VERSION,
+        "built_by": "facegraph.nodes.aam.build_aam",
+        "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
+        "build_params": {k: (list(v) if isinstance(v, tuple) else v) for k, v in opt.items()},
+        "n_training_frames": int(N), "n_appearance_frames": int(len(subset)),
+        "n_points": int(n), "n_shape": int(len(modes)), "n_app": int(len(app_modes)),
+        "ref_size": list(ref_size), "frame_size": [int(H), int(W)],
+        "shape_variance": (shape_sd ** 2).tolist(),
+        "app_variance": app_ev.tolist(),
+        "levels": [{"scale": lv["scale"], "pyramid": lv["pyramid"], "size": lv["size"]}
+                   for lv in levels],
+        "train_residual_percentiles": {"50": float(arrays["train_residual"][0]),
+                                       "90": float(arrays["train_residual"][1]),
+                                       "99": float(arrays["train_residual"][2]),
+                                       "100": float(arrays["train_residual"][3])},
+    }
+    report(4, 4, "done")
+    return AAM(arrays, manifest)
+
+
+_CASCADE = None
+
+
+def detect_faces(frame):
+    """Face boxes (k, 4) ``x, y, w, h`` in an RGB frame (H, W, 3), OpenCV's frontal Haar
+    cascade, largest first."""
+    global _CASCADE
+    if _CASCADE is None:
+        path = cv2.data.haarcascades + "haarcascade_frontalface_default.xml"
+        _CASCADE = cv2.CascadeClassifier(path)
+        if _CASCADE.empty():
+            raise InputError(f"{path}: cannot load OpenCV's Haar cascade")
+    g = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
+    boxes = _CASCADE.detectMultiScale(g, scaleFactor=1.1, minNeighbors=4, minSize=(40, 40))
+    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
+    return boxes[np.argsort(-boxes[:, 2] * boxes[:, 3])]
+
+
+def _calibrate_detector(frames, L, s0, indices):
+    """The similarity, relative to a detected box, that places the mean shape where the
+    labelled faces sit: (4,) ``(a/w, b/w, (tx-x)/w, (ty-y)/w)``, median over ``indices``."""
+    rel = []
+    for i in indices:
+        boxes = detect_faces(np.asarray(frames[i]))
+        if not len(boxes):
+            continue
+        c = L[i].mean(0)
+        centres = boxes[:, :2] + boxes[:, 2:] / 2
+        x, y, w, h = boxes[np.argmin(np.linalg.norm(centres - c, axis=1))]
+        if not (x <= c[0] <= x + w and y <= c[1] <= y + h):
+            continue
+        a, b, tx, ty = fit_similarity(s0, L[i])
+        rel.append([a / w, b / w, (tx - x) / w, (ty - y) / w])
+    if not rel:  # no detection on the training frames: a box-shaped guess
+        w = np.ptp(s0[:, 0])
+        return np.array([1.0 / w, 0.0, 0.0, 0.1])
+    return np.median(np.array(rel), axis=0)
