@@ -37,6 +37,9 @@ context packets (``chunk.pad == (b, a)``), and it returns ``len(chunk) - b - a``
 scheduler pads streams at their ends by repeating the first and last packet, in both modes, so
 batch and streaming give the same numbers, and the streaming scheduler delays the node by ``a``.
 
+A node whose context depends on its parameters sets ``self.context`` in ``__init__``; schedulers
+read the instance's ``context`` (the class attribute is the default).
+
 State: a stateful node (tracking) keeps state on ``self`` between chunks; it sets
 ``stateful = True`` so schedulers never split or reorder its chunks.
 """
@@ -392,7 +395,7 @@ def run_node(node_cls, params=None, inputs=None, ctx=None):
                     parts.setdefault(k, []).append(c)
             outputs.update({k: Chunk.concat(v) for k, v in parts.items()})
         elif node_cls.stream_inputs():
-            b, a = node_cls.context
+            b, a = node.context  # an instance may set its own (from its parameters)
             chunks = {k: (pad_edges(inputs[k], b, a) if inputs.get(k) is not None else None)
                       for k in node_cls.stream_inputs()}
             outputs.update(node.process(chunks) or {})

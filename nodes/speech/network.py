@@ -32,7 +32,8 @@ import threadpoolctl
 
 from facegraph.runtime import InputError
 
-from .common import load_model_folder, save_model_folder, stack_context, stack_context_valid
+from .common import (N_SIMILARITY, full_params, load_model_folder, save_model_folder,
+                     stack_context, stack_context_valid, visual_params)
 
 KIND = "voice_network"   # manifest "kind" of the model folder (common.save_model_folder)
 
@@ -421,3 +422,69 @@ def _check_clips(X_clips, Y_clips, masks):
             raise InputError(f"clip {i}: NaN or infinite audio features")
         m &= np.isfinite(y).all(1)
     return X_clips, Y_clips, masks
+
+
+def train_voice_network(features, tracks, clips, *, feature="mfcc", feature_options=None,
+                        aam=None, sr=16000, fps=25.0, window_s=0.040, **params):
+    """Fit a :class:`VoiceNetwork` on the given clips of a tracked corpus.
+
+    Parameters
+    ----------
+    features : dict clip -> np.ndarray [shape=(T, D)]
+        Per-frame audio features (``speech.common.corpus_features``), rows aligned with the
+        track's frames.
+    tracks : dict clip -> ClipTrack
+        The AAM tracks (``params`` (T, 4 + n_shape + n_app), ``converged`` (T,)).
+    clips : list of str
+        The training clips (never the held-out ones of ``split_clips``).
+    feature, feature_options, sr, fps, window_s
+        How the features were computed; recorded in the model so a mapping node can check its
+        input.
+    aam : AAM or None
+        Supplies ``n_shape``, ``n_app``, ``default_similarity`` and ``frame_size`` for rendering
+        (without it the similarity is the median tracked one).
+    **params
+        :class:`VoiceNetwork` parameters (``hidden``, ``context``, ``alpha``, ...).
+
+    Returns
+    -------
+    VoiceNetwork
+    """
+    clips = list(clips)
+    missing = [c for c in clips if c not in features or c not in tracks]
+    if missing:
+        raise InputError(f"train_voice_network: clips without features or a track: "
+                         f"{missing[:5]}")
+    X, Y, M = [], [], []
+    for c in clips:
+        v = visual_params(tracks[c]["params"])
+        f = np.asarray(features[c])
+        if len(f) != len(v):
+            raise InputError(f"train_voice_network: clip {c!r} has {len(f)} audio frames but "
+                             f"{len(v)} tracked frames")
+        conv = tracks[c].get("converged")
+        X.append(f)
+        Y.append(v)
+        M.append(np.ones(len(v), bool) if conv is None else np.asarray(conv, bool))
+    net = VoiceNetwork(**params).fit(X, Y, M)
+    sims = np.concatenate([np.asarray(tracks[c]["params"], float)[:, :N_SIMILARITY]
+                           for c in clips])
+    meta = {"feature": feature, "feature_options": dict(feature_options or {}), "sr": sr,
+            "fps": fps, "window_s": window_s, "n_train_clips": len(clips),
+            "n_train_frames": int(sum(m.sum() for m in M)),
+            "train_clip_names": clips, "default_similarity": np.median(sims, 0).tolist()}
+    if aam is not None:
+        meta.update(n_shape=int(aam.n_shape), n_app=int(aam.n_app),
+                    frame_size=[int(v) for v in aam.frame_size],
+                    default_similarity=np.asarray(aam.default_similarity, float).tolist())
+    net.meta = meta
+    return net
+
+
+def predict_params(net, features, *, padded=False, similarity=None):
+    """AAMParams rows ``(T, 4 + n_shape + n_app)``: the network's p and lambda behind
+    ``similarity`` (default: the one recorded at training, ``meta["default_similarity"]``)."""
+    sim = net.meta.get("default_similarity") if similarity is None else similarity
+    if sim is None:
+        raise InputError("VoiceNetwork: no similarity given and the model records none")
+    return full_params(net.predict(features, padded=padded), sim)

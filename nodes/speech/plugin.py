@@ -8,6 +8,8 @@ from facegraph.runtime import hookimpl
 @hookimpl
 def facegraph_register_types(types):
     register_face_types(types)
+    from facegraph.nodes.speech.nodes_network import register_types as _network_types
+    _network_types(types)
 
 
 @hookimpl

@@ -1,0 +1,185 @@
+"""Nodes of the voice network (thin adapters over ``network.py``).
+
+``speech.train_network``: a tracked corpus -> a trained :class:`VoiceNetwork` (value, cached as a
+model folder). ``speech.map_network``: a ``Features`` stream + the network -> an ``AAMParams``
+stream. The mapping node needs ``C`` frames of audio on either side of each output frame; its
+``context`` parameter (the network's context) sets its declared context ``(C, C)`` per instance,
+so a streaming scheduler delays it by exactly ``C`` frames: the face of frame t is out as soon
+as the features of frame t + C are in (latency: C frames plus the one being framed).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from facegraph.nodes.common import split_clips
+from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
+
+from .common import corpus_features
+from .network import ACTIVATIONS, VoiceNetwork, predict_params, train_voice_network
+
+DEFAULT_CONTEXT = 4   # frames each side, chosen from the study (docs/speech_network.md)
+DEFAULT_HIDDEN = 10
+MAX_CONTEXT = 12
+
+
+def save_network(net, folder):
+    """Codec of the ``VoiceNetwork`` port type: the model folder."""
+    net.save(folder)
+
+
+def load_network(folder):
+    return VoiceNetwork.load(folder)
+
+
+def register_types(types):
+    """Register ``VoiceNetwork`` (called from the speech plugin's type hook)."""
+    types.add("VoiceNetwork", parent="Model", doc="the MFCC-to-AAM network (speech.train_network)",
+              save=save_network, load=load_network)
+
+
+class TrainNetwork(Node):
+    """Train the voice network (audio features with context -> AAM shape and appearance
+    parameters) on the training clips of a tracked corpus; early stopping on whole clips."""
+
+    type_name = "speech.train_network"
+    version = "1"
+    inputs = {
+        "corpus": value("Corpus", "the clips with their audio (io.read_corpus)"),
+        "tracks": value("CorpusTracks", "AAM tracks of the clips: clip -> {params, converged}"),
+        "model": value("AAMModel", "the AAM the tracks are in (layout, similarity for rendering)"),
+    }
+    outputs = {"network": value("VoiceNetwork", "the trained network (a model folder)")}
+    params = {
+        "hidden": Param(int, DEFAULT_HIDDEN, range=(1, 1000), doc="hidden units"),
+        "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
+                         doc="frames of audio context on each side"),
+        "activation": Param(str, "tanh", choices=tuple(ACTIVATIONS), doc="hidden activation"),
+        "alpha": Param(float, 1.0, range=(0, None), doc="L2 weight penalty"),
+        "max_iter": Param(int, 400, range=(1, 100000), doc="maximum L-BFGS iterations"),
+        "validation_fraction": Param(float, 0.15, range=(0, 0.9),
+                                     doc="fraction of clips held back for early stopping"),
+        "patience": Param(int, 25, range=(1, None),
+                          doc="iterations without a better validation loss before stopping"),
+        "articulation": Param(str, "match", choices=("match", "none"),
+                              doc="scale output movement to the real one (validation clips)"),
+        "seed": Param(int, 0, doc="random seed (initial weights, validation clips)"),
+        "feature": Param(str, "mfcc", choices=("mfcc", "lpc", "lsf", "formants", "energy"),
+                         doc="audio feature set"),
+        "n_mfcc": Param(int, 13, range=(2, 64), doc="MFCC coefficients (feature mfcc)"),
+        "order": Param(int, 12, range=(2, 48), doc="LPC order (features lpc, lsf, formants)"),
+        "clips": Param(str, "train", choices=("train", "all"),
+                       doc="train: the training clips of split_clips (held-out ones never "
+                           "used); all: every tracked clip"),
+        "n_clips": Param(int, None, range=(2, None),
+                         doc="use only the first n training clips (sorted)"),
+        "out": Param("outpath", None, doc="also write the model folder here"),
+    }
+
+    def setup(self, values):
+        corpus, tracks, aam = values.get("corpus"), values.get("tracks"), values.get("model")
+        for name, v in (("corpus", corpus), ("tracks", tracks), ("model", aam)):
+            if v is None:
+                raise InputError(f"{self.ctx.node_id}: input {name!r} is not connected")
+        p = self.p
+        names = sorted(set(tracks) & set(corpus.names()))
+        clips = split_clips(names)[0] if p["clips"] == "train" else names
+        if p["n_clips"]:
+            clips = clips[:p["n_clips"]]
+        if len(clips) < 2:
+            raise InputError(f"{self.ctx.node_id}: {len(clips)} tracked clips to train on "
+                             f"(corpus and tracks share {len(names)}); need at least 2")
+        options = self._feature_options()
+        feats = corpus_features(
+            corpus, p["feature"], clips=clips,
+            n_frames={c: len(tracks[c]["params"]) for c in clips},
+            cache_dir=self.ctx.cache_dir or None, options=options,
+            progress=lambda d, t: self.ctx.progress(d, t, "audio features"))
+        try:
+            self.net = train_voice_network(
+                feats, tracks, clips, feature=p["feature"], feature_options=options, aam=aam,
+                hidden=p["hidden"], context=p["context"], activation=p["activation"],
+                alpha=p["alpha"], max_iter=p["max_iter"],
+                validation_fraction=p["validation_fraction"], patience=p["patience"],
+                articulation=p["articulation"], random_state=p["seed"])
+        except InputError as exc:
+            raise InputError(f"{self.ctx.node_id}: {exc}") from None
+        if p["out"]:
+            self.net.save(Path(p["out"]))
+
+    def _feature_options(self):
+        kind = self.p["feature"]
+        if kind == "mfcc":
+            return {"n_mfcc": self.p["n_mfcc"]}
+        if kind in ("lpc", "lsf", "formants"):
+            return {"order": self.p["order"]}
+        return {}
+
+    def finish(self):
+        return {"network": self.net}
+
+
+class MapNetwork(Node):
+    """Map audio features to AAM parameters with the voice network, frame by frame; declares
+    ``(context, context)`` frames of context, so streaming delays it by ``context`` frames."""
+
+    type_name = "speech.map_network"
+    version = "1"
+    inputs = {
+        "features": Port("Features", doc="float32 (T, D) audio features, one row per video frame"),
+        "network": value("VoiceNetwork", "the trained network (speech.train_network)"),
+    }
+    outputs = {"params": Port("AAMParams", doc="(T, 4 + n_shape + n_app), the network's face "
+                                               "behind the training similarity")}
+    params = {
+        "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
+                         doc="frames of context on each side: the network's context (at least)"),
+    }
+    context = (DEFAULT_CONTEXT, DEFAULT_CONTEXT)
+
+    def __init__(self, params=None, ctx=None):
+        super().__init__(params, ctx)
+        c = int(self.p["context"])
+        self.context = (c, c)   # per instance: the scheduler pads and delays by exactly this
+
+    def setup(self, values):
+        net = values.get("network")
+        if net is None:
+            raise InputError(f"{self.ctx.node_id}: input 'network' is not connected")
+        if not isinstance(net, VoiceNetwork):
+            raise InputError(f"{self.ctx.node_id}: input 'network' is a "
+                             f"{type(net).__name__}, not a VoiceNetwork")
+        if net.context > self.context[0]:
+            raise InputError(f"{self.ctx.node_id}: the network needs {net.context} frames of "
+                             f"context on each side but the node declares {self.context[0]}; "
+                             f"set its parameter context={net.context}")
+        self.net = net
+        self.trim = self.context[0] - int(net.context)   # extra padding beyond the network's
+        self.meta = {"n_shape": net.meta.get("n_shape"), "n_app": net.meta.get("n_app"),
+                     "frame_size": net.meta.get("frame_size"), "fps": net.meta.get("fps", 25.0),
+                     "source": "speech.map_network"}
+
+    def process(self, chunks):
+        c = chunks["features"]
+        b, a = c.pad
+        X = np.asarray(c.data)
+        if X.ndim != 2 or X.shape[1] != self.net.n_features_in_:
+            kind = self.net.meta.get("feature", "?")
+            raise InputError(f"{self.ctx.node_id}: features of shape {X.shape}, the network "
+                             f"expects (frames, {self.net.n_features_in_}) {kind} features "
+                             f"with options {self.net.meta.get('feature_options', {})}")
+        kind = c.meta.get("kind")
+        if kind and self.net.meta.get("feature") and kind != self.net.meta["feature"]:
+            raise InputError(f"{self.ctx.node_id}: got {kind!r} features, the network was "
+                             f"trained on {self.net.meta['feature']!r}")
+        if (b, a) != self.context:
+            raise InputError(f"{self.ctx.node_id}: chunk padded {c.pad}, expected "
+                             f"{self.context} (run it through a facegraph scheduler or "
+                             f"run_node)")
+        t = self.trim
+        params = predict_params(self.net, X[t:len(X) - t], padded=True)
+        core = c.core
+        meta = dict(self.meta, period_us=c.meta.get("period_us"))
+        return {"params": Chunk(params, core.t_us, meta)}
