@@ -433,7 +433,7 @@ class StreamScheduler:
         inbox = self._inbox[n]
         ports = [p for p in spec.cls.stream_inputs() if p in spec.inputs]
         missing = {p: None for p in spec.cls.stream_inputs() if p not in spec.inputs}
-        before, after = spec.cls.context
+        before, after = node.context  # the instance's (it may depend on its parameters)
         window = deque() if (before or after) else None
         step = [None]
         buffers = {p: deque() for p in ports}
