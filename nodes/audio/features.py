@@ -75,7 +75,10 @@ def to_mono(waveform, sr=DEFAULT_SR, *, what="audio"):
         raise InputError(f"{what}: sample rate must be a positive number, got {orig_sr!r}")
     if not (isinstance(sr, (int, np.integer)) and sr > 0):
         raise InputError(f"{what}: target sample rate must be a positive integer, got {sr!r}")
-    y = samples.mean(axis=1) if samples.ndim == 2 else samples
+    # Beyond full scale is clipping that happened at the source: clip there, before resampling
+    # (and again after, as the resampler's ringing can overshoot).
+    y = np.clip(samples, -1.0, 1.0)
+    y = y.mean(axis=1) if y.ndim == 2 else y
     if int(orig_sr) != int(sr):
         import librosa
         y = librosa.resample(y, orig_sr=float(orig_sr), target_sr=float(sr), res_type="soxr_hq")
@@ -318,20 +321,21 @@ def lsf(frames, *, order=12, preemph=0.97, window="hamming"):
     return lpc_to_lsf(lpc(frames, order=order, preemph=preemph, window=window)).astype(np.float32)
 
 
-def formant_candidates(a, sr, *, fmin=90.0, max_bandwidth=600.0):
+def formant_candidates(a, sr, *, fmin=90.0, fmax=5500.0, max_bandwidth=600.0):
     """Resonances of LPC polynomials: the roots of ``A`` in the upper half plane.
 
     Returns
     -------
     freqs, bws : np.ndarray [shape=(T, p)]  Hz, sorted by frequency per row; ``nan`` where a
-        root is not a formant candidate (real root, below ``fmin``, within 50 Hz of Nyquist, or
-        bandwidth ``-sr / pi * ln|z|`` above ``max_bandwidth``).
+        root is not a formant candidate (real root, below ``fmin``, above ``fmax`` (the formant
+        ceiling, 5500 Hz as Praat uses) or within 50 Hz of Nyquist, or bandwidth
+        ``-sr / pi * ln|z|`` above ``max_bandwidth``).
     """
     a = np.atleast_2d(np.asarray(a, dtype=np.float64))
     r = _roots(a)
     f = np.angle(r) * sr / (2 * np.pi)
     bw = -np.log(np.maximum(np.abs(r), 1e-12)) * sr / np.pi
-    ok = (r.imag > 0) & (f >= fmin) & (f <= sr / 2 - 50) & (bw <= max_bandwidth)
+    ok = (r.imag > 0) & (f >= fmin) & (f <= min(fmax, sr / 2 - 50)) & (bw <= max_bandwidth)
     f = np.where(ok, f, np.nan)
     bw = np.where(ok, bw, np.nan)
     order = np.argsort(np.where(ok, f, np.inf), axis=1)
@@ -343,8 +347,9 @@ def track_formants(freqs, bws, *, n_formants=4, state=None, smooth=0.3):
 
     Per frame, the order-preserving choice of ``n_formants`` candidates that minimises
     ``sum_k |log(f_k / prev_k)| + smooth * |log(f_k / nominal_k)|`` (``prev`` is the previous
-    frame's tracked formants, ``nominal`` a neutral tract: 500, 1500, 2500, ... Hz); slots left
-    without a candidate hold their previous value. Causal: frame t depends on frames <= t only,
+    frame's tracked formants, ``nominal`` a neutral tract: 500, 1500, 2500, ... Hz). A frame
+    with fewer candidates than slots takes them as the lowest formants and holds the rest at
+    their previous values (kept increasing). Causal: frame t depends on frames <= t only,
     so a stream tracked packet by packet (passing ``state`` on) equals the whole clip at once.
 
     Parameters
@@ -377,13 +382,11 @@ def track_formants(freqs, bws, *, n_formants=4, state=None, smooth=0.3):
             cost = (np.abs(lf - log_prev).sum(1) + smooth * np.abs(lf - log_nominal).sum(1))
             pick = combos[np.argmin(cost)]
             new_f, new_b = f[pick], b[pick]
-        else:
+        else:  # fewer resonances than slots: they are the lowest formants; the rest hold
             new_f, new_b = prev_f.copy(), prev_b.copy()
-            if len(f):  # place the few candidates in the nearest free slots, in order
-                combos = _combinations(n_formants, len(f))
-                cost = np.abs(np.log(f)[None, :] - log_prev[combos]).sum(1)
-                slots = combos[np.argmin(cost)]
-                new_f[slots], new_b[slots] = f, b
+            new_f[:len(f)], new_b[:len(f)] = f, b
+            for k in range(len(f), n_formants):  # keep the held ones above, in order
+                new_f[k] = max(new_f[k], new_f[k - 1] * 1.05) if k else new_f[k]
         out[t, :n_formants], out[t, n_formants:] = new_f, new_b
         prev_f, prev_b = new_f, new_b
     return out, (prev_f.copy(), prev_b.copy())
