@@ -416,11 +416,15 @@ class Retargeting:
         aligned = a * s0_s @ rot.T + shift
         area_t, area_s = _signed_areas(s0_t, tri), _signed_areas(aligned, tri)
         flipped = np.flatnonzero(np.sign(area_t) != np.sign(area_s))
-        if len(flipped):
+        # Delaunay of a face has slivers (along the brows, the jaw) that may fold on another
+        # person's mean without harm to the warp; a fold over more than 5% of the face is no
+        # common triangulation.
+        folded = float(np.abs(area_t[flipped]).sum() / max(np.abs(area_t).sum(), 1e-12))
+        if folded > 0.05:
             raise InputError(
                 f"Retargeting: models {sname!r} and {tname!r} have no common triangulation: "
-                f"{len(flipped)} of {tname!r}'s triangles fold over on {sname!r}'s mean shape "
-                f"(first: {tri[flipped[0]].tolist()})")
+                f"{len(flipped)} of {tname!r}'s triangles ({folded:.0%} of the face) fold over on "
+                f"{sname!r}'s mean shape (first: {tri[flipped[0]].tolist()})")
         S_s = np.asarray(source.shape_modes, float)
         S_t = np.asarray(target.shape_modes, float)
         n_pts = len(s0_s)
@@ -488,6 +492,7 @@ class Retargeting:
             "app_captured_variance": weighted(app_captured, sd_as),
             "shape_scale": shape_scale.tolist(), "app_scale": app_scale.tolist(),
             "alignment": self.alignment_, "scaling": self.scaling,
+            "folded_triangles": len(flipped), "folded_area": folded,
         }
         return self
 
