@@ -1,0 +1,1 @@
+"""An example facegraph plugin package (see README.md)."""
