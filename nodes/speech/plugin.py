@@ -10,6 +10,8 @@ def facegraph_register_types(types):
     register_face_types(types)
     from facegraph.nodes.speech.nodes_network import register_types as _network_types
     _network_types(types)
+    from facegraph.nodes.speech.nodes_linear import register_types as _linear_types
+    _linear_types(types)
 
 
 @hookimpl

@@ -1,0 +1,170 @@
+"""Nodes of the linear voice-to-face map (thin adapters over ``linear.py``).
+
+``speech.train_linear``: a tracked corpus -> a :class:`LinearVoiceMap` (value, cached as a model
+folder). ``speech.map_linear``: a ``Features`` stream + the map -> an ``AAMParams`` stream behind
+the model's default similarity, so ``aam.render`` can draw it. The mapping node declares
+``(context, context)`` frames of context per instance (its ``context`` parameter, at least the
+model's), so the streaming scheduler delays it by exactly that many frames.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from facegraph.nodes.audio.features import KINDS
+from facegraph.nodes.common import split_clips
+from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
+
+from .common import corpus_features, full_params, stack_context_valid
+from .linear import MAX_CONTEXT, LinearVoiceMap, train_linear_map
+
+DEFAULT_CONTEXT = 2
+
+
+def save_linear(model, folder):
+    """Codec of the ``LinearVoiceMap`` port type: the model folder."""
+    model.save(folder)
+
+
+def load_linear(folder):
+    return LinearVoiceMap.load(folder)
+
+
+def register_types(types):
+    """Register ``LinearVoiceMap`` (called from the speech plugin's type hook)."""
+    types.add("LinearVoiceMap", parent="Model",
+              doc="the CCA-linear audio-to-AAM map (speech.train_linear)",
+              save=save_linear, load=load_linear)
+
+
+def feature_options(kind, *, n_mfcc=13, order=12, deltas=False):
+    """The feature options a speech-map node passes to ``clip_features`` for ``kind``."""
+    if kind == "mfcc":
+        return {"n_mfcc": int(n_mfcc), **({"deltas": True} if deltas else {})}
+    if kind in ("lpc", "lsf", "formants"):
+        return {"order": int(order)}
+    return {}
+
+
+class TrainLinear(Node):
+    """Fit the CCA-linear voice map (Eqs. 6-8: CCA projection of the audio features, then
+    least squares to the AAM shape and appearance parameters) on the training clips of a
+    tracked corpus."""
+
+    type_name = "speech.train_linear"
+    version = "1"
+    inputs = {
+        "corpus": value("Corpus", "the clips with their audio (io.read_corpus)"),
+        "tracks": value("CorpusTracks", "AAM tracks of the clips: clip -> {params, converged}"),
+        "model": value("AAMModel", "the AAM the tracks are in (layout, default similarity)",
+                       optional=True),
+    }
+    outputs = {"linear": value("LinearVoiceMap", "the fitted map (a model folder)")}
+    params = {
+        "feature": Param(str, "mfcc", choices=KINDS, doc="audio feature set"),
+        "n_mfcc": Param(int, 13, range=(2, 64), doc="MFCC coefficients (feature mfcc)"),
+        "deltas": Param(bool, False, doc="append MFCC deltas (feature mfcc)"),
+        "order": Param(int, 12, range=(2, 48), doc="LPC order (features lpc, lsf, formants)"),
+        "n_components": Param(int, None, range=(1, None),
+                              doc="canonical factors kept (default: all)"),
+        "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
+                         doc="frames of audio context stacked on each side"),
+        "reg": Param(float, 1e-3, range=(0.0, 10.0), doc="CCA ridge, fraction of mean variance"),
+        "clips": Param(str, "train", choices=("train", "all"),
+                       doc="train: the training clips of split_clips (held-out never used)"),
+        "n_clips": Param(int, None, range=(2, None), doc="only the first n training clips"),
+        "out": Param("outpath", None, doc="also write the model folder here"),
+    }
+
+    def setup(self, values):
+        corpus, tracks, aam = values.get("corpus"), values.get("tracks"), values.get("model")
+        for name, v in (("corpus", corpus), ("tracks", tracks)):
+            if v is None:
+                raise InputError(f"{self.ctx.node_id}: input {name!r} is not connected")
+        p = self.p
+        names = sorted(set(tracks) & set(corpus.names()))
+        clips = split_clips(names)[0] if p["clips"] == "train" else names
+        if p["n_clips"]:
+            clips = clips[:p["n_clips"]]
+        if len(clips) < 1:
+            raise InputError(f"{self.ctx.node_id}: no tracked clip to train on (corpus and "
+                             f"tracks share {len(names)})")
+        options = feature_options(p["feature"], n_mfcc=p["n_mfcc"], order=p["order"],
+                                  deltas=p["deltas"])
+        feats = corpus_features(
+            corpus, p["feature"], clips=clips,
+            n_frames={c: len(tracks[c]["params"]) for c in clips},
+            cache_dir=self.ctx.cache_dir or None, options=options,
+            progress=lambda d, t: self.ctx.progress(d, t, "audio features"))
+        try:
+            self.model = train_linear_map(
+                feats, tracks, clips, feature=p["feature"], feature_options=options,
+                n_components=p["n_components"], context=p["context"], reg=p["reg"], aam=aam)
+        except InputError as exc:
+            raise InputError(f"{self.ctx.node_id}: {exc}") from None
+        if p["out"]:
+            self.model.save(Path(p["out"]))
+
+    def finish(self):
+        return {"linear": self.model}
+
+
+class MapLinear(Node):
+    """Map audio features to AAM parameters with the CCA-linear map, frame by frame (output:
+    the model's default similarity, then the predicted shape and appearance parameters)."""
+
+    type_name = "speech.map_linear"
+    version = "1"
+    inputs = {
+        "features": Port("Features", doc="float32 (T, D) audio features, one row per video frame"),
+        "linear": value("LinearVoiceMap", "the fitted map (speech.train_linear)"),
+    }
+    outputs = {"params": Port("AAMParams", doc="(T, 4 + n_shape + n_app): default similarity, "
+                                               "predicted p and lambda")}
+    params = {
+        "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
+                         doc="frames of context on each side: at least the model's"),
+    }
+    context = (DEFAULT_CONTEXT, DEFAULT_CONTEXT)
+
+    def __init__(self, params=None, ctx=None):
+        super().__init__(params, ctx)
+        c = int(self.p["context"])
+        self.context = (c, c)  # per instance: the scheduler pads and delays by exactly this
+
+    def setup(self, values):
+        model = values.get("linear")
+        if model is None:
+            raise InputError(f"{self.ctx.node_id}: input 'linear' is not connected")
+        b, a = model.context_
+        if b > self.context[0] or a > self.context[1]:
+            raise InputError(f"{self.ctx.node_id}: the map needs context {model.context_} but "
+                             f"the node declares {self.context}; set context >= {max(a, b)}")
+        sim = model.meta_.get("default_similarity")
+        if sim is None:
+            raise InputError(f"{self.ctx.node_id}: the map has no default similarity")
+        self.model, self.similarity = model, np.asarray(sim, float)
+
+    def process(self, chunks):
+        c = chunks["features"]
+        kind = c.meta.get("kind")
+        if kind and kind != self.model.feature:
+            raise InputError(f"{self.ctx.node_id}: features are {kind!r} but the map was "
+                             f"trained on {self.model.feature!r}")
+        X = np.asarray(c.data, dtype=np.float64)
+        pb, pa = c.pad
+        b, a = self.model.context_
+        # keep exactly the model's context around the output frames
+        X = X[pb - b:len(X) - (pa - a)]
+        core = c.core
+        try:
+            Y = self.model.predict(stack_context_valid(X, b, a))
+        except InputError as exc:
+            raise InputError(f"{self.ctx.node_id}: {exc}") from None
+        m = self.model.meta_
+        meta = {"n_shape": m.get("n_shape"), "n_app": m.get("n_app"),
+                "frame_size": m.get("frame_size"), "fps": c.meta.get("fps"),
+                "period_us": c.meta.get("period_us"), "source": c.meta.get("source", "")}
+        return {"params": Chunk(full_params(Y, self.similarity), core.t_us, meta)}
