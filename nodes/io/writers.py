@@ -93,8 +93,13 @@ class Mp4Writer:
 
     def __init__(self, path, fps=25.0, audio=None, *, audio_sr=None, audio_channels=None,
                  crf=18, preset="veryfast"):
-        if not (isinstance(fps, (int, float)) and fps > 0 and np.isfinite(fps)):
-            raise InputError(f"{path}: fps must be a positive number, got {fps!r}")
+        given = fps
+        try:
+            fps = float(fps)
+        except (TypeError, ValueError):
+            fps = float("nan")
+        if not (fps > 0 and np.isfinite(fps)):
+            raise InputError(f"{path}: fps must be a positive number, got {given!r}")
         self.path = Path(path)
         self.fps = float(fps)
         self.crf, self.preset = int(crf), str(preset)
