@@ -84,8 +84,9 @@ class Smooth(Node):
         x = chunks["x"]
         b, a = x.pad
         k = b + a + 1
-        c = np.cumsum(np.concatenate([np.zeros((1,) + x.data.shape[1:]), x.data]), axis=0)
-        avg = (c[k:] - c[:-k]) / k
+        # each window summed on its own (not a running cumsum), so the rounding of an output
+        # does not depend on how long the chunk is
+        avg = np.lib.stride_tricks.sliding_window_view(x.data, k, axis=0).mean(axis=-1)
         return {"y": Chunk(avg, x.t_us[b:len(x) - a], x.meta)}
 
 

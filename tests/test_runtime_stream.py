@@ -1,0 +1,187 @@
+"""Streaming scheduler: same numbers as batch, paced sources and drops, errors, stopping."""
+
+from __future__ import annotations
+
+import _thread
+import threading
+import time
+
+import numpy as np
+import pytest
+
+import runtime_testnodes
+from runtime_testnodes import CALLS
+from facegraph.runtime import NodeError, load_environment
+from facegraph.runtime.batch import BatchScheduler
+from facegraph.runtime.events import NullEvents
+from facegraph.runtime.graphfile import load_graph_doc
+from facegraph.runtime.stream import StreamScheduler
+from facegraph.runtime.validate import build_graph
+
+
+@pytest.fixture(scope="module")
+def env():
+    return load_environment(extra_plugins=[("testnodes", runtime_testnodes)],
+                            use_entry_points=False)
+
+
+@pytest.fixture(autouse=True)
+def no_threads_left():
+    yield
+    deadline = time.time() + 2
+    while time.time() < deadline:
+        left = [t.name for t in threading.enumerate() if t.name.startswith("facegraph:")]
+        if not left:
+            return
+        time.sleep(0.05)
+    pytest.fail(f"threads left running: {left}")
+
+
+def graph(env, nodes, **top):
+    return build_graph(load_graph_doc({"facegraph": 1, "nodes": nodes, **top}), env)
+
+
+def stream(env, g, tmp_path, **kw):
+    ev = NullEvents()
+    sched = StreamScheduler(env, events=ev, cache_dir=tmp_path / "cache", **kw)
+    return sched.run(g), ev
+
+
+JOIN = {
+    "src": {"type": "test.counter", "params": {"n": 9}},
+    "src2": {"type": "test.counter", "params": {"n": 9, "start": 10}},
+    "c": {"type": "test.const", "params": {"value": 0.5}},
+    "off": {"type": "test.offset", "in": {"x": "src.x", "offset": "c.value"}},
+    "add": {"type": "test.add", "in": {"a": "off.y", "b": "src2.x"}},
+    "sm": {"type": "test.smooth", "in": {"x": "add.y"}},
+    "sm2": {"type": "test.smooth", "in": {"x": "sm.y"}},
+    "col": {"type": "test.collect", "in": {"x": "sm2.y"}},
+}
+
+
+@pytest.mark.parametrize("n", [1, 2, 9])
+def test_stream_equals_batch_with_context_and_joins(env, tmp_path, n):
+    nodes = {k: dict(v) for k, v in JOIN.items()}
+    nodes["src"] = {"type": "test.counter", "params": {"n": n}}
+    nodes["src2"] = {"type": "test.counter", "params": {"n": n, "start": 10}}
+    g = graph(env, nodes)
+    b = BatchScheduler(env, use_cache=False).run(g)
+    s, ev = stream(env, g, tmp_path, use_cache=False)
+    xb, xs = b.values[("col", "data")], s.values[("col", "data")]
+    assert xs["x"].shape == (n, 1)
+    np.testing.assert_array_equal(xb["x"], xs["x"])
+    np.testing.assert_array_equal(xb["t_us"], xs["t_us"])
+    assert s.stats["add"]["packets"] == n and s.stats["col"]["packets"] == n
+    assert ev.count("node_done") == len(nodes)
+
+
+def test_paced_source_drops_about_half_with_bounded_latency(env, tmp_path):
+    g = graph(env, {"src": {"type": "test.counter", "params": {"n": 40, "paced": True}},
+                    "slow": {"type": "test.slow", "in": {"x": "src.x"}, "params": {"ms": 60}},
+                    "col": {"type": "test.collect", "in": {"x": "slow.y"}}})
+    t0 = time.perf_counter()
+    res, ev = stream(env, g, tmp_path)
+    wall = time.perf_counter() - t0
+    st = res.stats
+    assert 1.5 < wall < 2.6  # 40 packets at 25 fps: real time, not as fast as possible
+    frac = st["src"]["drops"] / 40
+    assert 0.35 <= frac <= 0.6, st["src"]
+    assert ev.count("drop", node="src") == st["src"]["drops"]
+    assert st["src"]["packets"] + st["src"]["drops"] == 40
+    assert st["col"]["packets"] == st["src"]["packets"]
+    assert st["col"]["latency_p95_ms"] < 120  # one 60 ms packet in flight, never a backlog
+    t = res.values[("col", "data")]["t_us"]
+    assert np.all(np.diff(t) > 0)
+
+
+def test_free_running_source_has_no_drops(env, tmp_path):
+    g = graph(env, {"src": {"type": "test.counter", "params": {"n": 200}},
+                    "slow": {"type": "test.slow", "in": {"x": "src.x"}, "params": {"ms": 1}},
+                    "col": {"type": "test.collect", "in": {"x": "slow.y"}}})
+    res, _ = stream(env, g, tmp_path, queue_size=2)  # back-pressure, not drops
+    assert res.stats["src"]["drops"] == 0 and res.values[("col", "data")]["x"].shape == (200, 1)
+
+
+def failing(on_error):
+    return {"src": {"type": "test.counter", "params": {"n": 6}},
+            "f": {"type": "test.fail", "in": {"x": "src.x"}, "params": {"at_us": 80000},
+                  "on_error": on_error},
+            "col": {"type": "test.collect", "in": {"x": "f.y"}}}
+
+
+def test_node_raising_mid_stream_fails_the_run(env, tmp_path):
+    with pytest.raises(NodeError) as e:
+        stream(env, graph(env, failing("fail")), tmp_path)
+    assert e.value.node_id == "f" and e.value.t_us == 80000
+    assert "node 'f' (test.fail) at packet t=80000 us" in str(e.value)
+
+
+def test_node_raising_mid_stream_skips_the_packet(env, tmp_path):
+    res, ev = stream(env, graph(env, failing("skip")), tmp_path)
+    t = res.values[("col", "data")]["t_us"]
+    assert list(t) == [0, 40000, 120000, 160000, 200000]
+    assert res.stats["f"]["errors"] == 1
+    errs = [r for r in ev.log if r["event"] == "error"]
+    assert len(errs) == 1 and errs[0]["skipped"] and errs[0]["t_us"] == 80000
+
+
+def test_full_queue_whose_consumer_finished_does_not_hang(env, tmp_path):
+    # 'add' can produce nothing after its short input ends; the long source then faces a full
+    # inbox whose consumer has finished: it must discard instead of blocking forever
+    g = graph(env, {"short": {"type": "test.counter", "params": {"n": 3}},
+                    "long": {"type": "test.counter", "params": {"n": 5000}},
+                    "add": {"type": "test.add", "in": {"a": "short.x", "b": "long.x"}},
+                    "col": {"type": "test.collect", "in": {"x": "add.y"}}})
+    t0 = time.perf_counter()
+    res, _ = stream(env, g, tmp_path, queue_size=1)
+    assert time.perf_counter() - t0 < 5
+    assert res.values[("col", "data")]["x"].ravel().tolist() == [10.0 * 0 + 0, 2.0, 4.0]
+
+
+def test_stop_request_drains_cleanly(env, tmp_path):
+    g = graph(env, {"src": {"type": "test.counter", "params": {"n": 10000, "paced": True}},
+                    "col": {"type": "test.collect", "in": {"x": "src.x"}}})
+    sched = StreamScheduler(env, events=NullEvents(), cache_dir=tmp_path / "cache")
+    threading.Timer(0.3, sched.stop).start()
+    t0 = time.perf_counter()
+    res = sched.run(g)
+    assert time.perf_counter() - t0 < 1.5 and res.interrupted
+    n = len(res.values[("col", "data")]["t_us"])  # finish() ran: the collected packets are there
+    assert 4 <= n <= 12
+
+
+def test_ctrl_c_stops_the_run(env, tmp_path):
+    g = graph(env, {"src": {"type": "test.counter", "params": {"n": 10000, "paced": True}},
+                    "slow": {"type": "test.slow", "in": {"x": "src.x"}, "params": {"ms": 5}},
+                    "col": {"type": "test.collect", "in": {"x": "slow.y"}}})
+    threading.Timer(0.3, _thread.interrupt_main).start()
+    t0 = time.perf_counter()
+    res, ev = stream(env, g, tmp_path)
+    assert time.perf_counter() - t0 < 1.5 and res.interrupted
+    assert any("interrupted" in r.get("message", "") for r in ev.log if r["event"] == "warning")
+
+
+def test_values_first_from_the_cache(env, tmp_path):
+    nodes = {"train_src": {"type": "test.counter", "params": {"n": 4}},
+             "train": {"type": "test.sum", "in": {"x": "train_src.x"}},  # total 6
+             "live": {"type": "test.counter", "params": {"n": 3}},
+             "off": {"type": "test.offset", "in": {"x": "live.x", "offset": "train.total"}},
+             "col": {"type": "test.collect", "in": {"x": "off.y"}}}
+    g = graph(env, nodes, mode="stream")
+    value_phase, live = StreamScheduler.partition(g)
+    assert value_phase == {"train_src", "train"} and live == ["live", "off", "col"]
+    res, _ = stream(env, g, tmp_path)
+    assert res.values[("col", "data")]["x"].ravel().tolist() == [6.0, 7.0, 8.0]
+    CALLS.clear()
+    res2, _ = stream(env, g, tmp_path)
+    assert CALLS["test.sum"] == 0 and "train" in res2.cached
+    assert res2.values[("col", "data")]["x"].ravel().tolist() == [6.0, 7.0, 8.0]
+
+
+def test_setup_error_names_node_and_closes(env, tmp_path):
+    g = graph(env, {"src": {"type": "test.counter", "params": {"n": 3}},
+                    "c": {"type": "test.const", "params": {"value": "not a number"}},
+                    "off": {"type": "test.offset", "in": {"x": "src.x", "offset": "c.value"}},
+                    "col": {"type": "test.collect", "in": {"x": "off.y"}}})
+    with pytest.raises(NodeError, match="node 'off' .*could not convert string"):
+        stream(env, g, tmp_path)
