@@ -29,6 +29,10 @@ FRAME_S = 0.01      # pocketsphinx frame period
 GRID_UNIT_S = 1.0 / 25000.0   # GRID .align time unit
 # logistic calibration of the per-frame log-likelihood ratio (see the module docstring)
 CONF_CENTER, CONF_SCALE = -12.0, 2.5
+# the fraction of loud frames inside pauses an alignment may have before its score drops,
+# reaching 0 at OK + SPAN (GRID s1, 15 clips: correct transcripts 0.00-0.12, the last two
+# words missing 0.03-0.50, the first word missing 0.04-0.23: a heuristic, not a guarantee)
+SIL_SPEECH_OK, SIL_SPEECH_SPAN = 0.12, 0.2
 _LOG_BASE = math.log(1.0001)
 _LOCK = threading.Lock()
 
@@ -136,7 +140,32 @@ class Aligner:
                 score = 1.0 / (1.0 + math.exp(-(llr - CONF_CENTER) / CONF_SCALE))
             else:
                 llr, score = float("nan"), 1.0
-        return _alignment_to_track(alignment, words, score, llr, added)
+        track = _alignment_to_track(alignment, words, score, llr, added)
+        # speech the alignment calls silence (a transcript missing words pushes them into the
+        # final <sil>, which the acoustic ratio alone does not catch)
+        frac = speech_in_pauses(pcm, track)
+        track["speech_in_pauses"] = frac
+        track["score"] = float(track["score"] * (1.0 - np.clip((frac - SIL_SPEECH_OK)
+                                                              / SIL_SPEECH_SPAN, 0.0, 1.0)))
+        return track
+
+
+def speech_in_pauses(pcm, track):
+    """Fraction of the loud 10 ms frames of ``pcm`` (16 kHz int16 bytes) that ``track`` puts
+    inside SIL/SP. Loud: log energy above the midpoint of its 10th and 90th percentiles."""
+    y = np.frombuffer(pcm, dtype=np.int16).astype(np.float64)
+    hop = int(SR * FRAME_S)
+    n = len(y) // hop
+    if n == 0:
+        return 0.0
+    e = np.log10((y[:n * hop].reshape(n, hop) ** 2).mean(axis=1) + 1.0)
+    lo, hi = np.percentile(e, [10, 90])
+    loud = e > lo + 0.5 * (hi - lo)
+    in_pause = np.zeros(n, bool)
+    for p, a, b in zip(track["phone"], track["start_s"], track["end_s"]):
+        if p in PAUSES:
+            in_pause[int(round(a / FRAME_S)):int(round(b / FRAME_S))] = True
+    return float((loud & in_pause).sum() / max(loud.sum(), 1))
 
 
 def _seg_loglik(decoder):
@@ -201,42 +230,60 @@ def grid_clips(root):
                   if (root / "video" / f"{p.stem}.mpg").exists())
 
 
-def align_corpus(root, clips=None, *, confidence=False, progress=None, min_score=0.05):
+def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progress=None,
+                 min_score=0.05):
     """Forced-align GRID clips to their ``.align`` transcripts.
 
     Parameters
     ----------
-    root : path
+    root : path, optional
         A GRID speaker folder (``video/<clip>.mpg``, ``align/<clip>.align``).
     clips : list of str, optional
         Clip names (default: all).
+    corpus : Corpus, optional
+        Instead of ``root``: clips with ``video`` and ``align`` paths (``io.read_corpus``).
     confidence : bool
         Compute the likelihood-ratio score (slower); else 1 for every clip that aligns.
     progress : callable, optional
         ``progress(done, total)``.
+    min_score : float
+        Clips scoring lower are listed in ``failed`` instead of ``clips``.
 
     Returns
     -------
     dict
         JSON-able: ``{"clips": {clip: PhoneTrack}, "grid_words": {clip: [[start_s, end_s,
-        word], ...]}, "failed": [clip, ...], "phone_set": "arpabet-nostress"}``.
+        word], ...]}, "scores": {clip: score}, "failed": [clip, ...],
+        "phone_set": "arpabet-nostress"}``.
     """
     from facegraph.nodes.io.media import read_audio
-    root = Path(root)
-    names = grid_clips(root) if clips is None else list(clips)
+    if corpus is not None:
+        items = [(c.name, Path(c.video), Path(c.align) if c.align else None)
+                 for c in corpus.clips if clips is None or c.name in set(clips)]
+    else:
+        if root is None:
+            raise InputError("text.align_corpus: give a corpus folder or a Corpus value")
+        root = Path(root)
+        names = grid_clips(root) if clips is None else list(clips)
+        items = [(n, root / "video" / f"{n}.mpg", root / "align" / f"{n}.align") for n in names]
     aligner = Aligner(confidence=confidence)
-    out = {"clips": {}, "grid_words": {}, "failed": [], "phone_set": "arpabet-nostress"}
-    for i, name in enumerate(names):
-        rows = read_grid_align(root / "align" / f"{name}.align")
-        wav = read_audio(root / "video" / f"{name}.mpg")
+    out = {"clips": {}, "grid_words": {}, "scores": {}, "failed": [],
+           "phone_set": "arpabet-nostress"}
+    for i, (name, video, align_path) in enumerate(items):
+        if align_path is None or not align_path.exists():
+            out["failed"].append(name)
+            continue
+        rows = read_grid_align(align_path)
+        wav = read_audio(video)
         track = aligner.align(wav.mono(), wav.sr, grid_transcript(rows), source=name)
         out["grid_words"][name] = [[a, b, w] for a, b, w in rows if w not in ("sil", "sp")]
+        out["scores"][name] = track["score"]
         if track["ok"] and track["score"] >= min_score:
             out["clips"][name] = track
         else:
             out["failed"].append(name)
         if progress is not None:
-            progress(i + 1, len(names))
+            progress(i + 1, len(items))
     return out
 
 

@@ -1,0 +1,332 @@
+"""The text family's nodes: thin adapters over :mod:`.espeak`, :mod:`.align`, :mod:`.unitsel`
+and :mod:`.export`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from facegraph.nodes.common import split_clips
+from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
+from facegraph.runtime.paths import resolve_input_path
+
+from . import align as A
+from . import espeak as E
+from . import export as X
+from .unitsel import UnitIndex
+
+
+def _path(node, name):
+    v = node.p[name]
+    return None if v in (None, "") else resolve_input_path(str(v), None,
+                                                           node.ctx.data_root or None)
+
+
+def _progress(node, what):
+    return lambda done, total: node.ctx.progress(done, total, what)
+
+
+class Speak(Node):
+    """Text to speech with phone timings (espeak-ng): 22.05 kHz audio and its ARPAbet phones.
+    Numbers, symbols and unknown words go through espeak-ng's rules; long text is spoken in
+    pieces with progress."""
+
+    type_name = "text.speak"
+    version = "1"
+    outputs = {
+        "phones": value("PhoneTrack", "phones with start_s/end_s (s), words, ARPAbet no stress"),
+        "audio": value("Audio", "the speech, float32 (n, 1) at 22050 Hz"),
+    }
+    params = {
+        "text": Param(str, doc="what to say"),
+        "voice": Param(str, "en-us", doc="espeak-ng voice"),
+        "rate": Param(int, 175, range=(80, 450), doc="speaking rate, words per minute"),
+        "pitch": Param(int, 50, range=(0, 99), doc="voice pitch"),
+    }
+
+    def finish(self):
+        audio, phones = E.synthesize(self.p["text"], voice=self.p["voice"], rate=self.p["rate"],
+                                     pitch=self.p["pitch"], progress=_progress(self, "speak"))
+        if phones.get("unknown_espeak"):
+            self.ctx.warn(f"espeak phonemes not in the table (spoken as AH): "
+                          f"{phones['unknown_espeak']}")
+        return {"phones": phones, "audio": audio}
+
+
+class Align(Node):
+    """Forced alignment of a recording to its transcript (pocketsphinx), for lip-syncing a
+    user's own voice. A transcript that does not fit scores low (and fails below min_score)
+    instead of getting invented timings."""
+
+    type_name = "text.align"
+    version = "1"
+    inputs = {"audio": value("Audio", "the recording (any rate, mixed to mono)")}
+    outputs = {
+        "phones": value("PhoneTrack", "aligned phones; score 0..1, ok"),
+        "report": value("Json", "score, llr_per_frame, words added from espeak-ng"),
+    }
+    params = {
+        "transcript": Param(str, None, doc="the words spoken"),
+        "transcript_path": Param("path", None, doc="a text file with the words (instead)"),
+        "min_score": Param(float, 0.2, range=(0.0, 1.0),
+                           doc="fail when the alignment confidence is below this"),
+        "confidence": Param(bool, True, doc="score the fit against a free phone loop"),
+    }
+
+    def setup(self, values):
+        self.audio = values.get("audio")
+
+    def finish(self):
+        if self.audio is None:
+            raise InputError(f"{self.ctx.node_id}: connect the 'audio' input")
+        text = self.p["transcript"]
+        path = _path(self, "transcript_path")
+        if path is not None:
+            try:
+                text = path.read_text(encoding="utf-8")
+            except (OSError, UnicodeDecodeError) as exc:
+                raise InputError(f"{self.ctx.node_id}: cannot read transcript {path}: "
+                                 f"{exc}") from None
+        if not text or not text.strip():
+            raise InputError(f"{self.ctx.node_id}: give 'transcript' or 'transcript_path'")
+        track = A.Aligner(confidence=self.p["confidence"]).align(
+            self.audio.mono(), self.audio.sr, text, source=self.audio.source or "audio")
+        report = {k: track[k] for k in ("score", "ok", "llr_per_frame", "added_words")}
+        if not track["ok"] or track["score"] < self.p["min_score"]:
+            raise InputError(
+                f"{self.ctx.node_id}: the transcript does not match "
+                f"{self.audio.source or 'the recording'} (alignment score {track['score']:.2f}"
+                f" < min_score {self.p['min_score']}; no timings invented)")
+        return {"phones": track, "report": report}
+
+
+class AlignCorpus(Node):
+    """Phone-labelled corpus: forced alignment of each GRID clip's audio to its transcript,
+    word boundaries kept beside GRID's own for checking. JSON-able, so the runtime caches it."""
+
+    type_name = "text.align_corpus"
+    version = "1"
+    inputs = {"corpus": value("Corpus", "clips with video and .align (default: root)",
+                              optional=True)}
+    outputs = {"alignment": value("Json", "{clips: {clip: PhoneTrack}, grid_words, scores, "
+                                          "failed}")}
+    params = {
+        "root": Param("path", "data:grid_s1", doc="GRID speaker folder (when no corpus)"),
+        "clips": Param(list, None, doc="clip names (default: all)"),
+        "split": Param(str, "all", choices=("all", "train", "heldout"),
+                       doc="which part of split_clips"),
+        "count": Param(int, None, range=(1, None), doc="only the first N clips"),
+        "confidence": Param(bool, False, doc="score each clip (slower, about 3x)"),
+    }
+
+    def setup(self, values):
+        self.corpus = values.get("corpus")
+
+    def finish(self):
+        if self.corpus is not None:
+            names = self.corpus.names()
+        else:
+            names = A.grid_clips(_path(self, "root"))
+        if self.p["clips"]:
+            missing = sorted(set(self.p["clips"]) - set(names))
+            if missing:
+                raise InputError(f"{self.ctx.node_id}: clips not in the corpus: {missing[:5]}")
+            names = list(self.p["clips"])
+        train, held = split_clips(names)
+        names = {"all": sorted(names), "train": train, "heldout": held}[self.p["split"]]
+        if self.p["count"]:
+            names = names[:self.p["count"]]
+        out = A.align_corpus(_path(self, "root"), names, corpus=self.corpus,
+                             confidence=self.p["confidence"],
+                             progress=_progress(self, "align"))
+        if out["failed"]:
+            self.ctx.warn(f"{len(out['failed'])} clips did not align: {out['failed'][:5]}")
+        return {"alignment": out}
+
+
+class BuildUnits(Node):
+    """Unit-selection index over the phone instances of a tracked, aligned corpus (training
+    clips of split_clips by default), with the phones' visual similarity (DTW over context
+    trajectories), Table 1 and viseme clusters."""
+
+    type_name = "text.build_units"
+    version = "1"
+    inputs = {
+        "model": value("AAMModel", "the AAM the tracks belong to"),
+        "tracks": value("CorpusTracks", "{clip: {params, converged, ...}}"),
+        "alignment": value("Json", "text.align_corpus output"),
+    }
+    outputs = {
+        "units": value("UnitIndex", "the index (frames, instances, contexts, similarity)"),
+        "similarity": value("Json", "Table 1, visemes, the 0..1 similarity matrix"),
+    }
+    params = {
+        "split": Param(str, "train", choices=("all", "train"),
+                       doc="index the training clips only (held-out ones stay unseen)"),
+        "max_context": Param(int, 2, range=(0, 5), doc="context phones stored on each side"),
+        "n_app_features": Param(int, 5, range=(0, None),
+                                doc="appearance parameters in the similarity features"),
+        "n_visemes": Param(int, 12, range=(2, 41), doc="viseme clusters"),
+    }
+
+    def setup(self, values):
+        self.model, self.tracks, self.alignment = (values.get("model"), values.get("tracks"),
+                                                   values.get("alignment"))
+
+    def finish(self):
+        for k in ("model", "tracks", "alignment"):
+            if getattr(self, k) is None:
+                raise InputError(f"{self.ctx.node_id}: connect the {k!r} input")
+        aligned = self.alignment.get("clips", {}) if isinstance(self.alignment, dict) else {}
+        names = sorted(set(self.tracks) & set(aligned))
+        if self.p["split"] == "train":
+            names, _ = split_clips(names) if len(names) >= 10 else (names, [])
+        m = self.model
+        units = UnitIndex(max_context=self.p["max_context"],
+                          n_app_features=self.p["n_app_features"]).fit(
+            {c: np.asarray(self.tracks[c]["params"]) for c in names},
+            {c: aligned[c] for c in names}, n_shape=m.n_shape, shape_sd=m.shape_sd,
+            app_sd=m.app_sd, default_similarity=m.default_similarity,
+            converged={c: np.asarray(self.tracks[c]["converged"]) for c in names
+                       if "converged" in self.tracks[c]})
+        return {"units": units, "similarity": units.similarity_report(
+            n_visemes=self.p["n_visemes"])}
+
+
+class UnitSelect(Node):
+    """Phones -> AAM parameter trajectory at 25 Hz by unit selection: k instances in the most
+    visually similar contexts, time-warped, averaged, cross-faded across joins. Phones missing
+    from the index back off to the most similar present phone (reported)."""
+
+    type_name = "text.unit_select"
+    version = "1"
+    inputs = {
+        "phones": value("PhoneTrack", "target phones with times"),
+        "units": value("UnitIndex", "text.build_units output"),
+        "model": value("AAMModel", "for the frame size in the stream meta", optional=True),
+    }
+    outputs = {
+        "params": Port("AAMParams", doc="float64 (T, 4 + n_shape + n_app) at fps; the model's "
+                                        "default similarity"),
+        "report": value("Json", "back-offs, frames"),
+    }
+    params = {
+        "k": Param(int, 5, range=(1, 50), doc="instances averaged per phone"),
+        "context": Param(int, 1, range=(0, 5), doc="context phones compared on each side"),
+        "smoothing": Param(float, 0.06, range=(0.0, 1.0),
+                           doc="cross-fade half-width across joins, s"),
+        "duration_weight": Param(float, 0.5, range=(0.0, None),
+                                 doc="weight of duration mismatch in the selection cost"),
+        "piece_s": Param(float, 10.0, range=(0.5, None), doc="output chunk length, s"),
+    }
+
+    def setup(self, values):
+        self.phones, self.units, self.model = (values.get("phones"), values.get("units"),
+                                               values.get("model"))
+        self.report = {}
+
+    def generate(self):
+        if self.phones is None or self.units is None:
+            raise InputError(f"{self.ctx.node_id}: connect 'phones' and 'units'")
+        u = self.units
+        fps = u.fps
+        n = int(np.ceil(float(self.phones["end_s"][-1]) * fps)) if self.phones["phone"] else 0
+        if n == 0:
+            raise InputError(f"{self.ctx.node_id}: the phone track is empty")
+        step = max(1, int(round(self.p["piece_s"] * fps)))
+        meta = {"fps": fps, "n_shape": u.n_shape_, "n_app": u.n_app_}
+        if self.model is not None:
+            meta["frame_size"] = tuple(int(x) for x in self.model.frame_size)
+        backoff = {}
+        for f0 in range(0, n, step):
+            f1 = min(n, f0 + step)
+            params, rep = u.synthesize(self.phones, k=self.p["k"], context=self.p["context"],
+                                       smoothing=self.p["smoothing"],
+                                       duration_weight=self.p["duration_weight"],
+                                       frame_range=(f0, f1))
+            backoff.update(rep["backoff"])
+            self.ctx.progress(f1, n, "unit selection (frames)")
+            t_us = (np.arange(f0, f1) * (1e6 / fps)).round().astype(np.int64)
+            yield {"params": Chunk(params, t_us, dict(meta))}
+        if backoff:
+            self.ctx.warn("phones with no instance in the corpus, backed off: " + ", ".join(
+                f"{p}->{q}" for p, q in sorted(backoff.items())))
+        self.report = {"backoff": backoff, "n_frames": n, "fps": fps}
+
+    def finish(self):
+        return {"report": self.report}
+
+
+class ExportTimeline(Node):
+    """Phone and viseme timeline for animators: JSON (Rhubarb-style mouthCues plus phones) and
+    TSV (start<TAB>value), beside each other. Nothing is written when path is empty."""
+
+    type_name = "text.export_timeline"
+    version = "1"
+    inputs = {
+        "phones": value("PhoneTrack", "phones with times"),
+        "similarity": value("Json", "text.build_units similarity (for visemes='data')",
+                            optional=True),
+    }
+    outputs = {"paths": value("Json", "files written")}
+    params = {
+        "path": Param("outpath", None, doc="<stem>.json; .tsv and .phones.tsv go beside it"),
+        "visemes": Param(str, "rhubarb", choices=("rhubarb", "data"),
+                         doc="Rhubarb's A-H/X shapes, or the learned clusters"),
+        "sound": Param(str, "", doc="sound file named in the metadata"),
+    }
+
+    def setup(self, values):
+        self.phones, self.sim = values.get("phones"), values.get("similarity")
+
+    def finish(self):
+        if not self.p["path"]:
+            return {"paths": []}
+        if self.phones is None:
+            raise InputError(f"{self.ctx.node_id}: connect 'phones'")
+        groups = self.sim.get("visemes") if isinstance(self.sim, dict) else None
+        tl = X.timeline(self.phones, visemes=self.p["visemes"], groups=groups,
+                        source=self.p["sound"])
+        return {"paths": X.write_timeline(Path(self.p["path"]).expanduser(), tl)}
+
+
+class TrackOut(Node):
+    """Write the face track of a synthesised parameter stream (the NPZ of io.write_track:
+    landmarks (T, 68, 2) in 0-based pixels of the output frame, params, timestamps_us) when
+    path is given; nothing otherwise."""
+
+    type_name = "text.track_out"
+    version = "1"
+    inputs = {
+        "params": Port("AAMParams", doc="float (T, n_params)"),
+        "model": value("AAMModel", "the model that places the landmarks"),
+    }
+    outputs = {"path": value("Json", "the file written, or null")}
+    params = {"path": Param("outpath", None, doc="track .npz (empty: write nothing)")}
+    stateful = True
+
+    def setup(self, values):
+        self.model = values.get("model")
+        self.parts, self.times = [], []
+
+    def process(self, chunks):
+        c = chunks["params"]
+        if self.p["path"]:
+            self.parts.append(np.asarray(c.data))
+            self.times.append(c.t_us)
+        return {}
+
+    def finish(self):
+        if not self.p["path"] or not self.parts:
+            return {"path": None}
+        from facegraph.nodes.io.writers import write_track
+        params = np.concatenate(self.parts)
+        track = {"params": params, "landmarks": self.model.landmarks(params),
+                 "timestamps_us": np.concatenate(self.times),
+                 "converged": np.ones(len(params), bool),
+                 "frame_size": np.asarray(self.model.frame_size, np.int64)}
+        path = Path(self.p["path"]).expanduser()
+        write_track(path, track)
+        return {"path": str(path)}
+
