@@ -99,6 +99,9 @@ class RetargetMap(Node):
                                doc="source frame index taken as the neutral face (-1: the "
                                    "retargeting's neutral)"),
         "gain": Param(float, None, range=(0, 10), doc="override the retargeting's gain"),
+        "track": Param("outpath", None, doc="also write the target track here (NPZ as "
+                                            "io.write_track: landmarks in the target frame, "
+                                            "params, timestamps_us, converged)"),
     }
 
     def setup(self, values):
@@ -115,6 +118,9 @@ class RetargetMap(Node):
         self.neutral = None
         self.seen = 0
         self.held = 0
+        self.parts = []
+        if self.p["track"] and self.target is None:
+            raise InputError(f"{self.ctx.node_id}: track needs the target input (landmarks)")
 
     def process(self, chunks):
         c = chunks["params"]
@@ -153,10 +159,18 @@ class RetargetMap(Node):
             meta["frame_size"] = tuple(self.target.frame_size)
             result["landmarks"] = Chunk(self.target.landmarks(out), c.t_us, dict(meta))
         result["params"] = Chunk(out, c.t_us, meta)
+        if self.p["track"]:
+            self.parts.append((out, result["landmarks"].data, c.t_us, ok))
         return result
 
     def finish(self):
         if self.held:
             self.ctx.warn(f"{self.held} of {self.seen} source frames did not converge; "
                           f"the last good target frame was held")
+        if self.p["track"] and self.parts:
+            from facegraph.nodes.io.writers import write_track
+            params, lms, t_us, ok = (np.concatenate(x) for x in zip(*self.parts))
+            write_track(self.p["track"], {
+                "params": params, "landmarks": lms, "timestamps_us": t_us, "converged": ok,
+                "frame_size": np.asarray(self.target.frame_size, np.int64)})
         return {"stats": {"frames": self.seen, "held": self.held}}

@@ -1,0 +1,136 @@
+"""Expression cloning with real AAMs built from GRID frames and their sparse labels.
+
+Small models (about 20 training clips each, built once per session) keep this under a minute.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from facegraph.nodes.aam import build_aam
+from facegraph.nodes.io.corpus import read_clip_landmarks, read_grid_corpus, stack_landmarks
+from facegraph.nodes.io.writers import read_track
+from facegraph.nodes.retarget.mapping import Retargeting
+from facegraph.nodes.retarget.measures import inter_ocular, mouth_opening, pearson
+from facegraph.nodes.retarget.nodes_retarget import RetargetBuild, RetargetMap
+from facegraph.nodes.retarget.targets import build_target, labelled_frames
+from facegraph.runtime import Chunk, InputError, run_node
+
+
+def _model(clips):
+    L, F = [], []
+    for c in clips:
+        _, lm, fr, _ = labelled_frames(c.video, c.landmarks_dir)
+        L.append(lm)
+        F.append(fr)
+    return build_aam(np.concatenate(L), np.concatenate(F))
+
+
+@pytest.fixture(scope="session")
+def grid_train(grid_s1):
+    return read_grid_corpus(grid_s1, split="train").clips
+
+
+@pytest.fixture(scope="session")
+def source(grid_train):
+    """GRID s1 from the labels of 18 training clips."""
+    return _model(grid_train[0::15][:18])
+
+
+@pytest.fixture(scope="session")
+def heldout_labels(grid_s1):
+    clips = read_grid_corpus(grid_s1, split="heldout").clips
+    return np.concatenate([stack_landmarks(read_clip_landmarks(c, image_size=None))[1]
+                           for c in clips])
+
+
+@pytest.fixture(scope="session")
+def woman(source, tmp_path_factory):
+    return build_target("woman", source=source, cache_dir=tmp_path_factory.mktemp("targets"))
+
+
+def test_cross_person_mapping_keeps_mouth_opening_correlated(source, woman, heldout_labels):
+    """GRID s1's held-out labelled frames cloned onto the GRID woman (brbk7n)."""
+    assert woman.manifest["target"]["augmented"] and woman.n_shape > 4
+    r = Retargeting().fit(source, woman, source_name="grid_s1", target_name="woman")
+    src = source.params_from_landmarks(heldout_labels)
+    out = r.transform(src)
+    assert out.shape == (len(src), woman.n_params)
+    mo_src = mouth_opening(source.shape_instance(src[:, 4:4 + source.n_shape]))
+    mo_tgt = mouth_opening(woman.shape_instance(out[:, 4:4 + woman.n_shape]))
+    assert pearson(mo_src, mo_tgt) >= 0.8
+    # The opening is carried over in size too, not only in correlation.
+    assert 0.5 < mo_tgt.std() / mo_src.std() < 2.0
+    # A mapping that ignores the source does not correlate: the test can fail.
+    shuffled = r.transform(src[np.random.default_rng(0).permutation(len(src))])
+    assert abs(pearson(mo_src, mouth_opening(
+        woman.shape_instance(shuffled[:, 4:4 + woman.n_shape])))) < 0.4
+    rep = r.report_
+    assert rep["target_fewer_modes"] == (woman.n_shape < source.n_shape)
+    assert 0 < rep["shape_captured_variance"] <= 1
+    # Rendering the mapped parameters gives the woman's face where she sits.
+    frames = woman.render(out[:2])
+    assert frames.shape == (2,) + tuple(woman.frame_size) + (3,) and frames.mean() > 10
+
+
+def test_same_person_models_from_disjoint_clips(source, grid_train, heldout_labels, grid_s1):
+    other = _model(grid_train[7::15][:18])
+    r = Retargeting().fit(source, other)
+    assert r.report_["shape_captured_variance"] > 0.8
+    mapped = other.shape_instance(
+        r.transform(source.params_from_landmarks(heldout_labels))[:, 4:4 + other.n_shape])
+    direct = other.shape_instance(
+        other.params_from_landmarks(heldout_labels)[:, 4:4 + other.n_shape])
+    err = np.linalg.norm(mapped - direct, axis=2).mean() / inter_ocular(other.shape_mean)
+    assert err <= 0.03
+    # Appearance: the mapped appearance of a held-out frame is close to the one the second
+    # model sees in the frame directly.
+    clip = read_grid_corpus(grid_s1, split="heldout").clips[0]
+    _, lm, fr, _ = labelled_frames(clip.video, clip.landmarks_dir)
+    p_src = source.params_from_landmarks(lm, fr)
+    lam_map = r.transform(p_src)[:, 4 + other.n_shape:]
+    lam_dir = other.params_from_landmarks(lm, fr)[:, 4 + other.n_shape:]
+    app_map, app_dir = other.appearance_vector(lam_map), other.appearance_vector(lam_dir)
+    dev_map = (app_map - other.app_mean).ravel()
+    dev_dir = (app_dir - other.app_mean).ravel()
+    assert pearson(dev_map, dev_dir) > 0.7
+
+
+def test_nodes_hold_unconverged_frames_and_write_the_track(source, woman, heldout_labels,
+                                                         tmp_path):
+    built = run_node(RetargetBuild, {"source_name": "grid_s1", "target_name": "woman"},
+                     {"source": source, "target": woman})
+    r, report = built["retargeting"], built["report"]
+    assert report["source"] == "grid_s1" and built["target"] is woman
+    params = source.params_from_landmarks(heldout_labels[:12])
+    params[5, :] = np.nan                      # a frame the fitter lost
+    flags = np.ones(12, bool)
+    flags[[6, 7]] = False                      # and two it did not converge on
+    t = np.arange(12) * 40000
+    out = run_node(RetargetMap, {"track": str(tmp_path / "clone.npz")},
+                   {"params": Chunk(params, t, {"fps": 25.0}), "converged": Chunk(flags, t),
+                    "retargeting": r, "target": woman})
+    q = out["params"].data
+    assert out["stats"] == {"frames": 12, "held": 3}
+    for k in (5, 6, 7):
+        np.testing.assert_array_equal(q[k], q[4])
+    np.testing.assert_allclose(q[8], r.transform(params[8]))
+    assert out["params"].meta["n_shape"] == woman.n_shape
+    np.testing.assert_allclose(out["landmarks"].data, woman.landmarks(q))
+    track = read_track(tmp_path / "clone.npz")
+    np.testing.assert_allclose(track["landmarks"], out["landmarks"].data)
+    np.testing.assert_array_equal(track["timestamps_us"], t)
+    assert track["converged"].sum() == 9
+
+
+def test_mismatched_models_are_named(source, woman):
+    class Fewer:
+        name = "fgnet-60"
+        shape_mean = woman.shape_mean[:60]
+
+        def __getattr__(self, item):
+            return getattr(woman, item)
+
+    with pytest.raises(InputError, match="grid_s1.*68.*fgnet-60.*60"):
+        Retargeting().fit(source, Fewer(), source_name="grid_s1")
