@@ -268,12 +268,39 @@ def _roots(c):
     return np.linalg.eigvals(comp)
 
 
+@lru_cache(maxsize=16)
+def _cheb_to_power(m):
+    """(m + 1, m + 1): column k holds T_k(x) in the power basis, lowest power first."""
+    from numpy.polynomial import chebyshev
+    out = np.zeros((m + 1, m + 1))
+    for k in range(m + 1):
+        e = np.zeros(k + 1)
+        e[k] = 1.0
+        out[:k + 1, k] = chebyshev.cheb2poly(e)
+    return out
+
+
+def _symmetric_roots_cos(g):
+    """For palindromic polynomials ``g`` (rows, degree 2m, any coefficient order since they
+    are symmetric), the cosines ``x = cos(w)`` of their unit-circle roots ``e^{+-jw}``: (T, m).
+
+    ``z^-m G(z) = g_m + sum_k 2 g_{m-k} cos(k w)`` is a Chebyshev series in x = cos(w) of degree
+    m, so its roots are the eigenvalues of an m x m companion matrix instead of the
+    2m x 2m one of G (half the size, real roots, batched over rows)."""
+    m = (g.shape[1] - 1) // 2
+    cheb = np.concatenate([g[:, m:m + 1], 2.0 * g[:, m - 1::-1]], axis=1)   # c_0 .. c_m
+    power = cheb @ _cheb_to_power(m).T                                     # lowest power first
+    x = _roots(power[:, ::-1]).real
+    return np.clip(x, -1.0, 1.0)
+
+
 def lpc_to_lsf(a):
     """Line spectral frequencies of LPC polynomials.
 
     ``P(z) = A(z) + z^-(p+1) A(1/z)`` and ``Q(z) = A(z) - z^-(p+1) A(1/z)`` have their roots on
     the unit circle, interleaved, when ``A`` is minimum phase; their trivial roots at ``z = -1``
-    and ``z = 1`` are divided out and the angles of the rest in (0, pi) are the LSFs.
+    and ``z = 1`` are divided out and the angles of the rest in (0, pi) are the LSFs. The
+    remaining palindromic polynomials are solved in ``x = cos(w)`` (:func:`_symmetric_roots_cos`).
 
     Parameters
     ----------
@@ -292,9 +319,8 @@ def lpc_to_lsf(a):
         P, Q = _deflate(P, -1.0), _deflate(Q, 1.0)
     else:
         Q = _deflate(_deflate(Q, 1.0), -1.0)
-    angles = np.concatenate([np.abs(np.angle(_roots(P))), np.abs(np.angle(_roots(Q)))], axis=1)
-    # Each remaining root comes with its conjugate: the sorted absolute angles are pairs.
-    return np.sort(angles, axis=1)[:, ::2]
+    x = np.concatenate([_symmetric_roots_cos(P), _symmetric_roots_cos(Q)], axis=1)
+    return np.sort(np.arccos(x), axis=1)
 
 
 def lsf_to_lpc(lsf):
@@ -321,7 +347,7 @@ def lsf(frames, *, order=12, preemph=0.97, window="hamming"):
     return lpc_to_lsf(lpc(frames, order=order, preemph=preemph, window=window)).astype(np.float32)
 
 
-def formant_candidates(a, sr, *, fmin=90.0, fmax=5500.0, max_bandwidth=600.0):
+def formant_candidates(a, sr, *, fmin=90.0, fmax=5500.0, max_bandwidth=1000.0):
     """Resonances of LPC polynomials: the roots of ``A`` in the upper half plane.
 
     Returns

@@ -120,9 +120,12 @@ class MapLinear(Node):
     inputs = {
         "features": Port("Features", doc="float32 (T, D) audio features, one row per video frame"),
         "linear": value("LinearVoiceMap", "the fitted map (speech.train_linear)"),
+        "model": value("AAMModel", "the AAM, for the landmarks output", optional=True),
     }
     outputs = {"params": Port("AAMParams", doc="(T, 4 + n_shape + n_app): default similarity, "
-                                               "predicted p and lambda")}
+                                               "predicted p and lambda"),
+               "landmarks": Port("Landmarks", doc="(T, n_points, 2) 0-based frame pixels of "
+                                                  "the predicted shape (needs 'model')")}
     params = {
         "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
                          doc="frames of context on each side: at least the model's"),
@@ -146,6 +149,10 @@ class MapLinear(Node):
         if sim is None:
             raise InputError(f"{self.ctx.node_id}: the map has no default similarity")
         self.model, self.similarity = model, np.asarray(sim, float)
+        self.aam = values.get("model")
+        if self.aam is not None and self.aam.n_params != 4 + model.n_visual_:
+            raise InputError(f"{self.ctx.node_id}: the AAM has {self.aam.n_params} parameters "
+                             f"but the map predicts {4 + model.n_visual_}")
 
     def process(self, chunks):
         c = chunks["features"]
@@ -167,4 +174,10 @@ class MapLinear(Node):
         meta = {"n_shape": m.get("n_shape"), "n_app": m.get("n_app"),
                 "frame_size": m.get("frame_size"), "fps": c.meta.get("fps"),
                 "period_us": c.meta.get("period_us"), "source": c.meta.get("source", "")}
-        return {"params": Chunk(full_params(Y, self.similarity), core.t_us, meta)}
+        params = full_params(Y, self.similarity)
+        out = {"params": Chunk(params, core.t_us, meta)}
+        if self.aam is not None:
+            size = [int(v) for v in self.aam.frame_size]
+            out["landmarks"] = Chunk(self.aam.landmarks(params), core.t_us,
+                                     dict(meta, frame_size=size))
+        return out
