@@ -11,14 +11,14 @@ import pytest
 from facegraph.nodes.io import media
 from facegraph.nodes.io.nodes_draw import Overlay, SideBySide
 from facegraph.nodes.io.nodes_read import (Camera, ReadAudio, ReadCorpus, ReadLandmarks,
-                                           ReadVideo)
-from facegraph.nodes.io.nodes_write import WritePng, WriteTrack, WriteVideo
+                                           ReadTrack, ReadVideo)
+from facegraph.nodes.io.nodes_write import PlotTrack, WritePng, WriteTrack, WriteVideo
 from facegraph.nodes.io.writers import read_track
 from facegraph.runtime import Chunk, InputError, default_environment, run_node
 
-IO_NODES = ["io.camera", "io.overlay", "io.read_audio", "io.read_corpus", "io.read_landmarks",
-            "io.read_video", "io.side_by_side", "io.write_png", "io.write_track",
-            "io.write_video"]
+IO_NODES = ["io.camera", "io.overlay", "io.plot_track", "io.read_audio", "io.read_corpus",
+            "io.read_landmarks", "io.read_track", "io.read_video", "io.side_by_side",
+            "io.write_png", "io.write_track", "io.write_video"]
 VIDEO = "data:grid_s1/video/bbaf2n.mpg"
 
 
@@ -165,6 +165,13 @@ def test_writers(tmp_path, video, labels):
     with pytest.raises(InputError, match="different timestamps"):
         run_node(WriteTrack, {"path": str(tmp_path / "u.npz")},
                  {"landmarks": lm, "converged": conv[slice(0, 4)]})
+    replay = run_node(ReadTrack, {"path": str(tmp_path / "t.npz")})
+    np.testing.assert_array_equal(replay["landmarks"].data, back["landmarks"])
+    np.testing.assert_array_equal(replay["converged"].t_us, lm.t_us)
+    assert "params" not in replay  # the file holds none
+    plot = run_node(PlotTrack, {"path": str(tmp_path / "t.png"), "title": "bbaf2n labels"},
+                    {"landmarks": replay["landmarks"], "converged": replay["converged"]})
+    assert media.read_image(plot["path"]).shape[2] == 3
     png = run_node(WritePng, {"path": str(tmp_path / "png")},
                    {"frames": video["frames"][slice(0, 3)]})
     names = sorted(p.name for p in (tmp_path / "png").iterdir())

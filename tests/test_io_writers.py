@@ -10,8 +10,8 @@ import pytest
 from facegraph.nodes.common import Waveform
 from facegraph.nodes.io import draw, media
 from facegraph.nodes.io.corpus import read_clip_landmarks, read_grid_corpus
-from facegraph.nodes.io.writers import (Mp4Writer, read_track, write_mp4, write_png,
-                                        write_track, write_track_csv)
+from facegraph.nodes.io.writers import (Mp4Writer, plot_track, read_track, write_mp4,
+                                        write_png, write_track, write_track_csv)
 from facegraph.runtime import InputError
 
 
@@ -153,6 +153,20 @@ def test_track_bad_input(tmp_path, track):
     (tmp_path / "x.csv").write_text("a,b\n1,2\n")
     with pytest.raises(InputError, match="x.csv.*not a track"):
         read_track(tmp_path / "x.csv")
+
+
+def test_plot_track(tmp_path, track):
+    def pinkish(path):  # the light red of the not-converged shading
+        img = media.read_image(path).astype(int)
+        r, g, b = img[..., 0], img[..., 1], img[..., 2]
+        return int(np.sum((r > 230) & (g < 225) & (g > 180) & (b > 180)))
+
+    p = plot_track(tmp_path / "plot.png", track, title="bbaf2n")
+    assert media.read_image(p).shape == (500, 800, 3)  # two panels: params and mouth opening
+    ok = plot_track(tmp_path / "ok.png", dict(track, converged=np.ones(5, bool)))
+    assert pinkish(p) > pinkish(ok) + 200  # the lost frame is shaded
+    with pytest.raises(InputError, match="columns \\[40\\]"):
+        plot_track(tmp_path / "plot.png", track, columns=[0, 40])
 
 
 def test_png(tmp_path, grid):

@@ -19,6 +19,7 @@ from . import corpus as C
 from . import media
 from ._util import Pacer, in_path, warner
 from .pts import read_pts
+from .writers import read_track
 
 
 class ReadVideo(Node):
@@ -160,6 +161,42 @@ class ReadLandmarks(Node):
 
     def finish(self):
         return {"frame_index": self.index}
+
+
+class ReadTrack(Node):
+    """Replay a track file (NPZ or CSV, as io.write_track writes) as streams: landmarks,
+    params and converged flags, whichever the file holds."""
+
+    type_name = "io.read_track"
+    version = "1"
+    outputs = {
+        "landmarks": Port("Landmarks", doc="float64 (T, n, 2) 0-based pixels"),
+        "params": Port("AAMParams", doc="float64 (T, n_params)"),
+        "converged": Port("Flags", doc="bool (T,)"),
+    }
+    params = {
+        "path": Param("path", doc="track file (.npz or .csv)"),
+        "paced": Param(bool, False, doc="release packets in real time"),
+    }
+
+    def setup(self, values):
+        self.track = read_track(in_path(self, "path"))
+        t = self.track["timestamps_us"]
+        self.meta = {"source": str(in_path(self, "path"))}
+        if len(t) > 1:
+            self.meta["period_us"] = int(np.median(np.diff(t)))
+            self.meta["fps"] = 1e6 / self.meta["period_us"]
+        if "frame_size" in self.track:
+            self.meta["frame_size"] = tuple(int(v) for v in self.track["frame_size"])
+
+    def generate(self):
+        pacer = Pacer() if self.paced() else None
+        t = self.track["timestamps_us"]
+        ports = [k for k in self.outputs if k in self.track]
+        for k in range(len(t)):
+            if pacer is not None:
+                pacer.wait(t[k])
+            yield {p: Chunk(self.track[p][k:k + 1], t[k:k + 1], self.meta) for p in ports}
 
 
 class Camera(Node):

@@ -1,4 +1,5 @@
-"""Output nodes: MP4 video with sound, per-frame tracks (NPZ/CSV), numbered PNG frames.
+"""Output nodes: MP4 video with sound, per-frame tracks (NPZ/CSV) and their plots, numbered PNG
+frames.
 
 Each writes as its input arrives (one chunk in batch, one packet at a time when streaming) and
 moves finished files into place atomically; its value output is the path it wrote.
@@ -66,22 +67,13 @@ class WriteVideo(Node):
             self.writer = None
 
 
-class WriteTrack(Node):
-    """Write per-frame landmarks / parameters / convergence flags as a track NPZ (``landmarks``
-    (T, n, 2) 0-based pixels, ``params``, ``timestamps_us``, ``converged``) and optionally CSV
-    (always when the path ends in .csv; the NPZ then goes beside it)."""
+class _TrackSink(Node):
+    """Shared by the track writers: collects the landmarks / params / converged streams."""
 
-    type_name = "io.write_track"
-    version = "1"
     inputs = {
         "landmarks": Port("Landmarks", doc="float (T, n, 2) 0-based pixels", optional=True),
         "params": Port("AAMParams", doc="float (T, n_params)", optional=True),
         "converged": Port("Flags", doc="bool (T,)", optional=True),
-    }
-    outputs = {"path": value("File", "the track file written (path as given)")}
-    params = {
-        "path": Param("outpath", doc="track file: .npz, or .csv for CSV plus an NPZ beside"),
-        "csv": Param(bool, False, doc="also write CSV beside the NPZ"),
     }
     stateful = True
 
@@ -100,7 +92,8 @@ class WriteTrack(Node):
                 self.frame_size = np.asarray(c.meta["frame_size"], np.int64)
         return {}
 
-    def finish(self):
+    def collect(self):
+        """The track dict of everything received (an InputError when it cannot be one)."""
         got = [k for k in self.parts if self.parts[k]]
         if not ("landmarks" in got or "params" in got):
             raise InputError(f"{self.ctx.node_id}: connect 'landmarks' or 'params' (nothing "
@@ -115,6 +108,24 @@ class WriteTrack(Node):
         track["timestamps_us"] = t
         if self.frame_size is not None:
             track["frame_size"] = self.frame_size
+        return track
+
+
+class WriteTrack(_TrackSink):
+    """Write per-frame landmarks / parameters / convergence flags as a track NPZ (``landmarks``
+    (T, n, 2) 0-based pixels, ``params``, ``timestamps_us``, ``converged``) and optionally CSV
+    (always when the path ends in .csv; the NPZ then goes beside it)."""
+
+    type_name = "io.write_track"
+    version = "1"
+    outputs = {"path": value("File", "the track file written (path as given)")}
+    params = {
+        "path": Param("outpath", doc="track file: .npz, or .csv for CSV plus an NPZ beside"),
+        "csv": Param(bool, False, doc="also write CSV beside the NPZ"),
+    }
+
+    def finish(self):
+        track = self.collect()
         path = out_path(self, "path")
         if path.suffix.lower() == ".csv":
             W.write_track_csv(path, track)
@@ -123,6 +134,25 @@ class WriteTrack(Node):
             W.write_track(path, track)
             if self.p["csv"]:
                 W.write_track_csv(path.with_suffix(".csv"), track)
+        return {"path": str(path)}
+
+
+class PlotTrack(_TrackSink):
+    """Plot a track over time as a PNG: parameters, the mouth opening of 68-point landmarks,
+    frames that did not converge shaded."""
+
+    type_name = "io.plot_track"
+    version = "1"
+    outputs = {"path": value("File", "the PNG written")}
+    params = {
+        "path": Param("outpath", doc="PNG file to write"),
+        "columns": Param(list, None, doc="parameter columns to draw (default: the first 8)"),
+        "title": Param(str, None, doc="plot title"),
+    }
+
+    def finish(self):
+        path = W.plot_track(out_path(self, "path"), self.collect(), self.p["columns"],
+                            self.p["title"])
         return {"path": str(path)}
 
 

@@ -445,3 +445,73 @@ def write_pngs(folder, frames, start=0, pattern="{:06d}.png"):
     folder.mkdir(parents=True, exist_ok=True)
     frames = _check_frames(frames, folder)
     return [write_png(folder / pattern.format(start + i), f) for i, f in enumerate(frames)]
+
+
+# --- plots ----------------------------------------------------------------------------------
+
+MOUTH_INNER = (62, 66)  # iBUG 68, 0-based: middle of the inner upper and lower lip
+
+
+def plot_track(path, track, columns=None, title=None):
+    """Plot a track over time as a PNG (atomic): parameters, mouth opening, convergence.
+
+    Parameters
+    ----------
+    path : str or Path
+    track : dict
+        As :func:`check_track` describes.
+    columns : list of int or None
+        Parameter columns to draw (default: the first 8).
+    title : str or None
+
+    Panels: the chosen ``params`` columns against time (s); for 68-point landmarks, the inner
+    mouth opening (pixels, points 62-66); frames not converged shaded red in every panel.
+    Uses matplotlib's object API (no pyplot state), so it is safe in worker threads.
+    """
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    track = check_track(track, path)
+    t = track["timestamps_us"] / 1e6
+    panels = []
+    if "params" in track and track["params"].shape[1]:
+        cols = list(range(min(8, track["params"].shape[1]))) if columns is None else list(columns)
+        bad = [c for c in cols if not 0 <= c < track["params"].shape[1]]
+        if bad:
+            raise InputError(f"{path}: columns {bad} are not in the track's "
+                             f"{track['params'].shape[1]} parameters")
+        panels.append(("params", cols))
+    if "landmarks" in track and track["landmarks"].shape[1] == 68:
+        panels.append(("mouth", None))
+    if not panels:
+        raise InputError(f"{path}: nothing to plot (no params, no 68-point landmarks)")
+    fig = Figure(figsize=(8, 2.2 * len(panels) + 0.6), dpi=100)
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
+    for ax, (kind, cols) in zip(axes, panels):
+        if kind == "params":
+            for c in cols:
+                ax.plot(t, track["params"][:, c], lw=1, label=f"p{c}")
+            ax.set_ylabel("parameter")
+            ax.legend(loc="upper right", fontsize=7, ncol=min(len(cols), 8))
+        else:
+            lm = track["landmarks"]
+            a, b = MOUTH_INNER
+            ax.plot(t, np.linalg.norm(lm[:, a] - lm[:, b], axis=1), lw=1.2, color="k")
+            ax.set_ylabel("mouth opening (px)")
+        if "converged" in track and not track["converged"].all():
+            lost = ~track["converged"]
+            ax.fill_between(t, 0, 1, where=lost, color="red", alpha=0.15,
+                            transform=ax.get_xaxis_transform(), step="mid")
+        ax.grid(alpha=0.3)
+    axes[-1].set_xlabel("time (s)")
+    if title:
+        axes[0].set_title(title)
+    fig.tight_layout()
+    tmp = _temp_beside(path, ".png")
+    try:
+        fig.savefig(tmp, format="png")
+        os.replace(tmp, path)
+    except BaseException:
+        _unlink(tmp)
+        raise
+    return Path(path)
