@@ -17,6 +17,7 @@ did not settle within the iterations.
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from facegraph.runtime import InputError
@@ -37,7 +38,7 @@ class _Level:
         s0 = ref.points
         J = np.concatenate([similarity_basis(s0), aam.shape_modes], axis=0)  # (m, 2n)
         self.J = J
-        Bm = ref.B[ref.flat_index]  # (n_pixels, n_points)
+        Bm = ref.B_masked  # (n_pixels, n_points)
         Jx = Bm @ J[:, 0::2].T  # (n_pixels, m): d(x position)/d(param)
         Jy = Bm @ J[:, 1::2].T
         h, w = ref.size
@@ -62,11 +63,20 @@ class _Level:
             inc[tri[:, k], np.arange(len(tri))] = 1.0
         self.incidence = inc / inc.sum(1, keepdims=True)
         self.tri = tri
+        self.t0, self.t1, self.t2 = tri[:, 0], tri[:, 1], tri[:, 2]
         self.scale = 0.5 ** level.pyramid
+        # only the masked pixels are sampled: the remap runs over a (1, n_pixels) map
+        self.Bm = (Bm * self.scale).tocsr()
+        self.tol_scale = level.scale  # a level pixel is 1/scale reference (~ frame) pixels
 
     def residual(self, pyr, L):
-        e = self.ref.sample(pyr[self.level.pyramid], L, self.scale) - self.A0
-        return e
+        """Warped frame minus the mean appearance, (n_pixels,) float32."""
+        xy = (self.Bm @ L).astype(np.float32)
+        mx = xy[:, 0].reshape(1, -1)
+        my = xy[:, 1].reshape(1, -1)
+        out = cv2.remap(pyr[self.level.pyramid], mx, my, cv2.INTER_LINEAR,
+                        borderMode=cv2.BORDER_REPLICATE)
+        return out.ravel() - self.A0
 
     def cost(self, e):
         """Squared norm of the residual ``e`` (n_pixels,) outside the appearance subspace."""
@@ -76,8 +86,9 @@ class _Level:
     def vertex_jacobians(self, L):
         """dW/dx (n_points, 2, 2) at each vertex: the average of the incident triangles'
         affine parts (reference -> frame)."""
-        c = L[self.tri]
-        Ec = np.stack([c[:, 1] - c[:, 0], c[:, 2] - c[:, 0]], axis=-1)
+        Ec = np.empty((len(self.t0), 2, 2))
+        Ec[:, :, 0] = L[self.t1] - L[self.t0]
+        Ec[:, :, 1] = L[self.t2] - L[self.t0]
         A = Ec @ self.E_inv  # (n_tri, 2, 2)
         return (self.incidence @ A.reshape(len(A), 4)).reshape(-1, 2, 2)
 
@@ -89,12 +100,16 @@ class Fitter:
     ----------
     aam : AAM
     max_iters : sequence of int or None
-        Iterations per level, coarse to fine (warm-started tracking usually stops earlier);
-        default 10 per coarse level and 6 at the finest.
-    init_iters : sequence of int or None
-        Iterations per level when starting from a detection (default: twice ``max_iters``).
+        Iterations per level, coarse to fine, for a cold start (a detection or a far guess);
+        default 20 per coarse level and 10 at the finest.
+    warm_levels : int
+        A warm start (the previous frame's landmarks, or given labels) fits only this many of
+        the finest levels: coarse levels travel far but refine worse.
+    warm_iters : sequence of int or None
+        Iterations per warm level (default 4 each).
     tol : float
-        Convergence: the largest landmark move of an iteration, in frame pixels.
+        Convergence: the largest landmark move of an iteration, in pixels of the level's
+        reference frame (about ``scale`` times frame pixels).
     lost_factor : float
         Lost when the final residual RMS exceeds this times the training frames' largest one.
     shape_limit : float
@@ -105,16 +120,17 @@ class Fitter:
         Which of the model's fitting levels to use (default: all).
     """
 
-    def __init__(self, aam, *, max_iters=None, init_iters=None, tol=0.05, lost_factor=2.0,
-                 shape_limit=3.0, appearance=True, levels=None):
+    def __init__(self, aam, *, max_iters=None, warm_levels=1, warm_iters=None, tol=0.05,
+                 lost_factor=2.0, shape_limit=3.0, appearance=True, levels=None):
         self.aam = aam
         idx = list(range(len(aam.levels))) if levels is None else list(levels)
         self.levels = [_Level(aam, aam.levels[i]) for i in idx]
         if max_iters is None:  # coarse levels do the travelling; the finest one refines
-            max_iters = [10] * (len(self.levels) - 1) + [6]
+            max_iters = [20] * (len(self.levels) - 1) + [10]
         self.max_iters = _per_level(max_iters, len(self.levels), "max_iters")
-        self.init_iters = (_per_level(init_iters, len(self.levels), "init_iters")
-                           if init_iters is not None else [2 * k for k in self.max_iters])
+        self.warm_levels = int(min(max(warm_levels, 1), len(self.levels)))
+        self.warm_iters = _per_level(4 if warm_iters is None else warm_iters, self.warm_levels,
+                                     "warm_iters")
         self.tol = float(tol)
         self.lost_factor = float(lost_factor)
         self.shape_limit = float(shape_limit)
@@ -122,17 +138,31 @@ class Fitter:
         self.n_pyramid = max(aam.levels[i].pyramid for i in idx)
         self._ref_scale = float(np.mean(np.hypot(*aam.default_similarity[:2])))
         self._threshold = self.lost_factor * float(aam.train_residual[-1])
+        z0 = aam.shape_mean[:, 0] + 1j * aam.shape_mean[:, 1]
+        self._z0m = z0.mean()
+        self._z0c = z0 - self._z0m
+        self._z0n = float(np.vdot(self._z0c, self._z0c).real)
+        self._s0flat = aam.shape_mean.ravel()
+        self._lim = self.shape_limit * aam.shape_sd
         # the finest level's residual is measured on the model's own finest level only
         self._finest_is_model_finest = idx[-1] == len(aam.levels) - 1
 
     # --- shape bookkeeping ---------------------------------------------------------------
     def _constrain(self, L):
-        """Project frame landmarks onto the model: similarity + clamped p -> landmarks."""
-        aam = self.aam
-        sim, p = aam.project_shape(L[None])
-        lim = self.shape_limit * aam.shape_sd
-        p = np.clip(p, -lim, lim)
-        return apply_similarity(sim, aam.shape_instance(p))[0], sim[0], p[0]
+        """Project frame landmarks onto the model: similarity + clamped p -> landmarks.
+
+        The same as ``AAM.project_shape`` followed by ``AAM.landmarks``, written with complex
+        numbers for one shape because it runs every iteration."""
+        z = L[:, 0] + 1j * L[:, 1]
+        zm = z.mean()
+        c = np.vdot(self._z0c, z - zm) / self._z0n  # scale-rotation of the similarity
+        t = zm - c * self._z0m
+        r = (z - t) / c  # the landmarks in the reference frame
+        p = self.aam.shape_modes @ (np.stack([r.real, r.imag], 1).ravel() - self._s0flat)
+        np.clip(p, -self._lim, self._lim, out=p)
+        s = (self._s0flat + p @ self.aam.shape_modes).reshape(-1, 2)
+        zs = c * (s[:, 0] + 1j * s[:, 1]) + t
+        return np.stack([zs.real, zs.imag], 1), np.array([c.real, c.imag, t.real, t.imag]), p
 
     def init_from_detection(self, frame):
         """Landmarks (n, 2) of the mean shape placed in the largest detected face, or None."""
@@ -145,7 +175,7 @@ class Fitter:
         return apply_similarity(sim, self.aam.shape_mean)
 
     # --- fitting --------------------------------------------------------------------------
-    def fit(self, frame, init=None, iters=None):
+    def fit(self, frame, init=None, iters=None, warm=True):
         """Fit one RGB frame (H, W, 3) uint8.
 
         Parameters
@@ -153,7 +183,10 @@ class Fitter:
         init : np.ndarray [shape=(n_points, 2)] or None
             Starting landmarks (a previous frame's, or labels); ``None``: face detection.
         iters : sequence of int or None
-            Iterations per level (default ``max_iters``, or ``init_iters`` after a detection).
+            Iterations per level used (default ``warm_iters`` or ``max_iters``).
+        warm : bool
+            ``init`` is close (tracking): fit only the ``warm_levels`` finest levels. A cold
+            start (``warm=False``, or a detection) runs every level.
 
         Returns
         -------
@@ -170,13 +203,15 @@ class Fitter:
             detected = True
             if init is None:
                 return self._failed(frame, None, detected=True)
-            iters = iters or self.init_iters
+            warm = False
         L = check_shapes(init, "init", self.aam.n_points)[0]
         L, sim, p = self._constrain(L)
-        pyr = grey_pyramid(frame, self.n_pyramid)
+        levels = self.levels[-self.warm_levels:] if warm else self.levels
+        pyr = grey_pyramid(frame, max(lv.level.pyramid for lv in levels))
         total = 0
         settled = False
-        for lv, n_it in zip(self.levels, iters or self.max_iters):
+        iters = iters or (self.warm_iters if warm else self.max_iters)
+        for lv, n_it in zip(levels, iters):
             e = lv.residual(pyr, L)
             cost = lv.cost(e)
             step = 1.0
@@ -191,13 +226,13 @@ class Fitter:
                 move = np.abs(L_new - L).max()
                 if cost_new > cost:  # the linearisation overshot: halve the step (backtracking)
                     step *= 0.5
-                    settled = move * 2 < self.tol or step < 0.1
+                    settled = move * 2 * lv.tol_scale < self.tol or step < 0.2
                     if settled:
                         break
                     continue
                 L, sim, p, e, cost = L_new, sim_new, p_new, e_new, cost_new
                 step = min(1.0, step * 2)
-                settled = move < self.tol
+                settled = move * lv.tol_scale < self.tol
                 if settled:
                     break
         lv = self.levels[-1]
@@ -262,7 +297,7 @@ class Tracker:
         start = init if init is not None else self.previous
         res = self.fitter.fit(frame, start)
         if not res["converged"] and not res["detected"]:
-            again = self.fitter.fit(frame, None)
+            again = self.fitter.fit(frame, None, warm=False)
             if again["converged"] or again["residual"] < res["residual"]:
                 res = again
         self.previous = res["landmarks"] if res["converged"] else None

@@ -80,6 +80,7 @@ class ReferenceFrame:
         rows = np.repeat(np.arange(h * w), 3)
         self.B = sparse.csr_matrix((bary.ravel(), (rows, self.triangles[tri].ravel())),
                                    shape=(h * w, len(self.points)))
+        self.B_masked = self.B[self.flat_index].tocsr()  # rows of the masked pixels only
         # nearest masked pixel of every rectangle pixel: fills the outside before a remap
         from scipy import ndimage
         _, (ri, ci) = ndimage.distance_transform_edt(~self.mask, return_indices=True)
@@ -110,10 +111,15 @@ class ReferenceFrame:
         return cv2.remap(image, mx, my, cv2.INTER_LINEAR, borderMode=border)
 
     def sample(self, image, shape, scale=1.0):
-        """The warped image's masked pixels as a float32 (n_pixels[, C]) vector."""
-        out = self.warp(image, shape, scale)
-        flat = out.reshape(self.size[0] * self.size[1], -1)[self.flat_index]
-        return flat.astype(np.float32).reshape((self.n_pixels,) + out.shape[2:])
+        """The warped image's masked pixels as a float32 (n_pixels[, C]) vector (one remap over
+        a (1, n_pixels) map: only the masked pixels are computed)."""
+        xy = self.B_masked @ np.asarray(shape, dtype=np.float64)
+        if scale != 1.0:
+            xy *= scale
+        xy = xy.astype(np.float32)
+        out = cv2.remap(image, xy[:, 0].reshape(1, -1), xy[:, 1].reshape(1, -1),
+                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        return out.reshape((self.n_pixels,) + out.shape[2:]).astype(np.float32, copy=False)
 
     def image_from_pixels(self, values):
         """Values at the masked pixels (n_pixels[, C]) -> a full (h, w[, C]) rectangle, the
