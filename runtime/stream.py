@@ -132,8 +132,11 @@ class StreamScheduler:
     # --- partition --------------------------------------------------------------------------
     @staticmethod
     def partition(graph):
-        """``(value_phase, stream_phase)``: node ids run by the batch scheduler first, and the
-        rest (nodes with stream ports and the value nodes downstream of them)."""
+        """``(value_phase, live)``: the node ids the batch scheduler runs first (everything a
+        stream node's value inputs depend on, and pure-value branches), and the node ids that run
+        live, in order (nodes with stream ports, the value nodes downstream of them, and every
+        stream producer of a live node: a source that also yields a value, like a video reader
+        with its audio track, runs in both phases, once for the value and once live)."""
         streaming = {n for n, s in graph.nodes.items()
                      if s.cls.stream_inputs() or s.cls.stream_outputs()}
         feeders = {src for n in streaming for port, (src, sport) in graph.nodes[n].inputs.items()
@@ -142,7 +145,15 @@ class StreamScheduler:
         for n in graph.order():  # pure value nodes not downstream of any stream node
             if n not in streaming and graph.upstream([n]).isdisjoint(streaming):
                 value_phase.add(n)
-        return value_phase, [n for n in graph.order() if n not in value_phase]
+        live = {n for n in graph.nodes if n not in value_phase}
+        todo = list(live)
+        while todo:  # stream producers of live nodes are live too
+            n = todo.pop()
+            for port, (src, sport) in graph.nodes[n].inputs.items():
+                if graph.nodes[src].cls.outputs[sport].kind == "stream" and src not in live:
+                    live.add(src)
+                    todo.append(src)
+        return value_phase, [n for n in graph.order() if n in live]
 
     # --- run ----------------------------------------------------------------------------------
     def run(self, graph) -> RunResult:
@@ -152,6 +163,9 @@ class StreamScheduler:
         targets = [n for n in value_phase
                    if graph.nx.out_degree(n) == 0 or any(c not in value_phase
                                                          for c, _, _ in graph.consumers(n))]
+        # a node in both phases runs live for its streams; its values come from the batch phase
+        targets = [n for n in targets if n not in live or any(
+            p.kind == "value" for p in graph.nodes[n].cls.outputs.values())]
         result = self.batch.run(graph, targets=targets) if value_phase else RunResult(graph)
         result.interrupted = False
         if not live:

@@ -43,6 +43,23 @@ class Counter_(Node):
                               [i * self.p["period_us"]], {"period_us": self.p["period_us"]})}
 
 
+class WithValue(Node):
+    """Source with a stream and a value (like a video reader with its audio track): packets
+    0..n-1 and the value n."""
+
+    type_name = "test.withvalue"
+    outputs = {"x": Port("Array"), "n": value("Number")}
+    params = {"n": Param(int, 4, range=(1, None))}
+
+    def generate(self):
+        _count(self.type_name)
+        for i in range(self.p["n"]):
+            yield {"x": Chunk(np.array([[float(i)]]), [i * 40000])}
+
+    def finish(self):
+        return {"n": float(self.p["n"])}
+
+
 class Scale(Node):
     """y = factor * x."""
 
@@ -251,7 +268,7 @@ class Opaque(Node):
         return {"obj": threading.Lock()}
 
 
-NODES = [Counter_, Scale, Add, Smooth, Sum, Const, Offset, Collect, WriteJson, ReadText, Fail,
+NODES = [Counter_, WithValue, Scale, Add, Smooth, Sum, Const, Offset, Collect, WriteJson, ReadText, Fail,
          Slow, Frames, Opaque]
 
 
