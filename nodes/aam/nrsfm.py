@@ -21,6 +21,8 @@ Method (:class:`NRSfM`), prior-free by default:
    (PCA of the per-frame deformations) to remove the gauge freedom.
 3. **Priors.** ``prior="regularise"`` pulls the mean shape towards the generic mesh's 68
    mapped vertices (similarity-aligned each sweep) with weight ``prior_weight``.
+   When the rotations are too small for the rigid factorisation to see depth, ``"regularise"``
+   starts from the generic face posed on every frame instead of falling back.
    ``prior="rigid"``, and the automatic fallback when there are too few frames or too little
    head rotation to see depth, takes the depth from the generic mesh: the 3D mean is the mean
    2D shape with the generic face's depth, the modes are the in-plane (2D) deformation modes.
@@ -120,6 +122,16 @@ def rigid_factorisation(W):
     return _complete(R2), scales, shape, ok
 
 
+def _poses(shapes, W):
+    """Per-frame scaled-orthographic poses: affine least squares ``W_t ~ S_t M_t^T``, projected
+    onto scaled orthonormal rows. shapes (T, P, 3), W (T, P, 2) -> rotations (T, 3, 3), scales."""
+    StS = np.einsum("tpd,tpe->tde", shapes, shapes)
+    StW = np.einsum("tpd,tpi->tdi", shapes, W)
+    M = np.linalg.solve(StS, StW).transpose(0, 2, 1)                            # (T, 2, 3)
+    scales, R2 = _polar_rows(M)
+    return _complete(R2), scales
+
+
 class NRSfM:
     """Non-rigid structure from motion (see the module docstring for the method).
 
@@ -130,8 +142,8 @@ class NRSfM:
     prior : {"none", "regularise", "rigid"}
         See the module docstring.
     prior_weight : float >= 0
-        Weight of the generic-mesh prior on the mean shape (``"regularise"``), relative to one
-        frame's data term.
+        Weight of the generic-mesh prior on the mean shape (``"regularise"``), relative to the
+        whole data term (it is multiplied by the number of frames).
     prior_shape : np.ndarray [shape=(P, 3)] or None
         The generic 3D face at the landmarks (x, y down, z to the camera); default: the
         generic mesh's mapped vertices (:func:`facegraph.nodes.aam.dense.load_face_mesh`).
@@ -159,7 +171,7 @@ class NRSfM:
     info_ : dict, JSON-able summary
     """
 
-    def __init__(self, n_modes=5, *, prior="none", prior_weight=0.5, prior_shape=None,
+    def __init__(self, n_modes=5, *, prior="none", prior_weight=0.005, prior_shape=None,
                  n_iter=60, tol=1e-6, min_frames=None, min_rotation_deg=5.0, ridge=1e-6):
         self.n_modes = n_modes
         self.prior = prior
@@ -223,6 +235,12 @@ class NRSfM:
             elif spread < self.min_rotation_deg:
                 reason = (f"too little head rotation (90th percentile {spread:.1f} deg < "
                           f"min_rotation_deg {self.min_rotation_deg})")
+        self.init_ = "rigid factorisation"
+        if reason is not None and self.prior == "regularise" and T >= min_frames:
+            # The generic face supplies the depth the rotations cannot: start from it.
+            rots, scales, shape = self._init_from_prior(W, prior)
+            self.init_ = f"generic face ({reason})"
+            reason = None
         if reason is not None:
             if self.prior != "rigid":
                 warnings.warn(f"NRSfM falls back to the rigid prior: {reason}", NRSfMWarning,
@@ -234,6 +252,7 @@ class NRSfM:
         self.rms_px_ = float(np.sqrt(np.mean((self.reproject() - X) ** 2)))
         self.info_ = {"method": "rigid prior" if self.fallback_ else "alternating NRSfM",
                       "prior": self.prior, "fallback": self.fallback_, "n_frames": T,
+                      "init": None if self.fallback_ else self.init_,
                       "n_points": P, "n_modes": int(len(self.modes_)),
                       "rms_px": self.rms_px_,
                       "rotation_spread_deg_p90": float(np.percentile(
@@ -252,6 +271,16 @@ class NRSfM:
             if best is None or err < best[0]:
                 best = (err, R, flip)
         return best[1], best[2]
+
+    @staticmethod
+    def _init_from_prior(W, prior):
+        """Rotations, scales and a rigid shape from the generic face posed on each frame."""
+        s, R, _ = similarity_fit(prior[:, :2], W.mean(0))
+        R3 = np.eye(3)
+        R3[:2, :2] = R
+        shape = s * (prior - prior.mean(0)) @ R3.T
+        rots, scales = _poses(np.broadcast_to(shape, (len(W),) + shape.shape), W)
+        return rots, scales, shape
 
     def _fit_nonrigid(self, W, rots, scales, shape, prior, K):
         T, P, _ = W.shape
@@ -287,7 +316,7 @@ class NRSfM:
         T, P, _ = W.shape
         K = len(modes)
         prev = np.inf
-        w_prior = self.prior_weight if self.prior == "regularise" else 0.0
+        w_prior = self.prior_weight * T if self.prior == "regularise" else 0.0
         for _ in range(self.n_iter):
             # 1. coefficients, per frame: W_t - s R mean = sum_k c_k s R modes_k
             if K:
@@ -325,11 +354,7 @@ class NRSfM:
             mean = mean - c
             # 3. poses: affine least squares per frame, projected to scaled orthonormal rows
             shapes = mean + np.einsum("tk,kpd->tpd", coefs, modes)
-            StS = np.einsum("tpd,tpe->tde", shapes, shapes)
-            StW = np.einsum("tpd,tpi->tdi", shapes, W)
-            M = np.linalg.solve(StS, StW).transpose(0, 2, 1)                    # (T, 2, 3)
-            scales, R2 = _polar_rows(M)
-            rots = _complete(R2)
+            rots, scales = _poses(shapes, W)
             err = np.sqrt(np.mean((W - self._project(mean, modes, coefs, rots, scales)) ** 2))
             if prev - err < self.tol * max(err, 1e-12):
                 break

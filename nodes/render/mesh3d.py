@@ -1,0 +1,360 @@
+"""3D rendering of a textured face mesh with pyvista (VTK), offscreen (EGL) or in a window.
+
+:class:`MeshRenderer` builds one plotter, one mesh actor and one texture, and per frame only
+writes new vertex positions, normals and texture pixels into the existing VTK arrays (no
+rebuild), then renders and reads the frame back.
+
+Shading styles (the seed's range of face models, from photoreal to cartoon):
+
+``"textured"``  the appearance image as texture, smooth (Gouraud) shading from per-vertex normals,
+                a key light near the camera, a little specular.
+``"flat"``      untextured, one skin colour (the texture's mean), flat shading per triangle.
+``"toon"``      quantised diffuse shading in ``levels`` bands of the skin colour (the intensity
+                is mapped through a discrete colour table after interpolation, so band edges are
+                crisp), no specular, black silhouette outlines.
+
+Coordinates in: x right, y down, z towards the camera (the dense model's frame); the camera
+looks at the face from the front, turned by ``yaw``/``pitch`` degrees.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+
+import numpy as np
+import scipy.sparse
+
+from facegraph.runtime import InputError
+
+STYLES = ("textured", "flat", "toon")
+_EGL = "vtkEGLRenderWindow"
+
+
+@contextlib.contextmanager
+def offscreen_backend(off_screen=True):
+    """Select VTK's EGL render window for the plotters created inside (VTK reads
+    ``VTK_DEFAULT_OPENGL_WINDOW`` when it creates a window), unless the user chose one."""
+    if not off_screen or "VTK_DEFAULT_OPENGL_WINDOW" in os.environ:
+        yield
+        return
+    os.environ["VTK_DEFAULT_OPENGL_WINDOW"] = _EGL
+    try:
+        yield
+    finally:
+        os.environ.pop("VTK_DEFAULT_OPENGL_WINDOW", None)
+
+
+def vertex_normals_operator(triangles, n_vertices):
+    """A sparse (n_vertices, n_triangles) incidence matrix: vertex normals = ``op @ face_normals``
+    (area-weighted when the face normals are unnormalised cross products)."""
+    tri = np.asarray(triangles)
+    rows = tri.reshape(-1)
+    cols = np.repeat(np.arange(len(tri)), 3)
+    return scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)),
+                                   shape=(n_vertices, len(tri)))
+
+
+def vertex_normals(vertices, triangles, op=None):
+    """Unit per-vertex normals (n, 3) of a triangle mesh (area-weighted face normals)."""
+    v = np.asarray(vertices, float)
+    tri = np.asarray(triangles)
+    fn = np.cross(v[tri[:, 1]] - v[tri[:, 0]], v[tri[:, 2]] - v[tri[:, 0]])
+    op = op if op is not None else vertex_normals_operator(tri, len(v))
+    n = op @ fn
+    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+
+
+def _to_vtk(vertices):
+    """x right, y down, z to the camera -> VTK's y up (the generic mesh's own frame, where its
+    triangle winding points the normals out of the face)."""
+    v = np.asarray(vertices, np.float32)
+    return np.column_stack([v[:, 0], -v[:, 1], v[:, 2]])
+
+
+def _colour(c):
+    c = np.asarray(c, float).reshape(-1)[:3]
+    return tuple((c / 255.0 if c.max() > 1 else c).tolist())
+
+
+class MeshRenderer:
+    """Render a deforming, re-textured triangle mesh to RGB frames.
+
+    Parameters
+    ----------
+    triangles : np.ndarray [shape=(n_tri, 3), dtype=int]
+    uv : np.ndarray [shape=(n_vertices, 2)]
+        Texture coordinates, 0..1 (u right, v up).
+    size : (H, W)
+        Output frame size in pixels.
+    style : {"textured", "flat", "toon"}
+    yaw, pitch : float
+        Camera pose around the face, degrees (positive yaw: camera to the face's left).
+    zoom : float
+        > 1 moves closer (after the camera is fitted to the first frame's bounds).
+    background : (3,) colour, 0..255
+    levels : int
+        Toon shading bands.
+    outline_width : float
+        Toon silhouette width in pixels.
+    parallel : bool
+        Orthographic projection (True) or perspective.
+    antialias : bool
+        FXAA edge smoothing (a post-process; multisampling is off for speed).
+    off_screen : bool
+        Render without a window (EGL); False opens a window (needs a display).
+    """
+
+    def __init__(self, triangles, uv, *, size=(480, 640), style="textured", yaw=0.0, pitch=0.0,
+                 zoom=1.0, background=(30, 30, 36), levels=4, outline_width=3.0, parallel=False,
+                 antialias=False, off_screen=True):
+        if style not in STYLES:
+            raise InputError(f"render style must be one of {STYLES}, got {style!r}")
+        self.triangles = np.asarray(triangles, np.int64)
+        self.uv = np.asarray(uv, np.float32)
+        self.size = (int(size[0]), int(size[1]))
+        if min(self.size) < 16:
+            raise InputError(f"render size {self.size} is too small")
+        self.style = style
+        self.yaw, self.pitch, self.zoom = float(yaw), float(pitch), float(zoom)
+        self.background = background
+        self.levels = int(levels)
+        self.outline_width = float(outline_width)
+        self.parallel = parallel
+        self.antialias = bool(antialias)
+        self.off_screen = off_screen
+        self._nop = vertex_normals_operator(self.triangles, len(self.uv))
+        self.plotter = None
+        self._grabber = None
+        self._tex_shape = None
+
+    # -- lifecycle -----------------------------------------------------------------------
+    def _build(self, vertices, texture):
+        with offscreen_backend(self.off_screen):
+            import pyvista as pv
+
+            H, W = self.size
+            pl = pv.Plotter(off_screen=self.off_screen, window_size=(W, H), lighting="none")
+        # No multisampling: 4x MSAA costs ~7x per frame in Mesa's software rasteriser; FXAA
+        # (a cheap post-process) smooths edges instead when ``antialias`` is set.
+        pl.ren_win.SetMultiSamples(0)
+        if self.antialias:
+            pl.enable_anti_aliasing("fxaa")
+        pl.set_background(_colour(self.background))
+        faces = np.column_stack([np.full(len(self.triangles), 3),
+                                 self.triangles]).reshape(-1)
+        mesh = pv.PolyData(_to_vtk(vertices), faces)
+        mesh.active_texture_coordinates = self.uv
+        self.mesh = mesh
+        light = pv.Light(position=(0.3, 0.4, 1.0), focal_point=(0, 0, 0), light_type="camera light",
+                         intensity=1.0)
+        pl.add_light(light)
+        self._skin = (np.asarray(texture, float).reshape(-1, 3).mean(0)
+                      if texture is not None else np.array([205.0, 160, 135]))
+        if self.style == "textured":
+            mesh.point_data["Normals"] = vertex_normals(mesh.points, faces.reshape(-1, 4)[:, 1:],
+                                                        self._nop)
+            mesh.point_data.active_normals_name = "Normals"
+            self._texture = pv.Texture(np.ascontiguousarray(texture, np.uint8))
+            self._tex_shape = np.asarray(texture).shape
+            self._tex_array = self._texture_array()
+            self.actor = pl.add_mesh(mesh, texture=self._texture, smooth_shading=True,
+                                     ambient=0.35, diffuse=0.65, specular=0.08,
+                                     specular_power=20, show_scalar_bar=False)
+        elif self.style == "flat":
+            self.actor = pl.add_mesh(mesh, color=_colour(self._skin), smooth_shading=False,
+                                     ambient=0.3, diffuse=0.7, specular=0.0, show_scalar_bar=False)
+        else:  # toon
+            from matplotlib.colors import ListedColormap
+
+            shades = np.linspace(0.45, 1.0, self.levels)[:, None] * _colour(self._skin)
+            mesh.point_data["shade"] = self._toon_intensity(mesh.points)
+            self.actor = pl.add_mesh(mesh, scalars="shade", cmap=ListedColormap(shades),
+                                     clim=(0.0, 1.0), n_colors=self.levels,
+                                     interpolate_before_map=True, lighting=False,
+                                     show_scalar_bar=False)
+            pl.add_silhouette(mesh, color="black", line_width=self.outline_width)
+        pl.enable_parallel_projection() if self.parallel else None
+        pl.camera_position = "xy"
+        pl.reset_camera()
+        cam = pl.camera
+        cam.azimuth = self.yaw
+        cam.elevation = self.pitch
+        cam.zoom(self.zoom)
+        pl.reset_camera_clipping_range()
+        self.plotter = pl
+        return pl
+
+    def _texture_array(self):
+        """The numpy view of the texture's pixels (VTK order: bottom row first)."""
+        from vtkmodules.util.numpy_support import vtk_to_numpy
+
+        img = self._texture.GetInput()
+        return vtk_to_numpy(img.GetPointData().GetScalars())
+
+    def _toon_intensity(self, points_vtk):
+        n = vertex_normals(points_vtk, self.triangles, self._nop)
+        light = np.array([0.3, 0.4, 1.0])
+        light /= np.linalg.norm(light)
+        return np.clip(n @ light, 0.0, 1.0)
+
+    def close(self):
+        if self.plotter is not None:
+            self._grabber = None
+            self.plotter.close()
+            self.plotter = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # -- per frame -----------------------------------------------------------------------
+    def update(self, vertices, texture=None):
+        """Write new vertices (n, 3) and optionally a new texture (h, w, 3) uint8 into the
+        scene, without rendering (builds the scene on the first call)."""
+        v = np.asarray(vertices, float)
+        if v.shape != (len(self.uv), 3) or not np.isfinite(v).all():
+            raise InputError(f"render: expected finite vertices ({len(self.uv)}, 3), got "
+                             f"{v.shape}")
+        if texture is not None:
+            texture = np.asarray(texture)
+            if texture.ndim != 3 or texture.shape[2] != 3:
+                raise InputError(f"render: texture must be (h, w, 3), got {texture.shape}")
+        if self.plotter is None:
+            if self.style == "textured" and texture is None:
+                raise InputError("render: the textured style needs a texture on the first frame")
+            self._build(v, texture)
+            return
+        pts = _to_vtk(v)
+        self.mesh.points[:] = pts
+        if self.style == "textured":
+            self.mesh.point_data["Normals"][:] = vertex_normals(pts, self.triangles,
+                                                               self._nop)
+            if texture is not None:
+                if texture.shape != self._tex_shape:
+                    raise InputError(f"render: texture size changed from {self._tex_shape} "
+                                     f"to {texture.shape}")
+                self._tex_array[:] = np.ascontiguousarray(texture[::-1]).reshape(-1, 3)
+                self._texture.GetInput().Modified()
+                self._texture.Modified()
+        elif self.style == "toon":
+            self.mesh.point_data["shade"][:] = self._toon_intensity(pts)
+        self.mesh.Modified()
+
+    def render(self, vertices, texture=None):
+        """One frame: (H, W, 3) uint8 RGB."""
+        self.update(vertices, texture)
+        # The window's own Render: pyvista's Plotter.render() does nothing before show().
+        self.plotter.ren_win.Render()
+        return self.grab()
+
+    def grab(self):
+        """The current frame buffer as (H, W, 3) uint8 RGB."""
+        from vtkmodules.util.numpy_support import vtk_to_numpy
+
+        if self._grabber is None:
+            from vtkmodules.vtkRenderingCore import vtkWindowToImageFilter
+
+            self._grabber = vtkWindowToImageFilter()
+            self._grabber.SetInput(self.plotter.ren_win)
+            self._grabber.SetInputBufferTypeToRGB()
+            self._grabber.ReadFrontBufferOff()
+            self._grabber.ShouldRerenderOff()  # render() has just rendered
+        self._grabber.Modified()
+        self._grabber.Update()
+        img = self._grabber.GetOutput()
+        w, h, _ = img.GetDimensions()
+        return vtk_to_numpy(img.GetPointData().GetScalars()).reshape(h, w, 3)[::-1].copy()
+
+    def render_many(self, vertices, textures=None, progress=None):
+        """Frames (T, H, W, 3) for vertices (T, n, 3) and textures (T, h, w, 3) or None."""
+        out = np.zeros((len(vertices),) + self.size + (3,), np.uint8)
+        for i, v in enumerate(vertices):
+            out[i] = self.render(v, None if textures is None else textures[i])
+            if progress is not None:
+                progress(i + 1, len(vertices))
+        return out
+
+    def project(self, vertices):
+        """Pixel (col, row) positions (n, 2) of vertices (n, 3) in the current view."""
+        ren = self.plotter.renderer
+        H, W = self.size
+        out = np.zeros((len(vertices), 2))
+        for i, p in enumerate(_to_vtk(vertices)):
+            ren.SetWorldPoint(float(p[0]), float(p[1]), float(p[2]), 1.0)
+            ren.WorldToDisplay()
+            x, y, _ = ren.GetDisplayPoint()
+            out[i] = (x, H - 1 - y)
+        return out
+
+
+# --------------------------------------------------------------------------------------------
+# A dense 2D+3D AAM rendered from AAM parameters
+# --------------------------------------------------------------------------------------------
+def dense_vertices(dense, aam, params, *, use_3d=True):
+    """Dense 3D vertices (T, n_vertices, 3) for AAM parameters (T, n_params).
+
+    The shape parameters p drive the dense 3D model (through ``dense.p_to_c``) when it has 3D
+    modes and ``use_3d``; otherwise the dense 2D shape is lifted with the mean depth. The global
+    similarity is left out: the 3D camera places the face.
+    """
+    params = np.atleast_2d(np.asarray(params, float))
+    ns = int(aam.n_shape)
+    p = params[:, 4:4 + ns]
+    if use_3d and dense.n_modes3d:
+        return dense.vertices3d(p)
+    xy = dense.vertices2d(p)
+    z = np.broadcast_to(dense.mean3d[:, 2], xy.shape[:2])
+    return np.concatenate([xy, z[..., None]], axis=2)
+
+
+class TextureFill:
+    """Fill the pixels of a reference-frame image outside its mask with the nearest pixel inside.
+
+    The dense mesh reaches beyond the sparse landmarks' hull (forehead, temples), where the AAM
+    has no appearance; those texels take the colour of the nearest masked pixel. The nearest
+    pixel of every texel is found once (``scipy.ndimage.distance_transform_edt``), so a fill is
+    one gather.
+
+    Parameters
+    ----------
+    mask : np.ndarray [shape=(h, w), dtype=bool]
+        Pixels with appearance (``aam.ref_mask``).
+    erode : int
+        Pixels to shave off the mask's edge first (warp edges carry background colour).
+    """
+
+    def __init__(self, mask, erode=2):
+        import scipy.ndimage
+
+        mask = np.asarray(mask, bool)
+        if not mask.any():
+            raise InputError("texture fill: the mask is empty")
+        inner = scipy.ndimage.binary_erosion(mask, iterations=erode) if erode else mask
+        if not inner.any():
+            inner = mask
+        _, (self._rows, self._cols) = scipy.ndimage.distance_transform_edt(
+            ~inner, return_indices=True)
+
+    def __call__(self, image):
+        """(h, w, 3) -> (h, w, 3) filled copy."""
+        return np.asarray(image)[self._rows, self._cols]
+
+
+def appearance_textures(aam, params, fill=None):
+    """Reference-frame appearance images (T, h, w, 3) uint8 for AAM parameters (T, n_params),
+    filled outside the AAM's mask (:class:`TextureFill`)."""
+    params = np.atleast_2d(np.asarray(params, float))
+    lam = params[:, 4 + int(aam.n_shape):]
+    fill = fill or TextureFill(aam.ref_mask)
+    return np.stack([fill(aam.appearance_image(l)) for l in lam])
+
+
+def render_dense(dense, aam, params, *, size=(480, 640), style="textured", **options):
+    """Render AAM parameters (T, n_params) through a dense model: (T, H, W, 3) uint8."""
+    with MeshRenderer(dense.triangles, dense.uv, size=size, style=style, **options) as r:
+        verts = dense_vertices(dense, aam, params)
+        tex = appearance_textures(aam, params)
+        return r.render_many(verts, tex)
