@@ -130,9 +130,12 @@ class MapNetwork(Node):
     inputs = {
         "features": Port("Features", doc="float32 (T, D) audio features, one row per video frame"),
         "network": value("VoiceNetwork", "the trained network (speech.train_network)"),
+        "model": value("AAMModel", "the AAM, for the landmarks output", optional=True),
     }
     outputs = {"params": Port("AAMParams", doc="(T, 4 + n_shape + n_app), the network's face "
-                                               "behind the training similarity")}
+                                               "behind the training similarity"),
+               "landmarks": Port("Landmarks", doc="(T, n_points, 2) 0-based frame pixels of "
+                                                  "the predicted shape (needs 'model')")}
     params = {
         "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
                          doc="frames of context on each side: the network's context (at least)"),
@@ -157,6 +160,10 @@ class MapNetwork(Node):
                              f"set its parameter context={net.context}")
         self.net = net
         self.trim = self.context[0] - int(net.context)   # extra padding beyond the network's
+        self.aam = values.get("model")
+        if self.aam is not None and self.aam.n_params != 4 + net.n_outputs_:
+            raise InputError(f"{self.ctx.node_id}: the AAM has {self.aam.n_params} parameters "
+                             f"but the network predicts {4 + net.n_outputs_}")
         self.meta = {"n_shape": net.meta.get("n_shape"), "n_app": net.meta.get("n_app"),
                      "frame_size": net.meta.get("frame_size"), "fps": net.meta.get("fps", 25.0),
                      "source": "speech.map_network"}
@@ -182,4 +189,86 @@ class MapNetwork(Node):
         params = predict_params(self.net, X[t:len(X) - t], padded=True)
         core = c.core
         meta = dict(self.meta, period_us=c.meta.get("period_us"))
-        return {"params": Chunk(params, core.t_us, meta)}
+        out = {"params": Chunk(params, core.t_us, meta)}
+        if self.aam is not None:
+            size = [int(v) for v in self.aam.frame_size]
+            out["landmarks"] = Chunk(self.aam.landmarks(params), core.t_us,
+                                     dict(meta, frame_size=size))
+        return out
+
+
+class LoadNetwork(Node):
+    """Load a trained voice network from its model folder (written by speech.train_network's
+    ``out`` or ``VoiceNetwork.save``)."""
+
+    type_name = "speech.load_network"
+    version = "1"
+    outputs = {"network": value("VoiceNetwork", "the network")}
+    params = {"path": Param("path", doc="the model folder (manifest.json + arrays.npz)")}
+
+    def finish(self):
+        try:
+            return {"network": VoiceNetwork.load(self.p["path"])}
+        except InputError as exc:
+            raise InputError(f"{self.ctx.node_id}: {exc}") from None
+
+
+class MapVoice(Node):
+    """Audio features -> AAM parameters with the map chosen by ``map``: the voice network or
+    the CCA-linear map (so one graph serves both, ``--set map=linear|network``)."""
+
+    type_name = "speech.map_voice"
+    version = "1"
+    inputs = {
+        "features": Port("Features", doc="float32 (T, D) audio features, one row per video frame"),
+        "network": value("VoiceNetwork", "the voice network (map=network)", optional=True),
+        "linear": value("LinearVoiceMap", "the CCA-linear map (map=linear)", optional=True),
+        "model": value("AAMModel", "the AAM, for the landmarks output", optional=True),
+    }
+    outputs = dict(MapNetwork.outputs)
+    params = {
+        "map": Param(str, "network", choices=("network", "linear"), doc="which map drives the face"),
+        "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
+                         doc="frames of context on each side: at least the chosen map's"),
+    }
+    context = (DEFAULT_CONTEXT, DEFAULT_CONTEXT)
+
+    def __init__(self, params=None, ctx=None):
+        super().__init__(params, ctx)
+        c = int(self.p["context"])
+        self.context = (c, c)
+        from .nodes_linear import MapLinear
+        cls = MapNetwork if self.p["map"] == "network" else MapLinear
+        self.inner = cls({"context": c}, self.ctx)
+
+    def setup(self, values):
+        key = self.p["map"]
+        if values.get(key) is None:
+            raise InputError(f"{self.ctx.node_id}: map={key!r} but input {key!r} is not "
+                             f"connected")
+        self.inner.setup({key: values[key], "model": values.get("model")})
+
+    def process(self, chunks):
+        return self.inner.process(chunks)
+
+    def close(self):
+        self.inner.close()
+
+
+class SaveNetwork(Node):
+    """Write a voice network as a model folder (atomic; overwrites)."""
+
+    type_name = "speech.save_network"
+    version = "1"
+    inputs = {"network": value("VoiceNetwork", "the network")}
+    outputs = {"path": value("File", "the folder written")}
+    params = {"path": Param("outpath", doc="model folder to write")}
+
+    def setup(self, values):
+        net = values.get("network")
+        if net is None:
+            raise InputError(f"{self.ctx.node_id}: input 'network' is not connected")
+        net.save(Path(self.p["path"]))
+
+    def finish(self):
+        return {"path": str(self.p["path"])}
