@@ -203,3 +203,22 @@ def test_reference_warp_moves_an_image_between_frames(mean_shape):
     expect = back[:, 0] * 0.5 + back[:, 1] * 0.25
     inside = cv2.erode(tgt.ref_mask.astype(np.uint8), np.ones((5, 5)))[tuple(tgt.ref_pixels.T)] > 0
     np.testing.assert_allclose(out[inside], expect[inside], atol=1e-6)
+
+
+def test_follow_pose_copies_head_motion(mean_shape):
+    src = stand_in(mean_shape, seed=12)
+    tgt = stand_in(mean_shape, seed=12)
+    tgt.default_similarity = np.array([1.2, 0.05, 100.0, 80.0])
+    src.default_similarity = np.array([1.0, 0.0, 150.0, 120.0])
+    r = Retargeting(pose="follow", appearance=False).fit(src, tgt)
+    neutral = np.concatenate([src.default_similarity, np.zeros(src.n_shape + src.n_app)])
+    np.testing.assert_allclose(r.transform(neutral)[:4], tgt.default_similarity, atol=1e-9)
+    moved = neutral.copy()
+    moved[2] += 10.0                                   # the source moves 10 px to the right
+    out = r.transform(moved)[:4]
+    # The target moves too, by 10 px times the ratio of the two faces' scales.
+    np.testing.assert_allclose(out[:2], tgt.default_similarity[:2], atol=1e-9)
+    shift = out[2:] - tgt.default_similarity[2:]
+    np.testing.assert_allclose(np.linalg.norm(shift), 10.0 * np.hypot(1.2, 0.05), rtol=1e-9)
+    fixed = Retargeting(appearance=False).fit(src, tgt).transform(moved)[:4]
+    np.testing.assert_allclose(fixed, tgt.default_similarity)

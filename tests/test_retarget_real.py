@@ -134,3 +134,41 @@ def test_mismatched_models_are_named(source, woman):
 
     with pytest.raises(InputError, match="grid_s1.*68.*fgnet-60.*60"):
         Retargeting().fit(source, Fewer(), source_name="grid_s1")
+
+
+def test_neutral_frame_maps_deviations_from_that_frame(source, woman, heldout_labels):
+    r = Retargeting().fit(source, woman)
+    params = source.params_from_landmarks(heldout_labels[:6])
+    t = np.arange(6) * 40000
+    out = run_node(RetargetMap, {"neutral_frame": 2},
+                   {"params": Chunk(params, t), "retargeting": r})["params"].data
+    # frame 2 is the neutral: it maps onto the target's neutral (its mean shape)
+    np.testing.assert_allclose(out[2, 4:4 + woman.n_shape], 0.0, atol=1e-9)
+    np.testing.assert_allclose(out[4], r.transform(params[4], source_neutral=params[2]))
+
+
+def test_live_graph_streams_paced_without_drops(source, woman, tmp_path):
+    """graphs/clone_live.json, streamed at 25 fps on 25 frames of a held-out clip."""
+    from facegraph.runtime import default_environment
+    from facegraph.runtime.graphfile import load_graph_doc
+    from facegraph.runtime.paths import project_root
+    from facegraph.runtime.stream import StreamScheduler
+    from facegraph.runtime.validate import build_graph
+
+    source.save(tmp_path / "source")
+    woman.save(tmp_path / "woman")
+    sets = [("source_model", str(tmp_path / "source")), ("target.path", str(tmp_path / "woman")),
+            ("out", str(tmp_path / "live.mp4")), ("track", str(tmp_path / "live.npz")),
+            ("src.stop", 25)]
+    env = default_environment()
+    graph = build_graph(load_graph_doc(project_root() / "graphs" / "clone_live.json", sets), env)
+    # Two packets in flight: a frame may be rendered while the next one is fitted (latency
+    # within two frames), as the live graph is meant to run.
+    res = StreamScheduler(env, cache_dir=tmp_path / "cache", max_in_flight=2).run(graph)
+    drops = {k: v["drops"] for k, v in res.stats.items() if v["drops"]}
+    assert not drops, f"frames dropped at 25 fps: {drops}"
+    track = read_track(tmp_path / "live.npz")
+    assert track["landmarks"].shape == (25, 68, 2)
+    from facegraph.nodes.io.media import read_video
+    frames, _, _ = read_video(tmp_path / "live.mp4")
+    assert frames.shape[0] == 25 and frames.shape[2] == 2 * 360
