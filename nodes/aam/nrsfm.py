@@ -166,6 +166,7 @@ class NRSfM:
     coefs_ : (T, K) per-frame coefficients
     rotations_ : (T, 3, 3), scales_ : (T,), translations_ : (T, 2)
     shapes_ : (T, P, 3) per-frame 3D shapes (property)
+    x2d_ : (T, P, 2) the 2D shapes fitted
     rms_px_ : float, RMS reprojection error in data units
     fallback_ : str or None, why the rigid prior was used
     info_ : dict, JSON-able summary
@@ -216,6 +217,7 @@ class NRSfM:
         """
         X, prior = self._validate(X)
         T, P, _ = X.shape
+        self.x2d_ = X
         K = int(self.n_modes)
         self.translations_ = X.mean(1)
         W = X - self.translations_[:, None]
@@ -401,7 +403,8 @@ class NRSfM:
         """Numpy arrays and a JSON string: the value form graphs cache."""
         return {"mean": self.mean_, "modes": self.modes_, "coefs": self.coefs_,
                 "rotations": self.rotations_, "scales": self.scales_,
-                "translations": self.translations_, "info": json.dumps(self.info_)}
+                "translations": self.translations_, "x2d": self.x2d_,
+                "info": json.dumps(self.info_)}
 
     @classmethod
     def from_dict(cls, d):
@@ -416,6 +419,7 @@ class NRSfM:
             self.rotations_ = np.asarray(d["rotations"], float)
             self.scales_ = np.asarray(d["scales"], float)
             self.translations_ = np.asarray(d["translations"], float)
+            self.x2d_ = np.asarray(d["x2d"], float) if "x2d" in d else None
         except (KeyError, TypeError, AttributeError, ValueError) as exc:
             raise InputError(f"not an NRSfM basis: {exc}") from exc
         self.info_ = info

@@ -1,0 +1,203 @@
+"""The ``aam`` family's 3D nodes: thin adapters over :mod:`facegraph.nodes.aam.nrsfm` and
+:mod:`facegraph.nodes.aam.dense`.
+
+``aam.nrsfm`` (value: a 3D shape basis from tracked 2D shapes), ``aam.dense_model`` (value: the
+dense 2D+3D model of an AAM), ``aam.load_dense`` (value: a dense model folder).
+
+Both values are dicts of numpy arrays and JSON (``NRSfM.to_dict()``, ``DenseAAM.to_dict()``),
+which the runtime's cache stores as they are; port type ``Json``.
+"""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+
+from facegraph.nodes.common import split_clips
+from facegraph.runtime import InputError, Node, Param, Port, value
+from facegraph.runtime.paths import resolve_input_path
+
+from .dense import DenseAAM, load_face_mesh
+from .nrsfm import PRIORS, NRSfM, NRSfMWarning
+
+
+def _even(n, k):
+    """k indices spread evenly over range(n) (all of them when n <= k)."""
+    return np.arange(n) if n <= k else np.unique(np.linspace(0, n - 1, k).round().astype(int))
+
+
+def shapes_from_tracks(tracks, clips="train", converged_only=True):
+    """Stack the tracked 2D shapes of a CorpusTracks dict.
+
+    Parameters
+    ----------
+    tracks : dict {clip: {"landmarks": (T, n, 2), "converged": (T,) bool, ...}}
+    clips : {"train", "all"} or list of str
+        ``"train"``: the training split of :func:`facegraph.nodes.common.split_clips`.
+    converged_only : bool
+        Keep only the frames whose fit converged.
+
+    Returns
+    -------
+    np.ndarray [shape=(N, n, 2)]
+    """
+    if not isinstance(tracks, dict) or not tracks:
+        raise InputError(f"tracks: expected a non-empty CorpusTracks dict, got "
+                         f"{type(tracks).__name__}")
+    names = sorted(tracks)
+    if clips == "train":
+        names = split_clips(names)[0]
+    elif clips != "all":
+        missing = [c for c in clips if c not in tracks]
+        if missing:
+            raise InputError(f"tracks: no clips named {missing[:5]}")
+        names = list(clips)
+    out = []
+    for name in names:
+        tr = tracks[name]
+        try:
+            L = np.asarray(tr["landmarks"], float)
+        except (KeyError, TypeError) as exc:
+            raise InputError(f"tracks[{name!r}]: no 'landmarks' array") from exc
+        keep = np.asarray(tr.get("converged", np.ones(len(L), bool)), bool) if converged_only \
+            else np.ones(len(L), bool)
+        keep &= np.isfinite(L).all(axis=(1, 2))
+        out.append(L[keep])
+    if not out or sum(len(x) for x in out) == 0:
+        raise InputError("tracks: no converged frames in the chosen clips")
+    return np.concatenate(out)
+
+
+def shapes_from_corpus(corpus, clips="train"):
+    """The sparse labels (N, n, 2) of a Corpus's clips (``"train"`` split or ``"all"``)."""
+    from facegraph.nodes.io.corpus import read_clip_landmarks
+
+    chosen = list(corpus.clips)
+    if clips == "train":
+        train = set(split_clips(corpus.names())[0])
+        chosen = [c for c in chosen if c.name in train]
+    out = [pts for c in chosen if c.landmarks_dir
+           for _, pts in sorted(read_clip_landmarks(c, image_size=None).items())]
+    if not out:
+        raise InputError(f"corpus {corpus.root}: no sparse landmarks in the chosen clips")
+    return np.stack(out).astype(float)
+
+
+class NRSfMNode(Node):
+    """Non-rigid structure from motion: per-frame poses and a 3D shape basis (mean + K modes)
+    from tracked 2D shapes: CorpusTracks (the training clips' converged frames), a Corpus
+    (its sparse labels) or a Landmarks stream. Falls back to the generic face's depth (with a
+    warning naming the reason) when there are too few frames or too little head rotation;
+    ``prior: regularise`` pulls the mean towards the generic face instead."""
+
+    type_name = "aam.nrsfm"
+    version = "1"
+    inputs = {
+        "tracks": value("CorpusTracks", "{clip: {landmarks, converged, ...}}", optional=True),
+        "corpus": value("Corpus", "clips with sparse landmarks (used when no tracks)",
+                        optional=True),
+        "landmarks": Port("Landmarks", doc="float64 (T, n, 2) shapes (used when no values)",
+                          optional=True),
+    }
+    outputs = {"basis": value("Json", "NRSfM.to_dict(): mean (n, 3), modes (K, n, 3), coefs, "
+                                      "rotations, scales, x2d, info")}
+    params = {
+        "n_modes": Param(int, 5, range=(0, 30), doc="3D deformation modes K"),
+        "prior": Param(str, "none", choices=PRIORS, doc="generic-face prior: none, regularise "
+                       "(pull the mean towards it), rigid (take its depth)"),
+        "prior_weight": Param(float, 0.005, range=(0.0, None), doc="weight of the prior, "
+                              "relative to the data term"),
+        "clips": Param(str, "train", choices=("train", "all"), doc="clips of tracks/corpus used"),
+        "max_frames": Param(int, 300, range=(10, None), doc="shapes used at most (evenly "
+                            "spread); more frames cost time, not accuracy"),
+        "min_rotation_deg": Param(float, 5.0, range=(0.0, 90.0), doc="fall back to the rigid "
+                                  "prior below this head rotation (90th percentile)"),
+    }
+    stateful = True
+
+    def setup(self, values):
+        self.values = values
+        self._stream = []
+
+    def process(self, chunks):
+        c = chunks.get("landmarks")
+        if c is not None and len(c):
+            self._stream.append(np.asarray(c.core.data, float))
+        return {}
+
+    def _shapes(self):
+        tracks, corpus = self.values.get("tracks"), self.values.get("corpus")
+        if tracks is not None:
+            return shapes_from_tracks(tracks, self.p["clips"])
+        if corpus is not None:
+            return shapes_from_corpus(corpus, self.p["clips"])
+        if self._stream:
+            return np.concatenate(self._stream)
+        raise InputError(f"{self.ctx.node_id}: connect tracks, corpus or landmarks")
+
+    def finish(self):
+        X = self._shapes()
+        X = X[_even(len(X), self.p["max_frames"])]
+        model = NRSfM(n_modes=self.p["n_modes"], prior=self.p["prior"],
+                      prior_weight=self.p["prior_weight"],
+                      prior_shape=load_face_mesh(self.ctx.data_root or None,
+                                                 n_landmarks=X.shape[1]).landmarks,
+                      min_rotation_deg=self.p["min_rotation_deg"])
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always", NRSfMWarning)
+            model.fit(X)
+        for w in caught:
+            self.ctx.warn(str(w.message))
+        return {"basis": model.to_dict()}
+
+
+class DenseModel(Node):
+    """The dense 2D+3D AAM: the generic 468-vertex face fitted by Gaussian RBF to the AAM's
+    mean shape and modes (dense 2D modes), to the NRSfM basis (dense 3D modes), a least-squares
+    map from AAM shape parameters to 3D coefficients, and texture coordinates of every vertex
+    in the AAM's reference frame. With ``path``, also written as a model folder."""
+
+    type_name = "aam.dense_model"
+    version = "1"
+    inputs = {
+        "model": value("AAMModel", "the AAM"),
+        "basis": value("Json", "aam.nrsfm's basis"),
+    }
+    outputs = {"dense": value("Json", "DenseAAM.to_dict()")}
+    params = {
+        "width": Param(float, 0.35, range=(0.01, 10.0), doc="RBF kernel width, relative to the "
+                       "face size"),
+        "reg": Param(float, 1e-6, range=(0.0, 1.0), doc="RBF regularisation (kernel diagonal "
+                     "is 1)"),
+        "path": Param("outpath", None, doc="also write the model folder here"),
+    }
+
+    def finish(self):
+        aam = self.values.get("model")
+        if aam is None or not hasattr(aam, "shape_modes"):
+            raise InputError(f"{self.ctx.node_id}: input 'model' must be an AAMModel")
+        basis = NRSfM.from_dict(self.values.get("basis") or {})
+        p = c = None
+        if getattr(basis, "x2d_", None) is not None and len(basis.x2d_) == len(basis.coefs_):
+            p = aam.params_from_landmarks(basis.x2d_)[:, 4:4 + aam.n_shape]
+            c = basis.coefs_
+        mesh = load_face_mesh(self.ctx.data_root or None, n_landmarks=aam.n_points)
+        dense = DenseAAM.build(aam, basis, shape_params=p, coefs=c, mesh=mesh,
+                               width=self.p["width"], reg=self.p["reg"])
+        if self.p["path"]:
+            dense.save(self.p["path"])
+        return {"dense": dense.to_dict()}
+
+
+class LoadDense(Node):
+    """Load a dense 2D+3D model folder (written by aam.dense_model's ``path``)."""
+
+    type_name = "aam.load_dense"
+    version = "1"
+    outputs = {"dense": value("Json", "DenseAAM.to_dict()")}
+    params = {"path": Param("path", doc="model folder (manifest.json + arrays.npz)")}
+
+    def finish(self):
+        path = resolve_input_path(str(self.p["path"]), None, self.ctx.data_root or None)
+        return {"dense": DenseAAM.load(path).to_dict()}
