@@ -37,24 +37,14 @@ TARGETS = ("woman", "man", "fgnet")
 ROOT = Path(__file__).resolve().parent.parent
 
 
-def _labels_model(clips):
-    from facegraph.nodes.aam import build_aam
-    from facegraph.nodes.retarget.targets import labelled_frames
-    L, F = [], []
-    for c in clips:
-        _, lm, fr, _ = labelled_frames(c.video, c.landmarks_dir)
-        L.append(lm)
-        F.append(fr)
-    return build_aam(np.concatenate(L), np.concatenate(F))
-
-
 def _cached_model(name, clips):
     from facegraph.nodes.aam import AAM
     from facegraph.runtime.paths import cache_root
     folder = cache_root() / "retarget" / "bench" / name
     if (folder / "manifest.json").exists():
         return AAM.load(folder), folder
-    _labels_model(clips).save(folder)
+    from facegraph.nodes.retarget.targets import model_from_clips
+    model_from_clips(clips).save(folder)
     return AAM.load(folder), folder
 
 

@@ -8,23 +8,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from facegraph.nodes.aam import build_aam
 from facegraph.nodes.io.corpus import read_clip_landmarks, read_grid_corpus, stack_landmarks
 from facegraph.nodes.io.writers import read_track
 from facegraph.nodes.retarget.mapping import Retargeting
 from facegraph.nodes.retarget.measures import inter_ocular, mouth_opening, pearson
 from facegraph.nodes.retarget.nodes_retarget import RetargetBuild, RetargetMap
-from facegraph.nodes.retarget.targets import build_target, labelled_frames
+from facegraph.nodes.retarget.targets import build_target, labelled_frames, model_from_clips
 from facegraph.runtime import Chunk, InputError, run_node
-
-
-def _model(clips):
-    L, F = [], []
-    for c in clips:
-        _, lm, fr, _ = labelled_frames(c.video, c.landmarks_dir)
-        L.append(lm)
-        F.append(fr)
-    return build_aam(np.concatenate(L), np.concatenate(F))
 
 
 @pytest.fixture(scope="session")
@@ -35,7 +25,7 @@ def grid_train(grid_s1):
 @pytest.fixture(scope="session")
 def source(grid_train):
     """GRID s1 from the labels of 18 training clips."""
-    return _model(grid_train[0::15][:18])
+    return model_from_clips(grid_train[0::15][:18])
 
 
 @pytest.fixture(scope="session")
@@ -75,7 +65,7 @@ def test_cross_person_mapping_keeps_mouth_opening_correlated(source, woman, held
 
 
 def test_same_person_models_from_disjoint_clips(source, grid_train, heldout_labels, grid_s1):
-    other = _model(grid_train[7::15][:18])
+    other = model_from_clips(grid_train[7::15][:18])
     r = Retargeting().fit(source, other)
     assert r.report_["shape_captured_variance"] > 0.8
     mapped = other.shape_instance(
@@ -172,3 +162,21 @@ def test_live_graph_streams_paced_without_drops(source, woman, tmp_path):
     from facegraph.nodes.io.media import read_video
     frames, _, _ = read_video(tmp_path / "live.mp4")
     assert frames.shape[0] == 25 and frames.shape[2] == 2 * 360
+
+
+def test_cartoon_target_from_mapped_params(source, woman, heldout_labels):
+    """render.cartoon as the stylised target: the same mapped parameters, the palette from the
+    woman's mean appearance."""
+    from facegraph.nodes.render.cartoon import palette_from_model
+    from facegraph.nodes.render.nodes_cartoon import RenderCartoon
+    r = Retargeting().fit(source, woman)
+    q = r.transform(source.params_from_landmarks(heldout_labels[:3]))
+    out = run_node(RenderCartoon, {}, {"params": Chunk(q, np.arange(3) * 40000),
+                                       "model": woman})["frames"]
+    assert out.data.shape == (3,) + tuple(woman.frame_size) + (3,)
+    pal = palette_from_model(woman)
+    cheek = 0.5 * (woman.landmarks(q)[0, 2] + woman.landmarks(q)[0, 31])
+    px = out.data[0, int(round(cheek[1])), int(round(cheek[0]))].astype(int)
+    assert np.abs(px - pal["skin"]).max() <= 2
+    # her skin is lighter than the lips drawn for her
+    assert sum(pal["skin"]) > sum(pal["lips"])

@@ -32,7 +32,7 @@ from facegraph.runtime.paths import cache_root, data_root as _data_root
 
 from .mapping import Retargeting
 
-__all__ = ["TARGETS", "labelled_frames", "build_target", "target_names"]
+__all__ = ["TARGETS", "labelled_frames", "build_target", "target_names", "model_from_clips"]
 
 TARGETS = {
     "woman": {"video": "grid_others/video/brbk7n.mpg", "landmarks": "grid_others/landmarks/brbk7n",
@@ -87,6 +87,15 @@ def labelled_frames(video, landmarks_dir, *, all_frames=False):
     idx = np.array(sorted(picked))
     return (idx, np.stack([labels[i] for i in idx]), np.stack([picked[i] for i in idx]),
             np.stack(every) if all_frames else None)
+
+
+def model_from_clips(clips, **aam_options):
+    """An AAM from the labelled frames of corpus clips (``Clip`` objects with ``video`` and
+    ``landmarks_dir``): e.g. two GRID s1 models from disjoint clips, or a small source model."""
+    from facegraph.nodes.aam import build_aam
+    parts = [labelled_frames(c.video, c.landmarks_dir)[1:3] for c in clips]
+    return build_aam(np.concatenate([p[0] for p in parts]),
+                     np.concatenate([p[1] for p in parts]), **aam_options)
 
 
 def _track_clip(model, source, every, idx, lms, label, progress=None):
