@@ -169,6 +169,16 @@ def test_plot_track(tmp_path, track):
         plot_track(tmp_path / "plot.png", track, columns=[0, 40])
 
 
+def test_written_files_get_ordinary_permissions(tmp_path, grid, track):
+    (tmp_path / "plain").write_text("x")
+    plain = os.stat(tmp_path / "plain").st_mode
+    write_png(tmp_path / "f.png", grid[0][0])
+    write_track(tmp_path / "t.npz", track)
+    write_mp4(tmp_path / "v.mp4", grid[0][:2], 25)
+    for name in ("f.png", "t.npz", "v.mp4"):
+        assert os.stat(tmp_path / name).st_mode == plain, name  # not mkstemp's private 0600
+
+
 def test_png(tmp_path, grid):
     import cv2
     p = write_png(tmp_path / "f.png", grid[0][7])

@@ -77,11 +77,28 @@ def write_pts(path, points):
     atomic_write_text(path, text)
 
 
-def atomic_write_text(path, text):
-    """Write ``text`` to ``path`` by writing aside and renaming, so readers never see half a file."""
+def _current_umask():
+    mask = os.umask(0o022)
+    os.umask(mask)
+    return mask
+
+
+_UMASK = _current_umask()
+
+
+def temp_beside(path, suffix=""):
+    """``(fd, name)`` of a new temporary file in ``path``'s folder (created), with the
+    permissions a plain ``open`` would give (``mkstemp`` alone makes it private, 0600)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    os.chmod(tmp, 0o666 & ~_UMASK)
+    return fd, tmp
+
+
+def atomic_write_text(path, text):
+    """Write ``text`` to ``path`` by writing aside and renaming, so readers never see half a file."""
+    fd, tmp = temp_beside(path)
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)

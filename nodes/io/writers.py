@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import io
 import os
-import tempfile
 from fractions import Fraction
 from pathlib import Path
 
 import numpy as np
 
 from facegraph.nodes.common import Waveform
-from facegraph.nodes.io.pts import atomic_write_text
+from facegraph.nodes.io.pts import atomic_write_text, temp_beside
 from facegraph.runtime import InputError
 
 # Rates FFmpeg's native AAC encoder accepts; any other rate is resampled to 48 kHz.
@@ -24,9 +23,7 @@ AAC_RATES = (96000, 88200, 64000, 48000, 44100, 32000, 24000, 22050, 16000, 1200
 
 
 def _temp_beside(path, suffix):
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    fd, tmp = temp_beside(path, suffix)
     os.close(fd)
     return tmp
 
