@@ -72,11 +72,14 @@ class Events:
 
     def _show(self, rec):
         ev = rec["event"]
-        if ev == "progress" and rec.get("total"):
-            frac = min(1.0, rec["done"] / rec["total"])
-            bar = "#" * int(frac * 30)
-            self._line(f"  {rec.get('node', '')} [{bar:<30}] {rec['done']}/{rec['total']} "
-                       f"{rec.get('what', '')}", final=False)
+        if ev == "progress":
+            if rec.get("total"):
+                frac = min(1.0, rec["done"] / rec["total"])
+                bar = "#" * int(frac * 30)
+                text = f"[{bar:<30}] {rec['done']}/{rec['total']}"
+            else:  # total unknown
+                text = f"{rec.get('done')}"
+            self._line(f"  {rec.get('node', '')} {text} {rec.get('what', '')}", final=False)
         elif ev == "node_done":
             how = "cached" if rec.get("cached") else f"{rec.get('seconds', 0):.2f} s"
             self._line(f"  {rec['node']:<20} {rec.get('type', ''):<24} {how}", final=True)

@@ -121,6 +121,7 @@ class Sum(Node):
     def process(self, chunks):
         _count(self.type_name)
         self.total += float(np.sum(chunks["x"].data))
+        self.ctx.progress(int(chunks["x"].t_us[-1]) // 40000 + 1, 0, "packets")
         return {}
 
     def finish(self):

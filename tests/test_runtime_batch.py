@@ -223,3 +223,22 @@ def test_map_on_dask_local_cluster(env, tmp_path, dask_cluster, grid_s1):
     again = run_mapped(gdoc, env, name, ["bbaf2n", "bbaf5a"], from_cli, executor="dask",
                        scheduler=dask_cluster.scheduler_address, cache_dir=tmp_path / "cache")
     assert all(r["ok"] and r["executed"] == [] for r in again)
+
+
+def test_events_progress_and_terminal_display(env, tmp_path):
+    import io as _io
+    from facegraph.runtime.events import Events
+    term = _io.StringIO()
+    ev = Events(path=tmp_path / "ev.jsonl", stream=term, tty=True)
+    doc = {"facegraph": 1, "nodes": {"src": {"type": "test.counter", "params": {"n": 3}},
+                                     "sum": {"type": "test.sum", "in": {"x": "src.x"}},
+                                     "o": {"type": "test.opaque"}}}
+    g = build_graph(load_graph_doc(doc), env)
+    BatchScheduler(env, events=ev, cache_dir=tmp_path / "cache").run(g)
+    ev.close()
+    lines = [json.loads(x) for x in (tmp_path / "ev.jsonl").read_text().splitlines()]
+    prog = [x for x in lines if x["event"] == "progress"]
+    assert prog and prog[0]["node"] == "sum" and prog[0]["done"] == 3
+    assert {x["event"] for x in lines} >= {"node_start", "node_done", "progress", "warning"}
+    shown = term.getvalue()
+    assert "sum" in shown and "test.sum" in shown and "warning: o: not cached" in shown
