@@ -230,3 +230,38 @@ def test_graph_in_batch_scheduler(tmp_path):
     assert (info["width"], info["height"], info["n_frames"], info["has_audio"]) == (
         720, 288, 75, True)
     assert read_track(tmp_path / "labels.csv")["landmarks"].shape == (5, 68, 2)
+
+
+def test_graph_in_stream_scheduler(tmp_path):
+    """Packet by packet: read_video -> side_by_side -> write_video (+ audio), and a replayed
+    track through plot_track."""
+    from facegraph.nodes.io.writers import write_track
+    from facegraph.runtime.graphfile import load_graph_doc
+    from facegraph.runtime.stream import StreamScheduler
+    from facegraph.runtime.validate import build_graph
+    t = np.arange(75) * 40000
+    write_track(tmp_path / "in.npz", {"params": np.random.default_rng(0).normal(size=(75, 6)),
+                                      "timestamps_us": t, "converged": np.ones(75, bool)})
+    doc = {
+        "facegraph": 1, "name": "io_stream", "mode": "stream",
+        "nodes": {
+            "src": {"type": "io.read_video", "params": {"path": VIDEO}},
+            "both": {"type": "io.side_by_side", "in": {"left": "src.frames",
+                                                       "right": "src.frames"}},
+            "write": {"type": "io.write_video", "in": {"frames": "both.frames",
+                                                       "audio": "src.audio"},
+                      "params": {"path": str(tmp_path / "s.mp4")}},
+            "track": {"type": "io.read_track", "params": {"path": str(tmp_path / "in.npz")}},
+            "plot": {"type": "io.plot_track", "in": {"params": "track.params",
+                                                     "converged": "track.converged"},
+                     "params": {"path": str(tmp_path / "p.png")}},
+        },
+    }
+    env = default_environment()
+    graph = build_graph(load_graph_doc(doc), env)
+    result = StreamScheduler(env, cache_dir=tmp_path / "cache").run(graph)
+    assert result.stats["both"]["out"] == 75 and result.stats["both"]["drops"] == 0
+    info = media.video_info(tmp_path / "s.mp4")
+    assert (info["width"], info["n_frames"], info["has_audio"]) == (720, 75, True)
+    assert media.read_audio(tmp_path / "s.mp4").duration_s > 2.9
+    assert media.read_image(tmp_path / "p.png").shape == (280, 800, 3)
