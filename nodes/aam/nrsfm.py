@@ -148,7 +148,8 @@ class NRSfM:
         The generic 3D face at the landmarks (x, y down, z to the camera); default: the
         generic mesh's mapped vertices (:func:`facegraph.nodes.aam.dense.load_face_mesh`).
     n_iter : int
-        Alternation sweeps per added mode (and for the final joint refinement).
+        Alternation sweeps of the last stage (earlier stages, one per added mode, run at most
+        15).
     tol : float
         Stop a stage when the RMS reprojection error improves by less than ``tol`` (relative).
     min_frames : int or None
@@ -173,7 +174,7 @@ class NRSfM:
     """
 
     def __init__(self, n_modes=5, *, prior="none", prior_weight=0.005, prior_shape=None,
-                 n_iter=60, tol=1e-6, min_frames=None, min_rotation_deg=5.0, ridge=1e-6):
+                 n_iter=60, tol=1e-4, min_frames=None, min_rotation_deg=5.0, ridge=1e-6):
         self.n_modes = n_modes
         self.prior = prior
         self.prior_weight = prior_weight
@@ -215,6 +216,13 @@ class NRSfM:
         -------
         self
         """
+        # Small matrices: BLAS threads only contend (5x slower on a busy 2-core machine).
+        from threadpoolctl import threadpool_limits
+
+        with threadpool_limits(1):
+            return self._fit(X)
+
+    def _fit(self, X):
         X, prior = self._validate(X)
         T, P, _ = X.shape
         self.x2d_ = X
@@ -306,7 +314,9 @@ class NRSfM:
             new = Vt[0].reshape(1, P, 3)
             modes = np.concatenate([modes, new])
             coefs = np.column_stack([coefs, U[:, 0] * S[0]])
-            state = self._alternate(W, mean, modes, coefs, rots, scales, prior)
+            # intermediate stages only need to settle roughly; the last one runs to tol
+            state = self._alternate(W, mean, modes, coefs, rots, scales, prior,
+                                    n_iter=self.n_iter if k == K - 1 else min(self.n_iter, 15))
         (self.mean_, self.modes_, self.coefs_, self.rotations_, self.scales_) = state
 
     @staticmethod
@@ -314,12 +324,12 @@ class NRSfM:
         shapes = mean + np.einsum("tk,kpd->tpd", coefs, modes)
         return scales[:, None, None] * np.einsum("tpd,tid->tpi", shapes, rots[:, :2, :])
 
-    def _alternate(self, W, mean, modes, coefs, rots, scales, prior):
+    def _alternate(self, W, mean, modes, coefs, rots, scales, prior, n_iter=None):
         T, P, _ = W.shape
         K = len(modes)
         prev = np.inf
         w_prior = self.prior_weight * T if self.prior == "regularise" else 0.0
-        for _ in range(self.n_iter):
+        for _ in range(n_iter or self.n_iter):
             # 1. coefficients, per frame: W_t - s R mean = sum_k c_k s R modes_k
             if K:
                 Rs = scales[:, None, None] * rots[:, :2, :]                       # (T, 2, 3)
