@@ -90,7 +90,8 @@ def cmd_run(args):
                 for r in results:
                     state = "ok" if r["ok"] else "FAILED"
                     detail = (f"{len(r.get('executed', []))} ran, {len(r.get('cached', []))} "
-                              "cached") if r["ok"] else r["message"].splitlines()[0]
+                              "cached") if r["ok"] else " ".join(
+                        line.strip() for line in r["message"].splitlines()[:2])
                     print(f"{r['item']}: {state} ({detail})")
                 print(f"{len(results) - len(failed)} of {len(results)} items ok")
                 for r in failed:
