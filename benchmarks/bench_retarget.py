@@ -24,6 +24,7 @@ clone_self_error_iod    two GRID s1 models from disjoint training clips; held-ou
 from __future__ import annotations
 
 import json
+import os
 import tempfile
 import time
 import warnings
@@ -193,8 +194,9 @@ def run(quick=False):
     figures.update(mouth_figures(source, _heldout_tracks(source, tracks, 6 if quick else 30),
                                  targets))
     figures.update(self_error(quick))
+    load = os.getloadavg()[0]
     for v in figures.values():
-        v["note"] = f"source: {what}; " + v["note"]
+        v["note"] = f"source: {what}; load average {load:.1f} on {os.cpu_count()} cores; " + v["note"]
     return figures
 
 
