@@ -1,0 +1,221 @@
+"""The generic mesh, Gaussian RBF fitting, and the dense 2D+3D model of a real GRID s1 AAM."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from facegraph.nodes.aam.dense import (DenseAAM, FaceMesh, RBFMeshFitter, apply_similarity,
+                                       check_landmark_map, load_face_mesh, read_obj,
+                                       similarity_fit)
+from facegraph.runtime import InputError
+
+
+@pytest.fixture(scope="module")
+def mesh():
+    return load_face_mesh()
+
+
+def test_generic_mesh(mesh):
+    assert mesh.vertices.shape == (468, 3) and mesh.triangles.shape == (898, 3)
+    assert mesh.uv.shape == (468, 2) and (mesh.uv >= 0).all() and (mesh.uv <= 1).all()
+    assert len(set(mesh.landmark_index.tolist())) == 68
+    L = mesh.landmarks
+    # image-like axes: the chin (landmark 8) is below (larger y than) the brows (19, 24); the
+    # nose tip (30) is the point closest to the camera among the landmarks
+    assert L[8, 1] > L[19, 1] and L[8, 1] > L[24, 1]
+    assert np.argmax(L[:, 2]) in (30, 31, 32, 33, 34, 35, 29)
+
+
+def test_rbf_passes_through_the_constraints(mesh):
+    f = RBFMeshFitter(mesh, reg=0.0)
+    rng = np.random.default_rng(0)
+    base2 = mesh.landmarks[:, :2] * 12 + [180, 140]
+    for target in (base2 + rng.normal(0, 2.0, base2.shape),                 # 2D, pixels
+                   mesh.landmarks * 0.8 + rng.normal(0, 0.3, (68, 3))):      # 3D
+        dense = f.fit(target)
+        d = target.shape[1]
+        err = np.abs(dense[mesh.landmark_index, :d] - target).max()
+        assert err < 1e-6 * np.ptp(target), err
+    # with the default regularisation it stays within a few hundredths of a pixel
+    g = RBFMeshFitter(mesh)
+    t = base2 + rng.normal(0, 2.0, base2.shape)
+    assert np.abs(g.fit(t)[mesh.landmark_index, :2] - t).max() < 0.05
+
+
+def test_similar_shapes_move_the_whole_mesh_rigidly(mesh):
+    """A similarity-transformed generic face is fitted by the similarity alone: every vertex
+    (not only the constrained ones) lands on the transformed mesh."""
+    f = RBFMeshFitter(mesh)
+    a = np.radians(20)
+    R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    moved = apply_similarity(mesh.vertices, 1.7, R, np.array([5.0, -3.0, 2.0]))
+    dense = f.fit(moved[mesh.landmark_index])
+    assert np.abs(dense - moved).max() < 1e-6
+
+
+def test_rbf_is_smooth_between_the_constraints(mesh):
+    """Constraints displaced by a smooth field: the free vertices follow the same field (an
+    interpolant of a smooth function, not wild oscillation), far better than no displacement."""
+    f = RBFMeshFitter(mesh)
+    V = mesh.vertices
+    size = f.size_
+
+    def field(x):
+        return 0.08 * size * np.stack([np.sin(x[:, 1] / size), np.cos(x[:, 0] / size),
+                                       np.sin((x[:, 0] + x[:, 1]) / size)], axis=1)
+
+    target = V[mesh.landmark_index] + field(V[mesh.landmark_index])
+    dense = f.fit(target)
+    free = np.setdiff1d(np.arange(len(V)), mesh.landmark_index)
+    # compare on the vertices inside the landmarks' extent (outside is extrapolation)
+    lo, hi = V[mesh.landmark_index].min(0), V[mesh.landmark_index].max(0)
+    inside = free[((V[free, :2] >= lo[:2]) & (V[free, :2] <= hi[:2])).all(1)]
+    want = V[inside] + field(V[inside])
+    err = np.linalg.norm(dense[inside] - want, axis=1)
+    base = np.linalg.norm(V[inside] - want, axis=1)
+    assert np.median(err) < 0.25 * np.median(base), (np.median(err), np.median(base))
+    # no vertex moves more than the largest constraint displacement (plus the alignment)
+    disp = np.linalg.norm(dense - V, axis=1)
+    assert disp.max() < 1.5 * np.linalg.norm(field(V[mesh.landmark_index]), axis=1).max()
+
+
+def test_regularisation_keeps_close_constraints_stable(mesh):
+    """Two landmarks on one vertex make the kernel matrix singular; the regularised solve
+    stays finite and well conditioned."""
+    idx = mesh.landmark_index.copy()
+    idx[1] = idx[0]
+    m2 = FaceMesh(mesh.vertices, mesh.uv, mesh.triangles, idx)
+    f = RBFMeshFitter(m2, reg=1e-3)
+    assert f.condition_ < 1e8
+    t = mesh.landmarks[:, :2] * 10
+    t[1] += 0.5  # conflicting targets for the shared vertex
+    out = f.fit(t)
+    assert np.isfinite(out).all()
+    assert np.abs(out[idx[2:], :2] - t[2:]).max() < 0.05 * np.ptp(t)
+
+
+def test_mesh_map_must_match_the_landmark_count(mesh):
+    with pytest.raises(InputError, match="mesh map has 68 entries but the shapes have 49"):
+        check_landmark_map(mesh, 49)
+    with pytest.raises(InputError, match=r"expected a \(68, 2\|3\) shape"):
+        RBFMeshFitter(mesh).fit(np.zeros((49, 2)))
+    with pytest.raises(InputError, match="width must be > 0"):
+        RBFMeshFitter(mesh, width=0)
+
+
+def test_bad_obj(tmp_path):
+    p = tmp_path / "bad.obj"
+    p.write_text("v 0 0 0\nv 1 0 0\nf 1 2 x\n")
+    with pytest.raises(InputError, match="bad.obj:3"):
+        read_obj(p)
+    with pytest.raises(InputError, match="cannot read mesh"):
+        read_obj(tmp_path / "missing.obj")
+
+
+def test_similarity_fit_recovers_a_transform():
+    rng = np.random.default_rng(1)
+    X = rng.normal(size=(30, 2))
+    a = 0.7
+    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+    s, R2, t = similarity_fit(X, 2.5 * X @ R.T + [3, 4])
+    assert np.isclose(s, 2.5) and np.allclose(R2, R) and np.allclose(t, [3, 4])
+
+
+# --- the dense 2D+3D model of a real AAM --------------------------------------------------
+
+@pytest.fixture(scope="module")
+def grid():
+    from test_3d_support import small_aam, small_dense
+    return small_aam(), small_dense()
+
+
+def test_dense_model_follows_the_sparse_aam(grid, mesh):
+    aam, dense = grid
+    assert dense.n_vertices == 468 and dense.n_shape == aam.n_shape
+    assert dense.modes3d.shape == (3, 468, 3)
+    rng = np.random.default_rng(2)
+    p = rng.normal(size=(5, aam.n_shape)) * aam.shape_sd
+    sparse = aam.shape_instance(p)
+    d2 = dense.vertices2d(p)
+    # the dense mesh passes through the sparse shape (pixels of the reference frame)
+    assert np.abs(d2[:, mesh.landmark_index] - sparse).max() < 0.05
+    # and equals the RBF fit of each shape (the linear shortcut is exact)
+    f = RBFMeshFitter(mesh)
+    direct = f.fit(dense.mean2d[mesh.landmark_index] + (sparse[0] - aam.shape_instance(
+        np.zeros(aam.n_shape))))[:, :2]
+    assert np.abs(direct - d2[0]).max() < 0.05
+    # texture coordinates inside the frame; the landmarks' ones at their reference pixels
+    assert (dense.uv >= 0).all() and (dense.uv <= 1).all()
+    h, w = aam.ref_size
+    col = dense.uv[mesh.landmark_index, 0] * (w - 1)
+    row = (1 - dense.uv[mesh.landmark_index, 1]) * (h - 1)
+    s0 = np.asarray(aam.shape_mean)
+    inside = (s0[:, 0] <= w - 1) & (s0[:, 1] <= h - 1) & (s0 >= 0).all(1)
+    assert np.abs(np.column_stack([col, row])[inside] - s0[inside]).max() < 0.05
+
+
+def test_dense_3d_shapes_project_onto_the_2d_ones(grid, mesh):
+    """The 3D shape for p (through the p -> c map) seen from the front is close to the 2D
+    shape for p: the two halves of the 2D+3D model agree."""
+    aam, dense = grid
+    rng = np.random.default_rng(3)
+    p = rng.normal(size=(20, aam.n_shape)) * aam.shape_sd
+    xy3 = dense.vertices3d(p)[:, mesh.landmark_index, :2]
+    xy2 = dense.vertices2d(p)[:, mesh.landmark_index]
+    err = np.linalg.norm((xy3 - xy3.mean(1, keepdims=True)) - (xy2 - xy2.mean(1, keepdims=True)),
+                         axis=2).mean()
+    size = np.ptp(xy2[0], axis=0).max()
+    assert err < 0.05 * size, (err, size)
+    depth = np.ptp(dense.mean3d[:, 2])
+    assert 0.3 * size < depth < 1.2 * size
+
+
+def test_save_load_round_trip(grid, tmp_path):
+    _, dense = grid
+    folder = dense.save(tmp_path / "dense")
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["format"] == "facegraph.dense_aam" and manifest["n_vertices"] == 468
+    with np.load(folder / "arrays.npz", allow_pickle=False) as z:
+        assert not any(z[k].dtype.hasobject for k in z.files)
+    back = DenseAAM.load(folder)
+    for k in DenseAAM.ARRAYS:
+        assert np.array_equal(getattr(back, k), getattr(dense, k))
+    assert back.ref_size == dense.ref_size and back.info == dense.info
+    # saving over an existing folder replaces it; no temp folders left behind
+    dense.save(folder)
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["dense"]
+    # the dict form (graph values) round-trips too
+    again = DenseAAM.from_dict(dense.to_dict())
+    assert np.array_equal(again.modes3d, dense.modes3d)
+    # a corrupted array file is refused
+    (folder / "arrays.npz").write_bytes(b"junk")
+    with pytest.raises(InputError, match="checksum"):
+        DenseAAM.load(folder)
+    with pytest.raises(InputError, match="not a dense model folder"):
+        DenseAAM.load(tmp_path / "nothing")
+
+
+def test_nodes_build_a_dense_model(grid, tmp_path):
+    """aam.nrsfm (Landmarks stream) -> aam.dense_model (with a model folder) -> aam.load_dense."""
+    from facegraph.nodes.aam.nodes_3d import DenseModel, LoadDense, NRSfMNode
+    from facegraph.runtime import Chunk, run_node
+    from test_3d_support import train_shapes
+
+    aam, _ = grid
+    X = train_shapes()[:120]
+    out = run_node(NRSfMNode, {"n_modes": 2, "prior": "regularise"},
+                   {"landmarks": Chunk(X, np.arange(len(X)) * 40000)})
+    basis = out["basis"]
+    assert basis["mean"].shape == (68, 3) and basis["modes"].shape == (2, 68, 3)
+    assert json.loads(basis["info"])["fallback"] is None
+    folder = tmp_path / "m"
+    dense = run_node(DenseModel, {"path": str(folder)}, {"model": aam, "basis": basis})["dense"]
+    assert dense["modes3d"].shape == (2, 468, 3)
+    assert json.loads(dense["info"])["p_to_c"].startswith("least squares over 120")
+    loaded = run_node(LoadDense, {"path": str(folder)}, {})["dense"]
+    assert np.array_equal(loaded["mean3d"], dense["mean3d"])
+    with pytest.raises(InputError, match="connect tracks, corpus or landmarks"):
+        run_node(NRSfMNode, {}, {})
