@@ -27,9 +27,9 @@ Scaling (``scaling``):
 ``"sd"`` (default)
     Each target parameter is rescaled so that, when the source moves as it did in its training
     data (independent parameters with standard deviations ``sd_s``), the mapped parameter has the
-    target's training standard deviation: ``D_ii = sd_t_i / sqrt(sum_j (a R_ij sd_s_j)^2)``,
-    bounded to ``[1/max_sd_ratio, max_sd_ratio]`` times ``a`` so that a target mode the source
-    hardly reaches is not blown up. This carries each person's own range of motion over: a
+    target's training standard deviation: ``D_ii = sd_t_i / sqrt(sum_j (a R_ij sd_s_j)^2)``
+    times ``a``, the factor bounded to ``[1/max_sd_ratio, max_sd_ratio]`` so that a target
+    mode the source hardly reaches is not blown up. This carries each person's own range of motion over: a
     small-mouthed source opening fully opens the target's mouth fully.
 
 Optional extra modes (``append_missing``): the part of each source direction outside the target
@@ -436,7 +436,7 @@ class Retargeting:
                        if self.append_missing else np.zeros((0, S_t.shape[1])))
         self.extra_shape_modes_ = shape_extra
         self.shape_matrix_, self.target_sd_shape_, shape_scale = self._scaled(
-            a * self.shape_inner_, a * (shape_extra @ S_s_rot.T), sd_s, sd_t, a)
+            a * self.shape_inner_, a * (shape_extra @ S_s_rot.T), sd_s, sd_t)
         shape_captured = (self.shape_inner_ ** 2).sum(0)
 
         # Appearance: warp the source basis into the target reference frame.
@@ -455,7 +455,7 @@ class Retargeting:
             app_extra = (_orthonormal_extras(A_s_w, A_t, sd_as, self.min_missing)
                          if self.append_missing else np.zeros((0, A_t.shape[1])))
             self.app_matrix_, self.target_sd_app_, app_scale = self._scaled(
-                geo, app_extra @ A_s_w.T, sd_as, sd_at, 1.0)
+                geo, app_extra @ A_s_w.T, sd_as, sd_at)
             app_captured = (self.app_inner_ ** 2).sum(0)
         else:
             app_extra = np.zeros((0, A_t.shape[1] if A_t.ndim == 2 else 0))
@@ -496,7 +496,7 @@ class Retargeting:
         }
         return self
 
-    def _scaled(self, geo, extra_geo, sd_s, sd_t, a):
+    def _scaled(self, geo, extra_geo, sd_s, sd_t):
         """``D R`` (stacked with the extras' rows) and the clamp sd's; see the module doc."""
         extra_sd = np.sqrt(((extra_geo * sd_s) ** 2).sum(1))
         if self.scaling == "geometric":
