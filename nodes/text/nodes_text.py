@@ -14,7 +14,7 @@ from facegraph.runtime.paths import resolve_input_path
 from . import align as A
 from . import espeak as E
 from . import export as X
-from .unitsel import UnitIndex
+from .unitsel import build_units
 
 
 def _path(node, name):
@@ -165,8 +165,10 @@ class BuildUnits(Node):
         "split": Param(str, "train", choices=("all", "train"),
                        doc="index the training clips only (held-out ones stay unseen)"),
         "max_context": Param(int, 2, range=(0, 5), doc="context phones stored on each side"),
-        "n_app_features": Param(int, 5, range=(0, None),
+        "n_app_features": Param(int, 3, range=(0, None),
                                 doc="appearance parameters in the similarity features"),
+        "features": Param(str, "mouth", choices=("mouth", "params"),
+                          doc="similarity features: lip/chin landmarks or scaled parameters"),
         "n_visemes": Param(int, 12, range=(2, 41), doc="viseme clusters"),
     }
 
@@ -182,14 +184,10 @@ class BuildUnits(Node):
         names = sorted(set(self.tracks) & set(aligned))
         if self.p["split"] == "train":
             names, _ = split_clips(names) if len(names) >= 10 else (names, [])
-        m = self.model
-        units = UnitIndex(max_context=self.p["max_context"],
-                          n_app_features=self.p["n_app_features"]).fit(
-            {c: np.asarray(self.tracks[c]["params"]) for c in names},
-            {c: aligned[c] for c in names}, n_shape=m.n_shape, shape_sd=m.shape_sd,
-            app_sd=m.app_sd, default_similarity=m.default_similarity,
-            converged={c: np.asarray(self.tracks[c]["converged"]) for c in names
-                       if "converged" in self.tracks[c]})
+        units = build_units(self.model, self.tracks, self.alignment, names,
+                            max_context=self.p["max_context"],
+                            n_app_features=self.p["n_app_features"],
+                            features=self.p["features"])
         return {"units": units, "similarity": units.similarity_report(
             n_visemes=self.p["n_visemes"])}
 
@@ -329,4 +327,5 @@ class TrackOut(Node):
         path = Path(self.p["path"]).expanduser()
         write_track(path, track)
         return {"path": str(path)}
+
 

@@ -5,8 +5,9 @@ feature trajectory over the left neighbour, the phone and the right neighbour, e
 resampled to a fixed number of points (time normalisation), compared by dynamic time warping.
 The distance between two phones is the mean DTW cost over pairs of their instances, less the
 mean of their within-phone costs (an energy-distance style correction, so a phone with much
-variation is not "far" from everything); the similarity is that distance scaled to 0..1
-(1 = identical). Visemes are an average-linkage clustering of the same distances.
+variation is not "far" from everything, floored at a tenth of the raw cost); the similarity
+is that distance scaled to 0..1 over pairs of different phones (1 = the closest pair, 0 = the
+90th percentile and beyond). Visemes are an average-linkage clustering of the same distances.
 """
 
 from __future__ import annotations
@@ -129,17 +130,30 @@ def phone_distances(trajectories, phone_ids, *, n_phones=len(PHONES), max_per_ph
             else:
                 raw[p, q] = block.mean()
     raw = 0.5 * (raw + raw.T)
-    diag = np.diag(raw)
-    dist = np.maximum(raw - 0.5 * (diag[:, None] + diag[None, :]), 0.0)
+    diag = np.diag(raw).copy()
+    # between-phone distance with each phone's own spread taken out (a phone whose instances
+    # vary a lot is not far from everything); floored at a tenth of the raw distance so that
+    # close phones keep their order instead of all tying at 0
+    dist = np.maximum(raw - 0.5 * (diag[:, None] + diag[None, :]), 0.1 * raw)
     np.fill_diagonal(dist, np.where(np.isnan(diag), np.nan, 0.0))
     return dist, raw, counts
 
 
-def similarity_from_distance(distance):
-    """0..1 similarity: ``1 - d / max(d)`` over the phones present; NaN stays NaN."""
+def similarity_from_distance(distance, *, top_percentile=90):
+    """0..1 similarity: off-diagonal distances scaled from their minimum (similarity 1) to
+    their ``top_percentile``-th percentile (0, and clipped there: a rare phone with a few odd
+    instances must not squash every other pair towards 1); the diagonal is 1; NaN (absent
+    phones) stays NaN."""
     d = np.asarray(distance, float)
-    top = np.nanmax(d) if np.any(np.isfinite(d)) else 1.0
-    return 1.0 - d / (top if top > 0 else 1.0)
+    off = d[~np.eye(len(d), dtype=bool)]
+    off = off[np.isfinite(off)]
+    if not off.size:
+        return np.where(np.isfinite(d), 1.0, np.nan)
+    lo, hi = off.min(), np.percentile(off, top_percentile)
+    s = np.clip(1.0 - (d - lo) / (hi - lo if hi > lo else 1.0), 0.0, 1.0)
+    diag = np.isfinite(np.diag(d))
+    s[np.diag_indices(len(d))] = np.where(diag, 1.0, np.nan)
+    return s
 
 
 def top_similar(similarity, *, k=3, phones=PHONES):

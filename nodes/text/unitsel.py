@@ -38,6 +38,58 @@ BACKOFF = {
 FALLBACK = ("AH", "SIL")   # last resort for any phone
 
 
+def utterance_position(t0, t1):
+    """Where each phone sits in its utterance, 0..1: its centre relative to the span from the
+    start of the first non-pause phone to the end of the last one (pauses before: < 0 clipped
+    to 0, after: 1). Sentence-level movement (the head settling at the start, the mouth
+    closing at the end) follows it in GRID."""
+    t0, t1 = np.asarray(t0, float), np.asarray(t1, float)
+    if not len(t0):
+        return np.zeros(0)
+    c = 0.5 * (t0 + t1)
+    return np.clip((c - t0[0]) / max(t1[-1] - t0[0], 1e-6), 0.0, 1.0)
+
+
+# iBUG 68-point scheme: the outer and inner lip contours, and the chin
+MOUTH_POINTS = tuple(range(48, 68))
+CHIN_POINTS = (6, 7, 8, 9, 10)
+
+
+def mouth_feature_map(shape_modes, n_app=0, app_sd=None, *, points=MOUTH_POINTS + CHIN_POINTS,
+                      n_app_features=3, app_weight=0.5):
+    """Visual features for phone similarity: the lip and chin landmark displacements.
+
+    Parameters
+    ----------
+    shape_modes : np.ndarray [shape=(n_shape, 2 * n_points)]
+        Orthonormal shape modes (interleaved x, y); needs the 68-point iBUG layout.
+    n_app : int
+        Appearance parameters after the shape ones in a frame (columns kept at 0 except the
+        first ``n_app_features``, scaled to the lip-feature spread: teeth and tongue).
+    app_sd : np.ndarray [shape=(n_app,)], optional
+
+    Returns
+    -------
+    np.ndarray [shape=(n_shape + n_app, 2 * len(points) + n_app_features)]
+        ``[p, lambda] @ map`` gives the reference-frame displacement (pixels) of the points
+        from the mean shape, then the weighted appearance parameters.
+    """
+    modes = np.asarray(shape_modes, float)
+    n_shape = modes.shape[0]
+    if modes.shape[1] != 136:
+        raise InputError("mouth_feature_map needs a 68-point model")
+    cols = np.ravel([[2 * i, 2 * i + 1] for i in points])
+    shape_part = modes[:, cols]                                    # (n_shape, 2 * points)
+    na = min(n_app_features, n_app)
+    out = np.zeros((n_shape + n_app, shape_part.shape[1] + na))
+    out[:n_shape, :shape_part.shape[1]] = shape_part
+    if na:
+        sd = np.asarray(app_sd, float)[:na] if app_sd is not None else np.ones(na)
+        # one appearance sd counts like the mean per-coordinate spread of the lip points
+        out[n_shape + np.arange(na), shape_part.shape[1] + np.arange(na)] = app_weight / sd
+    return out
+
+
 class UnitIndex:
     """An index of phone instances with contexts over a tracked, aligned corpus.
 
@@ -83,7 +135,7 @@ class UnitIndex:
 
     # --- fitting -----------------------------------------------------------------------
     def fit(self, params, phones, *, n_shape, shape_sd=None, app_sd=None,
-            default_similarity=None, converged=None, progress=None):
+            default_similarity=None, converged=None, feature_map=None, progress=None):
         """Index the instances of ``phones`` over the trajectories ``params``.
 
         Parameters
@@ -100,6 +152,10 @@ class UnitIndex:
             over the corpus).
         converged : dict clip -> bool array (T,), optional
             Instances touching a frame that did not converge are left out.
+        feature_map : np.ndarray [shape=(n_shape + n_app, F)], optional
+            Linear map from a frame's (p, lambda) to its visual features (e.g.
+            :func:`mouth_feature_map`: the lip landmarks); default: the leading parameters
+            divided by their standard deviations (see the class parameters).
 
         Returns
         -------
@@ -110,7 +166,7 @@ class UnitIndex:
             raise InputError("text.build_units: no clip has both a track and an alignment")
         W = self.max_context
         frames, starts, lens = [], [], []
-        ip, ic, it0, it1, ictx = [], [], [], [], []
+        ip, ic, it0, it1, ictx, ipos = [], [], [], [], [], []
         row = 0
         for ci, name in enumerate(clips):
             P = np.asarray(params[name], dtype=np.float64)
@@ -128,6 +184,7 @@ class UnitIndex:
             pad = np.full(W, PHONE_INDEX["SIL"])
             padded = np.concatenate([pad, ids, pad])
             ok = converged.get(name) if converged is not None else None
+            pos = utterance_position(t0, t1)
             for j in range(len(ids)):
                 if t1[j] <= t0[j] or t0[j] * self.fps > len(P) - 1:
                     continue
@@ -142,6 +199,7 @@ class UnitIndex:
                 it0.append(t0[j])
                 it1.append(t1[j])
                 ictx.append(np.concatenate([left, right]))
+                ipos.append(pos[j])
         if not ip:
             raise InputError("text.build_units: the alignments hold no usable phone instance")
         self.clip_names_ = clips
@@ -153,6 +211,7 @@ class UnitIndex:
         self.inst_t0_ = np.asarray(it0)
         self.inst_t1_ = np.asarray(it1)
         self.inst_ctx_ = np.asarray(ictx, dtype=np.int64).reshape(len(ip), 2 * W)
+        self.inst_pos_ = np.asarray(ipos, dtype=np.float64)
         self.n_shape_ = int(n_shape)
         self.n_app_ = int(self.frames_.shape[1] - n_shape)
         all_params = np.concatenate([np.asarray(params[c], float) for c in clips])
@@ -160,6 +219,11 @@ class UnitIndex:
                                     if default_similarity is not None
                                     else all_params[:, :4].mean(axis=0))
         self.feature_scale_ = self._feature_scale(shape_sd, app_sd)
+        self.feature_map_ = (np.zeros((0, 0), np.float32) if feature_map is None
+                             else np.asarray(feature_map, np.float32))
+        if self.feature_map_.size and self.feature_map_.shape[0] != self.frames_.shape[1]:
+            raise InputError(f"text.build_units: feature_map has {self.feature_map_.shape[0]} "
+                             f"rows, the tracks {self.frames_.shape[1]} parameters")
         self._fit_similarity(progress)
         return self
 
@@ -182,6 +246,8 @@ class UnitIndex:
     def features(self, clip_index):
         """Visual features of one clip, float32 (T, D_used)."""
         s, n = self.clip_start_[clip_index], self.clip_len_[clip_index]
+        if getattr(self, "feature_map_", np.zeros((0, 0))).size:
+            return self.frames_[s:s + n] @ self.feature_map_
         used = self.feature_scale_ > 0
         return self.frames_[s:s + n][:, used] * self.feature_scale_[used]
 
@@ -242,7 +308,7 @@ class UnitIndex:
         return np.nan_to_num(s, nan=0.0)
 
     def select(self, phone_ids, durations, *, k=5, context=1, duration_weight=0.5,
-               decay=0.5):
+               position_weight=0.0, positions=None, decay=0.5):
         """The ``k`` best instances for each target phone.
 
         Parameters
@@ -252,6 +318,8 @@ class UnitIndex:
         k : int
         context : int            context phones compared on each side (<= max_context)
         duration_weight : float  weight of ``|log(d_instance / d_target)|`` in the cost
+        position_weight : float  weight of ``|position_instance - position_target|``
+        positions : np.ndarray [shape=(n,)], optional  targets' :func:`utterance_position`
         decay : float            weight of the context phone ``w`` steps away is decay**(w-1)
 
         Returns
@@ -275,6 +343,8 @@ class UnitIndex:
             cand = order[bounds[phone_ids[i]]:bounds[phone_ids[i] + 1]]
             cost = duration_weight * np.abs(np.log(np.maximum(inst_dur[cand], 1e-3)
                                                     / max(durations[i], 1e-3)))
+            if position_weight and positions is not None:
+                cost = cost + position_weight * np.abs(self.inst_pos_[cand] - positions[i])
             if context:
                 left = padded[W + i - np.arange(1, context + 1)]
                 right = padded[W + i + np.arange(1, context + 1)]
@@ -290,7 +360,7 @@ class UnitIndex:
         return out
 
     def synthesize(self, track, *, k=5, context=1, smoothing=0.06, duration_weight=0.5,
-                   frame_range=None):
+                   position_weight=0.0, frame_range=None):
         """AAM parameters for a PhoneTrack at the index's frame rate.
 
         Parameters
@@ -300,7 +370,7 @@ class UnitIndex:
         k : int                 instances averaged per phone
         context : int           context phones compared on each side
         smoothing : float       cross-fade half-width around each join (s); 0: hard joins
-        duration_weight : float see :meth:`select`
+        duration_weight, position_weight : float  see :meth:`select`
         frame_range : (int, int), optional
             Output frames ``[f0, f1)`` only (long text in pieces); default all.
 
@@ -331,8 +401,10 @@ class UnitIndex:
         # which phones touch the requested frames (with their cross-fade margins)
         t_lo, t_hi = f0 / fps - h, (f1 - 1) / fps + h
         live = np.flatnonzero((te + h >= t_lo) & (ts - h <= t_hi))
+        pos = utterance_position(ts, te)
         sel = self.select(ids[live], (te - ts)[live], k=k, context=context,
-                          duration_weight=duration_weight) if len(live) else np.zeros((0, k), int)
+                          duration_weight=duration_weight, position_weight=position_weight,
+                          positions=pos[live]) if len(live) else np.zeros((0, k), int)
         # (frame, phone) pairs: every frame within [ts - h, te + h] of a live phone
         lo = np.maximum(np.ceil((ts[live] - h) * fps - 1e-9).astype(int), f0)
         hi = np.minimum(np.floor((te[live] + h) * fps - 1e-9).astype(int) + 1, f1)
@@ -400,8 +472,8 @@ class UnitIndex:
 
     # --- persistence (no pickle) --------------------------------------------------------
     _ARRAYS = ("frames_", "clip_start_", "clip_len_", "inst_phone_", "inst_clip_", "inst_t0_",
-               "inst_t1_", "inst_ctx_", "distance_", "raw_distance_", "similarity_", "counts_",
-               "default_similarity_", "feature_scale_")
+               "inst_t1_", "inst_ctx_", "inst_pos_", "distance_", "raw_distance_", "similarity_", "counts_",
+               "default_similarity_", "feature_scale_", "feature_map_")
     _PARAMS = ("max_context", "n_shape_features", "n_app_features", "app_weight", "fps",
                "random_state")
 
@@ -437,3 +509,33 @@ class UnitIndex:
         obj.clip_names_ = meta["clip_names"]
         obj.n_shape_, obj.n_app_ = meta["n_shape"], meta["n_app"]
         return obj
+
+
+def build_units(aam, tracks, alignment, clips=None, *, max_context=2, n_app_features=3,
+                features="mouth", progress=None):
+    """A fitted :class:`UnitIndex` over ``clips`` (default: every clip with a track and an
+    alignment) of an AAM's corpus tracks.
+
+    Parameters
+    ----------
+    aam : AAM
+    tracks : dict clip -> {"params", "converged", ...}   (``CorpusTracks``)
+    alignment : dict
+        :func:`~.align.align_corpus` output (``{"clips": {clip: PhoneTrack}, ...}``).
+    features : {"mouth", "params"}
+        Similarity features: lip and chin landmarks (:func:`mouth_feature_map`, 68-point
+        models) or the leading parameters over their standard deviations.
+    """
+    aligned = alignment.get("clips", {}) if isinstance(alignment, dict) else {}
+    names = sorted(set(tracks) & set(aligned)) if clips is None else [
+        c for c in clips if c in tracks and c in aligned]
+    fmap = None
+    if features == "mouth" and aam.n_points == 68:
+        fmap = mouth_feature_map(aam.shape_modes, aam.n_app, aam.app_sd,
+                                 n_app_features=n_app_features)
+    return UnitIndex(max_context=max_context, n_app_features=n_app_features).fit(
+        {c: np.asarray(tracks[c]["params"]) for c in names}, {c: aligned[c] for c in names},
+        n_shape=aam.n_shape, shape_sd=aam.shape_sd, app_sd=aam.app_sd,
+        default_similarity=aam.default_similarity,
+        converged={c: np.asarray(tracks[c]["converged"]) for c in names
+                   if "converged" in tracks[c]}, feature_map=fmap, progress=progress)

@@ -1,0 +1,129 @@
+"""Text family, face side: visual similarity, unit selection, nodes, on real GRID s1 tracks.
+
+The shared small AAM and its tracks of training and held-out clips (tests/conftest.py); the
+clips are forced-aligned here; the index is built on the training clips only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from facegraph.nodes.common import split_clips
+from facegraph.nodes.text import align as A
+from facegraph.nodes.text import espeak as E
+from facegraph.nodes.text.nodes_text import BuildUnits, TrackOut, UnitSelect
+from facegraph.nodes.text.phones import PHONE_INDEX, PHONES
+from facegraph.nodes.text.unitsel import UnitIndex
+from facegraph.runtime import InputError, RunContext, run_node
+
+@pytest.fixture(scope="session")
+def text_corpus(grid_s1, grid_aam, grid_tracks):
+    """(aam, tracks, alignment, train clips, held-out clips) on real GRID s1 data: the shared
+    small model and its tracks (conftest), the clips forced-aligned here."""
+    train = [c for c in sorted(grid_tracks) if c not in set(split_clips(
+        A.grid_clips(grid_s1))[1])]
+    held = [c for c in sorted(grid_tracks) if c not in set(train)]
+    alignment = A.align_corpus(grid_s1, train + held)
+    return grid_aam, grid_tracks, alignment, train, held
+
+
+@pytest.fixture(scope="session")
+def units(text_corpus):
+    aam, tracks, alignment, train, _ = text_corpus
+    return UnitIndex().fit({c: tracks[c]["params"] for c in train},
+                           {c: alignment["clips"][c] for c in train}, n_shape=aam.n_shape,
+                           shape_sd=aam.shape_sd, app_sd=aam.app_sd,
+                           default_similarity=aam.default_similarity)
+
+
+def test_similarity_matrix_table_and_visemes(units):
+    s = units.similarity_
+    present = [PHONE_INDEX[p] for p in PHONES if units.present(p)]
+    sub = s[np.ix_(present, present)]
+    assert np.all(np.isfinite(sub)) and sub.min() >= 0 and sub.max() <= 1
+    assert np.allclose(np.diag(sub), 1) and np.allclose(sub, sub.T)
+    rep = units.similarity_report(n_visemes=8)
+    assert len(rep["table"]) == len(present)
+    assert all(len(row["similar"]) == 3 for row in rep["table"])
+    assert sorted(p for g in rep["visemes"] for p in g) == sorted(rep["phones"])
+    assert len(rep["visemes"]) == 8
+    assert isinstance(rep["pbm_together"], bool)
+    # phones GRID never says have no row
+    assert not units.present("ZH") and "ZH" not in rep["phones"]
+
+
+def test_heldout_synthesis_follows_the_tracked_mouth(text_corpus, units):
+    aam, tracks, alignment, _, held = text_corpus
+    rs = []
+    for c in held:
+        synth, rep = units.synthesize(alignment["clips"][c], k=3, context=1)
+        real = np.asarray(tracks[c]["params"])
+        T = min(len(real), len(synth))
+        assert abs(len(synth) - len(real)) <= 2
+        assert np.allclose(synth[:, :4], aam.default_similarity)
+        rs.append(np.corrcoef(real[:T, 4], synth[:T, 4])[0, 1])
+    # the first shape parameter (jaw opening in GRID s1) follows the real one
+    assert np.mean(rs) > 0.3, rs
+
+
+def test_missing_phone_backs_off_and_is_reported(units):
+    track = {"phone": ["SIL", "ZH", "OY", "SIL"], "start_s": [0, 0.2, 0.3, 0.5],
+             "end_s": [0.2, 0.3, 0.5, 0.8]}
+    params, rep = units.synthesize(track)
+    assert set(rep["backoff"]) == {"ZH", "OY"}
+    assert all(units.present(q) for q in rep["backoff"].values())
+    assert params.shape == (20, 4 + units.n_shape_ + units.n_app_)
+    assert np.all(np.isfinite(params))
+
+
+def test_smoothing_reduces_jumps_at_joins(units):
+    _, tr = E.synthesize("place green with q nine soon")
+    hard, _ = units.synthesize(tr, smoothing=0.0)
+    soft, _ = units.synthesize(tr, smoothing=0.1)
+    jump = lambda x: np.abs(np.diff(x[:, 4:4 + units.n_shape_], axis=0)).max(axis=1).mean()
+    assert jump(soft) < jump(hard)
+    k1, _ = units.synthesize(tr, k=1)
+    assert not np.allclose(k1, soft)
+
+
+def test_save_load_roundtrip(units, tmp_path):
+    _, tr = E.synthesize("bin red")
+    units.save(tmp_path / "u")
+    again = UnitIndex.load(tmp_path / "u")
+    assert np.allclose(units.synthesize(tr)[0], again.synthesize(tr)[0])
+    with pytest.raises(InputError, match="not a unit index"):
+        UnitIndex.load(tmp_path)
+
+
+def test_nodes_build_select_and_track(text_corpus, tmp_path):
+    aam, tracks, alignment, train, held = text_corpus
+    out = run_node(BuildUnits, {"split": "all", "n_visemes": 6},
+                   {"model": aam, "tracks": {c: tracks[c] for c in train},
+                    "alignment": alignment})
+    units, simrep = out["units"], out["similarity"]
+    assert len(simrep["visemes"]) == 6
+    # a long text in pieces: same frames as one piece, progress reported
+    _, tr = E.synthesize("Set white by a one again. " * 6, piece_chars=60)
+    events = []
+    ctx = RunContext(node_id="sel", emit=lambda n, **kw: events.append((n, kw)))
+    a = run_node(UnitSelect, {"piece_s": 2.0}, {"phones": tr, "units": units, "model": aam},
+                 ctx=ctx)
+    b = run_node(UnitSelect, {"piece_s": 100.0}, {"phones": tr, "units": units})
+    assert np.allclose(a["params"].data, b["params"].data)
+    assert sum(n == "progress" for n, _ in events) >= 5
+    assert a["params"].meta["frame_size"] == tuple(aam.frame_size)
+    assert np.all(np.diff(a["params"].t_us) == 40000)
+    # the track NPZ, read back
+    from facegraph.nodes.io.writers import read_track
+    chunk = a["params"]
+    run_node(TrackOut, {"path": str(tmp_path / "t.npz")}, {"params": chunk, "model": aam})
+    got = read_track(tmp_path / "t.npz")
+    assert got["landmarks"].shape == (len(chunk), aam.n_points, 2)
+    assert np.allclose(got["params"], chunk.data)
+    assert run_node(TrackOut, {"path": None}, {"params": chunk, "model": aam})["path"] is None
+    with pytest.raises(InputError, match="empty"):
+        run_node(UnitSelect, {}, {"phones": {"phone": [], "start_s": [], "end_s": []},
+                                  "units": units})
+    with pytest.raises(InputError, match="ARPAbet"):
+        units.synthesize({"phone": ["XX"], "start_s": [0.0], "end_s": [0.1]})
