@@ -120,19 +120,24 @@ class CCA:
         return self.fit(X, Y).transform(X, Y)
 
 
-def first_canonical_correlation(X, Y, *, reg=1e-3):
-    """The largest canonical correlation of ``X`` (N, p) and ``Y`` (N, q) (standardised,
-    regularised as :class:`CCA`): its largest singular value, without forming the weights."""
-    X, Y = _check_xy(X, Y, "first_canonical_correlation")
+def _whiten(X, reg):
+    """Centred, standardised ``X`` times the inverse square root of its regularised
+    covariance: (N, p) with (regularised) identity covariance."""
     X = X - X.mean(0)
-    Y = Y - Y.mean(0)
-    X /= np.where(X.std(0) > 1e-12, X.std(0), 1.0)
-    Y /= np.where(Y.std(0) > 1e-12, Y.std(0), 1.0)
-    n = len(X) - 1
-    Cxx, Cyy = X.T @ X / n, Y.T @ Y / n
-    Cxx += reg * max(np.trace(Cxx) / X.shape[1], 1e-12) * np.eye(X.shape[1])
-    Cyy += reg * max(np.trace(Cyy) / Y.shape[1], 1e-12) * np.eye(Y.shape[1])
-    M = _inv_sqrt(Cxx) @ (X.T @ Y / n) @ _inv_sqrt(Cyy)
+    sd = X.std(0)
+    X = X / np.where(sd > 1e-12, sd, 1.0)
+    C = X.T @ X / (len(X) - 1)
+    C += reg * max(np.trace(C) / X.shape[1], 1e-12) * np.eye(X.shape[1])
+    return X @ _inv_sqrt(C)
+
+
+def first_canonical_correlation(X, Y, *, reg=1e-3, Y_white=None):
+    """The largest canonical correlation of ``X`` (N, p) and ``Y`` (N, q) (standardised,
+    regularised as :class:`CCA`): the spectral norm of the whitened cross-covariance, without
+    forming the weights. ``Y_white``: ``Y`` already whitened (reused across feature sets)."""
+    X, Y = _check_xy(X, Y, "first_canonical_correlation")
+    Yw = _whiten(Y, reg) if Y_white is None else Y_white
+    M = _whiten(X, reg).T @ Yw / (len(X) - 1)
     return float(min(1.0, np.linalg.norm(M, 2)))
 
 
@@ -173,8 +178,9 @@ def correlation_vs_frames(features, Y, *, sizes=FIGURE5_SIZES, n_draws=100, seed
     for i, n in enumerate(sizes):
         for d in range(n_draws):
             idx = rng.choice(N, size=n, replace=False)
+            Yw = _whiten(Y[idx], reg)  # the same for every feature set: whiten once
             for k, X in features.items():
-                vals[k][i, d] = first_canonical_correlation(X[idx], Y[idx], reg=reg)
+                vals[k][i, d] = first_canonical_correlation(X[idx], Y[idx], reg=reg, Y_white=Yw)
         if progress is not None:
             progress(i + 1, len(sizes))
     return {"sizes": np.asarray(sizes),

@@ -22,18 +22,16 @@ def pooled_frames(corpus, tracks, kinds, *, clips=None, cache_dir=None, progress
     features : dict kind -> np.ndarray [shape=(N, D_kind)]
     Y : np.ndarray [shape=(N, n_shape + n_app)]
     """
-    from facegraph.nodes.speech.common import corpus_features, training_pairs
+    from facegraph.nodes.speech.common import corpus_features_many, training_pairs
     names = sorted(set(tracks) & set(corpus.names())) if clips is None else list(clips)
     if not names:
         raise InputError("pooled_frames: the corpus and the tracks share no clip")
     n_frames = {c: len(tracks[c]["params"]) for c in names}
+    per_kind = corpus_features_many(corpus, list(kinds), clips=names, n_frames=n_frames,
+                                    cache_dir=cache_dir, progress=progress)
     feats, Y = {}, None
-    for i, kind in enumerate(kinds):
-        f = corpus_features(corpus, kind, clips=names, n_frames=n_frames, cache_dir=cache_dir)
-        X, Yk = training_pairs(f, tracks, names)
-        feats[kind], Y = X, Yk
-        if progress is not None:
-            progress(i + 1, len(kinds))
+    for kind in kinds:
+        feats[kind], Y = training_pairs(per_kind[kind], tracks, names)
     return feats, Y
 
 

@@ -9,8 +9,8 @@ Names here are stable: both speech maps build on them.
   array round-trips for model files).
 - :func:`visual_params`, :func:`full_params`: between the AAMParams layout (similarity, shape p,
   appearance lambda) and the visual parameters the maps predict (p and lambda).
-- :func:`corpus_features`: per-clip audio features of a corpus, aligned to its video frames,
-  cached on disk.
+- :func:`corpus_features`, :func:`corpus_features_many`: per-clip audio features of a corpus,
+  aligned to its video frames, cached on disk.
 - :func:`training_pairs`: (audio rows, visual rows) over clips, converged frames only.
 - :func:`pearson`, :func:`articulation_ratio`, :func:`evaluate_clips`: the quality figures.
 - :func:`save_model_folder`, :func:`load_model_folder`: a model folder (JSON manifest + one
@@ -159,34 +159,54 @@ def corpus_features(corpus, kind, *, clips=None, n_frames=None, sr=16000, fps=25
     -------
     dict clip -> np.ndarray [shape=(T, D), dtype=float32]
     """
-    from facegraph.nodes.audio.features import clip_features
+    return corpus_features_many(corpus, {kind: options or {}}, clips=clips, n_frames=n_frames,
+                                sr=sr, fps=fps, window_s=window_s, cache_dir=cache_dir,
+                                progress=progress)[kind]
+
+
+def corpus_features_many(corpus, kinds, *, clips=None, n_frames=None, sr=16000, fps=25.0,
+                         window_s=0.040, cache_dir=None, progress=None):
+    """Several feature sets of a corpus's clips at once (each clip's audio decoded once):
+    ``{kind: {clip: (T, D) float32}}``. ``kinds`` is a list of kinds or a dict kind -> options;
+    the rest as :func:`corpus_features`."""
+    from facegraph.nodes.audio.features import (frame_audio, frame_features_many,
+                                                to_mono)
     from facegraph.nodes.io.media import read_audio
 
-    options = dict(options or {})
+    kinds = {k: {} for k in kinds} if not isinstance(kinds, dict) else dict(kinds)
+    kinds = {k: dict(v or {}) for k, v in kinds.items()}
     by_name = {c.name: c for c in corpus.clips}
     names = list(clips) if clips is not None else [c.name for c in corpus.clips]
     missing = [n for n in names if n not in by_name]
     if missing:
         raise InputError(f"corpus_features: clips not in the corpus: {missing[:5]}")
-    key = _features_key(kind, options, sr, fps, window_s)
+    keys = {k: _features_key(k, o, sr, fps, window_s) for k, o in kinds.items()}
     folder = Path(cache_dir) / "audio_features" if cache_dir else None
-    out = {}
+    out = {k: {} for k in kinds}
     for i, name in enumerate(names):
         T = None if n_frames is None else n_frames.get(name)
-        path = folder / f"{name}_{key}.npz" if folder else None
-        f = None
-        if path is not None and path.exists():
-            with np.load(path, allow_pickle=False) as z:
-                f = z["features"]
-            if T is not None and len(f) != T:
-                f = None
-        if f is None:
-            f = clip_features(read_audio(by_name[name].video), kind, sr=sr, fps=fps,
-                              n_frames=T, window_s=window_s, **options)
-            if path is not None:
-                folder.mkdir(parents=True, exist_ok=True)
-                _atomic_savez(path, features=f)
-        out[name] = f
+        todo = []
+        for k in kinds:
+            path = folder / f"{name}_{keys[k]}.npz" if folder else None
+            f = None
+            if path is not None and path.exists():
+                with np.load(path, allow_pickle=False) as z:
+                    f = z["features"]
+                if T is not None and len(f) != T:
+                    f = None
+            if f is None:
+                todo.append(k)
+            else:
+                out[k][name] = f
+        if todo:
+            y = to_mono(read_audio(by_name[name].video), sr)
+            frames = frame_audio(y, sr, fps=fps, n_frames=T, window_s=window_s)
+            got = frame_features_many(frames, todo, sr=sr, options=kinds)
+            for k in todo:
+                out[k][name] = got[k]
+                if folder is not None:
+                    folder.mkdir(parents=True, exist_ok=True)
+                    _atomic_savez(folder / f"{name}_{keys[k]}.npz", features=got[k])
         if progress is not None:
             progress(i + 1, len(names))
     return out
@@ -203,6 +223,25 @@ def _atomic_savez(path, **arrays):
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def select_training_clips(corpus, tracks, mode="train", n_clips=None, *, where="speech",
+                          minimum=1):
+    """The clips a speech map trains on: tracked clips of the corpus, the training part of
+    :func:`facegraph.nodes.common.split_clips` (``mode="train"``; held-out clips are never used)
+    or all of them (``mode="all"``), the first ``n_clips`` when given.
+
+    Raises :class:`InputError` naming ``where`` when fewer than ``minimum`` remain.
+    """
+    from facegraph.nodes.common import split_clips
+    names = sorted(set(tracks) & set(corpus.names()))
+    clips = split_clips(names)[0] if mode == "train" else names
+    if n_clips:
+        clips = clips[:n_clips]
+    if len(clips) < minimum:
+        raise InputError(f"{where}: {len(clips)} tracked clips to train on (corpus and tracks "
+                         f"share {len(names)}); need at least {minimum}")
+    return clips
 
 
 def training_pairs(features, tracks, clips, *, context=(0, 0), converged_only=True):

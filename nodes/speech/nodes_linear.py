@@ -14,10 +14,10 @@ from pathlib import Path
 import numpy as np
 
 from facegraph.nodes.audio.features import KINDS
-from facegraph.nodes.common import split_clips
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 
-from .common import corpus_features, full_params, stack_context_valid
+from .common import (corpus_features, full_params, select_training_clips,
+                     stack_context_valid)
 from .linear import MAX_CONTEXT, LinearVoiceMap, train_linear_map
 
 DEFAULT_CONTEXT = 2
@@ -84,13 +84,8 @@ class TrainLinear(Node):
             if v is None:
                 raise InputError(f"{self.ctx.node_id}: input {name!r} is not connected")
         p = self.p
-        names = sorted(set(tracks) & set(corpus.names()))
-        clips = split_clips(names)[0] if p["clips"] == "train" else names
-        if p["n_clips"]:
-            clips = clips[:p["n_clips"]]
-        if len(clips) < 1:
-            raise InputError(f"{self.ctx.node_id}: no tracked clip to train on (corpus and "
-                             f"tracks share {len(names)})")
+        clips = select_training_clips(corpus, tracks, p["clips"], p["n_clips"],
+                                      where=self.ctx.node_id)
         options = feature_options(p["feature"], n_mfcc=p["n_mfcc"], order=p["order"],
                                   deltas=p["deltas"])
         feats = corpus_features(
