@@ -88,13 +88,26 @@ def test_feature_nodes_stream_equals_batch(grid_blocks, cls):
                                rtol=1e-6, atol=1e-6)
 
 
-def test_audio_frames_streams_packets_with_the_batch_samples(grid_wave, grid_blocks):
-    node = AudioFrames({}, RunContext(mode="stream"))
+@pytest.mark.parametrize("capture_block_s", [0.010, 0.0625, 0.0])
+def test_audio_frames_streams_packets_with_the_batch_samples(grid_wave, grid_blocks,
+                                                             capture_block_s):
+    node = AudioFrames({"capture_block_s": capture_block_s}, RunContext(mode="stream"))
     node.setup({"audio": grid_wave})
-    packets = list(node.generate())
-    assert all(len(p["blocks"]) == 1 for p in packets)
-    np.testing.assert_array_equal(np.concatenate([p["blocks"].data for p in packets]),
-                                  grid_blocks.data)
+    packets = [p["blocks"] for p in node.generate()]
+    assert all(len(p) == 1 for p in packets)
+    np.testing.assert_array_equal(np.concatenate([p.data for p in packets]), grid_blocks.data)
+    np.testing.assert_array_equal(np.concatenate([p.t_us for p in packets]), grid_blocks.t_us)
+
+
+@pytest.mark.parametrize("block", [1, 160, 1001])
+def test_ring_buffer_framer_equals_frame_audio(grid_wave, block):
+    y = F.to_mono(grid_wave)
+    ref = F.frame_audio(y, 16000, offset_s=0.013)
+    framer = F.AudioFramer(16000, offset_s=0.013)
+    parts = [framer.push(y[i:i + block]) for i in range(0, len(y), block)]
+    assert len(framer.buf) < 2 * 640 + block      # bounded: a ring buffer, not the recording
+    got = np.concatenate(parts + [framer.flush(len(ref))])
+    np.testing.assert_array_equal(got, ref)
 
 
 def test_deltas_node_stream_equals_batch_and_function(grid_blocks):

@@ -145,6 +145,58 @@ def frame_audio(y, sr, *, fps=DEFAULT_FPS, n_frames=None, window_s=DEFAULT_WINDO
     return padded[idx]
 
 
+class AudioFramer:
+    """Live framing: push sample blocks of any size as they arrive (a microphone, a network
+    stream), get the windows of :func:`frame_audio` as soon as each is complete.
+
+    A ring buffer holds the samples from the next window's start on; window ``t`` is released
+    once the sample ``c_t + window // 2`` has arrived (half a window, 20 ms, after its instant),
+    and :meth:`flush` releases the rest zero-padded. The windows are identical, sample for
+    sample, to ``frame_audio`` of the whole recording.
+
+    Parameters
+    ----------
+    sr, fps, window_s, offset_s : as :func:`frame_audio`
+    """
+
+    def __init__(self, sr, *, fps=DEFAULT_FPS, window_s=DEFAULT_WINDOW_S, offset_s=0.0):
+        self.sr, self.fps, self.offset_s = sr, fps, offset_s
+        self.window = int(round(window_s * sr))
+        self.t = 0                                   # next frame to release
+        self.base = 0                                # absolute index of self.buf[0]
+        self.buf = np.zeros(0, dtype=np.float32)
+
+    def _start(self, t):
+        return int(np.round((t / self.fps - self.offset_s) * self.sr)) - self.window // 2
+
+    def _take(self, start):
+        out = np.zeros(self.window, dtype=np.float32)
+        lo, hi = max(start, self.base), min(start + self.window, self.base + len(self.buf))
+        if hi > lo:
+            out[lo - start:hi - start] = self.buf[lo - self.base:hi - self.base]
+        return out
+
+    def push(self, samples):
+        """Append mono samples; returns the completed windows, (k, window) float32."""
+        self.buf = np.concatenate([self.buf, np.asarray(samples, np.float32).reshape(-1)])
+        end = self.base + len(self.buf)
+        out = []
+        while self._start(self.t) + self.window <= end:
+            out.append(self._take(self._start(self.t)))
+            self.t += 1
+        keep = max(self._start(self.t), self.base)   # drop what no later window needs
+        self.buf, self.base = self.buf[keep - self.base:], keep
+        return np.stack(out) if out else np.zeros((0, self.window), np.float32)
+
+    def flush(self, n_frames=None):
+        """The remaining windows, zero-padded: up to ``n_frames`` in all (default: every frame
+        whose instant lies inside the samples pushed, as :func:`n_video_frames`)."""
+        total = n_frames or n_video_frames(self.base + len(self.buf), self.sr, self.fps)
+        out = [self._take(self._start(t)) for t in range(self.t, total)]
+        self.t = max(self.t, total)
+        return np.stack(out) if out else np.zeros((0, self.window), np.float32)
+
+
 # --------------------------------------------------------------------------------------------
 # features of frames (T, window) -> (T, D)
 # --------------------------------------------------------------------------------------------

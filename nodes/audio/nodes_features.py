@@ -34,6 +34,10 @@ class AudioFrames(Node):
         "block": Param(int, 0, range=(0, None),
                        doc="packets per chunk; 0: the whole recording in batch, 1 when streaming"),
         "paced": Param(bool, False, doc="release packets in real time (playback)"),
+        "capture_block_s": Param(float, 0.010, range=(0.0, 1.0),
+                                 doc="streaming: samples enter the framing ring buffer in "
+                                     "blocks of this many seconds, as from a sound card "
+                                     "(0: frame the whole recording at once)"),
     }
 
     def setup(self, values):
@@ -42,17 +46,42 @@ class AudioFrames(Node):
             raise InputError(f"{self.ctx.node_id}: input 'audio' is not connected")
         sr = self.p["sr"]
         y = F.to_mono(audio, sr, what=f"{self.ctx.node_id}: audio")
-        self.frames = F.frame_audio(y, sr, fps=self.p["fps"], n_frames=self.p["n_frames"],
-                                    window_s=self.p["window_s"], offset_s=self.p["offset_s"])
-        self.t_us = F.frame_times_us(len(self.frames), self.p["fps"])
-        self.meta = {"sr": sr, "fps": self.p["fps"], "window": self.frames.shape[1],
+        self.y = y
+        self.n_frames = self.p["n_frames"] or F.n_video_frames(len(y), sr, self.p["fps"])
+        self.t_us = F.frame_times_us(self.n_frames, self.p["fps"])
+        self.meta = {"sr": sr, "fps": self.p["fps"], "window": int(round(self.p["window_s"] * sr)),
                      "period_us": int(round(1e6 / self.p["fps"])),
                      "source": getattr(audio, "source", "")}
 
+    def _windows(self):
+        """Yield arrays of consecutive windows: all at once in batch; in streaming mode as the
+        ring buffer completes them while the samples arrive in capture blocks."""
+        p = self.p
+        step = int(round(p["capture_block_s"] * p["sr"]))
+        if self.ctx.mode != "stream" or step <= 0:
+            yield F.frame_audio(self.y, p["sr"], fps=p["fps"], n_frames=self.n_frames,
+                                window_s=p["window_s"], offset_s=p["offset_s"])
+            return
+        framer = F.AudioFramer(p["sr"], fps=p["fps"], window_s=p["window_s"],
+                               offset_s=p["offset_s"])
+        done = 0
+        for i in range(0, len(self.y), step):
+            w = framer.push(self.y[i:i + step])[:self.n_frames - done]
+            done += len(w)
+            if len(w):
+                yield w
+            if done >= self.n_frames:
+                return
+        yield framer.flush(self.n_frames)
+
     def generate(self):
-        block = self.p["block"] or (1 if self.ctx.mode == "stream" else len(self.frames))
-        for i in range(0, len(self.frames), block):
-            yield {"blocks": Chunk(self.frames[i:i + block], self.t_us[i:i + block], self.meta)}
+        block = self.p["block"] or (1 if self.ctx.mode == "stream" else self.n_frames)
+        t = 0
+        for windows in self._windows():
+            for i in range(0, len(windows), block):
+                part = windows[i:i + block]
+                yield {"blocks": Chunk(part, self.t_us[t:t + len(part)], self.meta)}
+                t += len(part)
 
 
 class _FeatureNode(Node):
