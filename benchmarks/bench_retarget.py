@@ -167,16 +167,18 @@ def latency(source_folder, quick):
                 ("src.stop", 50 if quick else 75)]
         gdoc = load_graph_doc(ROOT / "graphs" / "clone_live.json", sets=sets)
         graph = build_graph(gdoc, env)
-        StreamScheduler(env).run(graph)          # values into the cache (not timed)
+        # the flow limit the graph asks for in its meta (2: latency within two frames)
+        mif = int(gdoc.doc.get("meta", {}).get("max_in_flight", 1))
+        StreamScheduler(env, max_in_flight=mif).run(graph)  # values into the cache (not timed)
         t0 = time.perf_counter()
-        res = StreamScheduler(env).run(build_graph(gdoc, env))
+        res = StreamScheduler(env, max_in_flight=mif).run(build_graph(gdoc, env))
         wall = time.perf_counter() - t0
     st = res.stats
     drops = sum(s.get("drops", 0) for s in st.values())
     sink = st["write"]
     return {"clone_latency_ms": {
         "value": round(sink["latency_p95_ms"], 1), "unit": "ms", "aim": "p95 <= 80, no drops",
-        "note": (f"paced 25 fps, {st['src']['out']} frames in {wall:.1f} s; mean "
+        "note": (f"paced 25 fps, {mif} in flight, {st['src']['out']} frames in {wall:.1f} s; mean "
                  f"{sink['latency_mean_ms']:.1f} ms, max {sink['latency_max_ms']:.1f} ms; "
                  f"{drops} drops; per node p95: "
                  + ", ".join(f"{k} {v['latency_p95_ms']:.0f}" for k, v in st.items()

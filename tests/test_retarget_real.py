@@ -173,10 +173,13 @@ def test_live_graph_streams_paced_without_drops(source, woman, tmp_path, grid_s1
         pytest.skip(f"this machine needs {1e3 * per_frame:.0f} ms per frame to fit and render "
                     f"(load average {os.getloadavg()[0]:.1f}); real time at 25 fps needs "
                     f"< 40 ms for everything")
-    graph = build_graph(load_graph_doc(path, sets), env)
-    # Two packets in flight: a frame may be rendered while the next one is fitted (latency
-    # within two frames), as the live graph is meant to run.
-    res = StreamScheduler(env, cache_dir=tmp_path / "cache", max_in_flight=2).run(graph)
+    gdoc = load_graph_doc(path, sets)
+    # The flow limit the graph asks for (meta.max_in_flight = 2: a frame may be rendered while
+    # the next one is fitted, latency within two frames).
+    mif = gdoc.doc["meta"]["max_in_flight"]
+    assert mif == 2
+    res = StreamScheduler(env, cache_dir=tmp_path / "cache", max_in_flight=mif).run(
+        build_graph(gdoc, env))
     drops = {k: v["drops"] for k, v in res.stats.items() if v["drops"]}
     assert not drops, f"frames dropped at 25 fps: {drops}"
     track = read_track(tmp_path / "live.npz")
