@@ -204,3 +204,31 @@ def test_cartoon_target_from_mapped_params(source, woman, heldout_labels):
     assert np.abs(px - pal["skin"]).max() <= 2
     # her skin is lighter than the lips drawn for her
     assert sum(pal["skin"]) > sum(pal["lips"])
+
+
+def test_build_node_reads_neutral_pts_and_performer_reads_the_video(source, woman, grid_s1,
+                                                                    tmp_path):
+    from facegraph.nodes.io.pts import read_pts
+    from facegraph.nodes.retarget.mapping import shape_params_from_landmarks
+    from facegraph.nodes.retarget.nodes_sources import RetargetPerformer, RetargetTarget
+    pts = grid_s1 / "landmarks" / "bbie8n" / "0000.pts"
+    her = grid_s1.parent / "grid_others" / "landmarks" / "brbk7n" / "0030.pts"
+    built = run_node(RetargetBuild, {"source_neutral": str(pts), "target_neutral": str(her)},
+                     {"source": source, "target": woman})
+    r = built["retargeting"]
+    neutral = np.concatenate([source.default_similarity,
+                              shape_params_from_landmarks(source, read_pts(pts)),
+                              np.zeros(source.n_app)])
+    her_p = shape_params_from_landmarks(woman, read_pts(her))
+    assert np.abs(her_p).max() > 0.5                 # her neutral is not her mean
+    np.testing.assert_allclose(r.transform(neutral)[4:4 + woman.n_shape], her_p, atol=1e-9)
+    # the performer: a file, unpaced, a few frames, with its sound
+    out = run_node(RetargetPerformer, {"video": str(grid_s1 / "video" / "bbie8n.mpg"),
+                                       "paced": False, "stop": 5})
+    assert out["frames"].data.shape == (5, 288, 360, 3) and out["audio"].sr > 0
+    with pytest.raises(InputError, match="video or a camera"):
+        RetargetPerformer({})
+    # a target from a model folder
+    woman.save(tmp_path / "w")
+    got = run_node(RetargetTarget, {"path": str(tmp_path / "w")}, {})["model"]
+    assert got.n_shape == woman.n_shape
