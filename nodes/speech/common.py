@@ -24,6 +24,7 @@ import json
 import os
 import shutil
 import tempfile
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -235,7 +236,11 @@ def select_training_clips(corpus, tracks, mode="train", n_clips=None, *, where="
     """
     from facegraph.nodes.common import split_clips
     names = sorted(set(tracks) & set(corpus.names()))
-    clips = split_clips(names)[0] if mode == "train" else names
+    if mode == "train":  # the split of the whole corpus, not of the tracked subset
+        train = set(split_clips(corpus.names())[0])
+        clips = [n for n in names if n in train]
+    else:
+        clips = names
     if n_clips:
         clips = clips[:n_clips]
     if len(clips) < minimum:
@@ -402,7 +407,7 @@ def load_model_folder(folder, expect_kind=None):
     try:
         with np.load(folder / "arrays.npz", allow_pickle=False) as z:
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, zipfile.BadZipFile) as exc:
         raise InputError(f"{folder}: cannot read arrays.npz ({exc})") from None
     for k, want in manifest.get("checksums", {}).items():
         if k not in arrays or hashlib.sha1(
