@@ -290,8 +290,11 @@ class RBFMeshFitter:
             self.interp_ = scipy.linalg.cho_solve(cf, A.T).T
         except np.linalg.LinAlgError:  # singular without reg (duplicate constraints)
             self.interp_ = A @ np.linalg.pinv(K)
-        self._mean2 = C[:, :2].mean(0)
-        self._mean3 = C.mean(0)
+        mu2 = C[:, :2].mean(0)
+        self._A2 = np.ascontiguousarray(C[:, :2] - mu2)                 # centred constraints
+        self._A2perp = np.ascontiguousarray(np.column_stack([-self._A2[:, 1], self._A2[:, 0]]))
+        self._var2 = float((self._A2 ** 2).sum())
+        self._V2c = V[:, :2] - mu2
 
     def fit(self, shape):
         """Dense vertices for one sparse shape.
@@ -312,8 +315,10 @@ class RBFMeshFitter:
         if X.ndim != 2 or X.shape[0] != len(idx) or X.shape[1] not in (2, 3):
             raise InputError(f"RBF fit: expected a ({len(idx)}, 2|3) shape, got {X.shape}")
         d = X.shape[1]
+        if d == 2:
+            return self._fit2d(X)
         V = self.mesh.vertices
-        C = V[idx, :d]
+        C = V[idx]
         s, R, t = similarity_fit(C, X)
         # Interpolate in the generic mesh's frame (where the kernel was factorised): map the
         # target into it, displace, map back.
@@ -324,6 +329,19 @@ class RBFMeshFitter:
         if d == 2:
             out[:, 2] *= s
         return out
+
+    def _fit2d(self, X):
+        """:meth:`fit` of a 2D shape, with the similarity in closed form around the precomputed
+        centred constraints (the per-shape cost is a few small products)."""
+        mu = X.mean(0)
+        B = X - mu
+        ca = float(np.vdot(self._A2, B)) / self._var2       # s cos(theta)
+        sa = float(np.vdot(self._A2perp, B)) / self._var2   # s sin(theta)
+        s2 = ca * ca + sa * sa
+        # target in the mesh frame, minus the constraints: B R / s - A
+        resid = B @ (np.array([[ca, -sa], [sa, ca]]) / s2) - self._A2
+        xy = (self._V2c + self.interp_ @ resid) @ np.array([[ca, sa], [-sa, ca]]) + mu
+        return np.column_stack([xy, self.mesh.vertices[:, 2] * np.sqrt(s2)])
 
     def fit_many(self, shapes):
         """:meth:`fit` for a stack (T, n_landmarks, d) -> (T, n_vertices, 3)."""

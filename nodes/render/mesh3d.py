@@ -343,13 +343,46 @@ class TextureFill:
         return np.asarray(image)[self._rows, self._cols]
 
 
-def appearance_textures(aam, params, fill=None):
+class AppearanceTexture:
+    """The AAM appearance for lambda as a texture: ``aam.appearance_image`` followed by
+    :class:`TextureFill`, fused into one product and one gather (every texel reads the
+    appearance-vector pixel it shows, the nearest masked one outside the mask).
+
+    Parameters
+    ----------
+    aam : facegraph.nodes.aam.AAM
+        Uses ``app_mean``, ``app_modes``, ``ref_pixels``, ``ref_mask``, ``ref_size``.
+    erode : int
+        As :class:`TextureFill`.
+    """
+
+    def __init__(self, aam, erode=2):
+        h, w = (int(x) for x in aam.ref_size)
+        rp = np.asarray(aam.ref_pixels, int)
+        index = np.full((h, w), -1, np.int64)
+        index[rp[:, 0], rp[:, 1]] = np.arange(len(rp))
+        fill = TextureFill(aam.ref_mask, erode=erode)
+        self._gather = index[fill._rows, fill._cols].reshape(-1)
+        self._mean = np.asarray(aam.app_mean, np.float32).reshape(-1)
+        self._modes = np.asarray(aam.app_modes, np.float32)
+        self.shape = (h, w, 3)
+
+    def __call__(self, lam):
+        """lambda (n_app,) -> (h, w, 3) uint8."""
+        # einsum, not @: a (n_app,) x (n_app, 3 n_pixels) product through BLAS spins up its
+        # threads and is ~20x slower on a busy 2-core machine.
+        v = self._mean + np.einsum("k,kn->n", np.asarray(lam, np.float32), self._modes)
+        v = np.clip(v, 0, 255).astype(np.uint8).reshape(-1, 3)
+        return v[self._gather].reshape(self.shape)
+
+
+def appearance_textures(aam, params, texture=None):
     """Reference-frame appearance images (T, h, w, 3) uint8 for AAM parameters (T, n_params),
-    filled outside the AAM's mask (:class:`TextureFill`)."""
+    filled outside the AAM's mask (:class:`AppearanceTexture`)."""
     params = np.atleast_2d(np.asarray(params, float))
     lam = params[:, 4 + int(aam.n_shape):]
-    fill = fill or TextureFill(aam.ref_mask)
-    return np.stack([fill(aam.appearance_image(l)) for l in lam])
+    texture = texture or AppearanceTexture(aam)
+    return np.stack([texture(l) for l in lam])
 
 
 def render_dense(dense, aam, params, *, size=(480, 640), style="textured", **options):

@@ -14,7 +14,7 @@ import numpy as np
 
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 
-from .mesh3d import STYLES, MeshRenderer, TextureFill, dense_vertices
+from .mesh3d import STYLES, AppearanceTexture, MeshRenderer, dense_vertices
 
 _VIEW = {
     "width": Param(int, 640, range=(16, 4096), doc="frame width, pixels"),
@@ -59,7 +59,7 @@ class _Mesh3DBase(Node):
 
     def _start(self, values, off_screen=True):
         self.aam, self.dense = _inputs(self, values)
-        self.fill = TextureFill(self.aam.ref_mask)
+        self.texture = AppearanceTexture(self.aam)
         self.renderer = None
         self._t0 = None
         self._off_screen = off_screen
@@ -86,7 +86,7 @@ class _Mesh3DBase(Node):
         out = np.zeros((len(params), self.p["height"], self.p["width"], 3), np.uint8)
         for i in range(len(params)):
             deg = self.p["spin"] * (int(c.t_us[i]) - self._t0) / 1e6
-            out[i] = r.render(_spun(verts[i], deg), self.fill(self.aam.appearance_image(lam[i])))
+            out[i] = r.render(_spun(verts[i], deg), self.texture(lam[i]))
         return out
 
     def close(self):

@@ -23,7 +23,7 @@ import numpy as np
 
 from facegraph.runtime import InputError
 
-from .mesh3d import MeshRenderer, TextureFill, dense_vertices
+from .mesh3d import AppearanceTexture, MeshRenderer, dense_vertices
 
 NO_DISPLAY = ("no display to open the preview window on ({why}); run it on a desktop "
               "session (or under xvfb-run), or render offscreen instead: "
@@ -75,7 +75,7 @@ class PreviewWindow:
         self._closed = threading.Event()
         self._opened = threading.Event()
         self._error = None
-        self._fill = TextureFill(aam.ref_mask)
+        self._texture = AppearanceTexture(aam)
         self._last_tick = None
         self._shown = None
 
@@ -153,8 +153,7 @@ class PreviewWindow:
     def _geometry(self, row):
         verts = dense_vertices(self.dense, self.aam, row[None])[0]
         lam = row[4 + self.aam.n_shape:]
-        tex = self._fill(self.aam.appearance_image(lam))
-        return verts, tex
+        return verts, self._texture(lam)
 
     def _drain(self):
         got = []

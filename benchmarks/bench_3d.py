@@ -1,0 +1,132 @@
+"""3D figures: NRSfM accuracy on synthetic ground truth, RBF mesh fitting speed, 3D render speed.
+
+    python benchmarks/run.py 3d [--quick]
+
+Synthetic ground truth (``facegraph.nodes.aam.nrsfm.make_synthetic``): the generic mesh's 68
+mapped vertices deformed by K known smooth modes, 200 frames under random yaw/pitch within
++-30 degrees (roll +-10), orthographic, Gaussian image noise relative to the shape radius. The
+error is the mean over frames of ||aligned estimate - truth|| / ||truth - centroid|| after a
+per-frame similarity (Procrustes) alignment.
+"""
+
+from __future__ import annotations
+
+import time
+import warnings
+
+import numpy as np
+
+FIGURES = ["nrsfm_rel_error", "nrsfm_error_table", "nrsfm_rel_error_rot10_none",
+           "nrsfm_rel_error_rot10_regularise", "rbf_fit_ms", "render3d_fps",
+           "render3d_pipeline_fps"]
+
+
+def _nrsfm(quick):
+    from facegraph.nodes.aam.nrsfm import NRSfM, NRSfMWarning, make_synthetic, nrsfm_error
+
+    seeds = [0] if quick else [0, 1, 2]
+
+    def err(K, noise, rot=30.0, prior="none", **kw):
+        out = []
+        for s in seeds:
+            g = make_synthetic(200, K, noise=noise, max_rotation_deg=rot, seed=s)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", NRSfMWarning)
+                m = NRSfM(n_modes=K, prior=prior, **kw).fit(g["x2d"])
+            out.append(nrsfm_error(m, g))
+        return float(np.mean(out))
+
+    t0 = time.perf_counter()
+    main = err(5, 0.02)
+    secs = (time.perf_counter() - t0) / len(seeds)
+    figs = {"nrsfm_rel_error": {
+        "value": main, "unit": "ratio", "aim": "<= 0.05",
+        "note": f"synthetic, 200 frames, 5 modes, 2% noise, +-30 deg; {len(seeds)} seeds; "
+                f"{secs:.1f} s per fit"}}
+    table = []
+    for K in ((1, 5) if quick else (1, 3, 5)):
+        for noise in ((0.0, 0.05) if quick else (0.0, 0.01, 0.02, 0.05)):
+            table.append(f"K={K} noise={noise:.0%}: {err(K, noise):.4f}")
+    figs["nrsfm_error_table"] = {"value": len(table), "unit": "cells",
+                                 "note": "; ".join(table)}
+    figs["nrsfm_rel_error_rot10_none"] = {
+        "value": err(5, 0.02, rot=10.0, min_rotation_deg=0.0), "unit": "ratio",
+        "note": "as above but only +-10 deg of head rotation, prior-free"}
+    figs["nrsfm_rel_error_rot10_regularise"] = {
+        "value": err(5, 0.02, rot=10.0, prior="regularise"), "unit": "ratio",
+        "note": "+-10 deg, generic-face prior (note: the synthetic truth is built on the same "
+                "generic face, so this flatters the prior)"}
+    return figs
+
+
+def _rbf(quick):
+    from facegraph.nodes.aam.dense import RBFMeshFitter, load_face_mesh
+
+    mesh = load_face_mesh()
+    f = RBFMeshFitter(mesh)
+    rng = np.random.default_rng(0)
+    shapes = mesh.landmarks[:, :2] * 12 + 150 + rng.normal(0, 2, (200, 68, 2))
+    f.fit(shapes[0])
+    n = 500 if quick else 3000
+    t0 = time.perf_counter()
+    for i in range(n):
+        f.fit(shapes[i % len(shapes)])
+    ms = (time.perf_counter() - t0) / n * 1e3
+    return {"rbf_fit_ms": {"value": ms, "unit": "ms", "aim": "<= 0.2",
+                           "note": "one 68-point 2D shape -> 468 vertices (similarity + one "
+                                   "468x68 product), after the one-off factorisation"}}
+
+
+def _render(quick):
+    from facegraph.nodes.aam import sample_model
+    from facegraph.nodes.aam.dense import DenseAAM
+    from facegraph.nodes.aam.nodes_3d import shapes_from_tracks
+    from facegraph.nodes.aam.nrsfm import NRSfM
+    from facegraph.nodes.render.mesh3d import (AppearanceTexture, MeshRenderer,
+                                               appearance_textures, dense_vertices)
+
+    aam, tracks = sample_model()
+    X = shapes_from_tracks(tracks)
+    X = X[np.linspace(0, len(X) - 1, 300).round().astype(int)]
+    basis = NRSfM(n_modes=5, prior="regularise").fit(X)
+    p = aam.params_from_landmarks(X)
+    dense = DenseAAM.build(aam, basis, shape_params=p[:, 4:4 + aam.n_shape], coefs=basis.coefs_)
+    held = sorted(tracks)[9::10]
+    params = np.concatenate([tracks[c]["params"] for c in held[:2]])          # 150 frames
+    n = 60 if quick else len(params)
+    params = params[:n]
+    verts = dense_vertices(dense, aam, params)
+    texture = AppearanceTexture(aam)
+    tex = appearance_textures(aam, params, texture)
+    with MeshRenderer(dense.triangles, dense.uv, size=(480, 640)) as r:
+        r.render(verts[0], tex[0])
+        t0 = time.perf_counter()
+        for i in range(n):
+            r.render(verts[i], tex[i])
+        fps = n / (time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        lam = params[:, 4 + aam.n_shape:]
+        for i in range(n):
+            v = dense_vertices(dense, aam, params[i:i + 1])[0]
+            r.render(v, texture(lam[i]))
+        pipe = n / (time.perf_counter() - t0)
+    return {"render3d_fps": {"value": fps, "unit": "frames/s", "aim": ">= 30",
+                             "note": f"640x480 offscreen EGL (Mesa), textured, new vertices + "
+                                     f"texture per frame, read back; {n} frames of held-out "
+                                     f"GRID s1 tracks"},
+            "render3d_pipeline_fps": {"value": pipe, "unit": "frames/s",
+                                      "note": "the same including the per-frame AAM appearance "
+                                              "image and dense vertices from the parameters"}}
+
+
+def run(quick=False):
+    figs = {}
+    figs.update(_rbf(quick))
+    figs.update(_nrsfm(quick))
+    figs.update(_render(quick))
+    return figs
+
+
+if __name__ == "__main__":
+    for k, v in run(quick=True).items():
+        print(k, v)
