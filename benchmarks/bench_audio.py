@@ -4,7 +4,7 @@ Figures
 -------
 audio_features_rtf        seconds of audio per second of compute, MFCC + LPC + LSF + formants
                           together (mono 16 kHz resampling, framing and features; decoding not
-                          included), over GRID s1 clips
+                          included), over GRID s1 clips; wall clock (``_cpu``: per CPU-second)
 cca_first_corr_<kind>     first canonical correlation between the feature set and the AAM
                           parameters (shape + appearance) of GRID s1, 1000 frames drawn at random
                           from all tracked clips, mean of 100 draws
@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-FIGURES = ["audio_features_rtf", "cca_first_corr_mfcc", "cca_first_corr_lsf",
+FIGURES = ["audio_features_rtf", "audio_features_rtf_cpu", "cca_first_corr_mfcc", "cca_first_corr_lsf",
            "cca_first_corr_lpc", "cca_first_corr_formants", "cca_speedup_vs_sklearn",
            "linear_corr", "linear_articulation", "linear_rmse_vs_mean"]
 
@@ -44,12 +44,13 @@ def bench_rtf(corpus, n_clips):
     waves = [read_audio(c.video) for c in corpus.clips[:n_clips]]
     kinds = ("mfcc", "lpc", "lsf", "formants")
     frame_features_many(frame_audio(to_mono(waves[0]), 16000), kinds)  # warm caches / numba
-    seconds, t0 = 0.0, time.perf_counter()
+    seconds, t0, c0 = 0.0, time.perf_counter(), time.process_time()
     for w in waves:
         y = to_mono(w, 16000)
         frame_features_many(frame_audio(y, 16000), kinds)
         seconds += w.duration_s
-    return seconds / (time.perf_counter() - t0), seconds
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    return seconds / wall, seconds, seconds / cpu
 
 
 def run(quick=False):
@@ -63,10 +64,17 @@ def run(quick=False):
 
     out = {}
     corpus = _grid_corpus()
-    rtf, secs = bench_rtf(corpus, 10 if quick else 40)
+    import os
+    rtf, secs, rtf_cpu = bench_rtf(corpus, 10 if quick else 40)
+    load = os.getloadavg()[0]
     out["audio_features_rtf"] = {
         "value": round(rtf, 1), "unit": "x realtime", "aim": ">= 200",
-        "note": f"MFCC+LPC+LSF+formants incl. resampling to 16 kHz, {secs:.0f} s of GRID s1 audio"}
+        "note": f"wall clock; MFCC+LPC+LSF+formants incl. resampling to 16 kHz, {secs:.0f} s "
+                f"of GRID s1 audio, one process; load average {load:.1f} on "
+                f"{os.cpu_count()} cores while measured"}
+    out["audio_features_rtf_cpu"] = {
+        "value": round(rtf_cpu, 1), "unit": "x realtime",
+        "note": "the same, per CPU-second of this process (less sensitive to a shared machine)"}
 
     aam, tracks = sample_model()
     cache = cache_root()

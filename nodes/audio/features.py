@@ -78,7 +78,8 @@ def to_mono(waveform, sr=DEFAULT_SR, *, what="audio"):
     # Beyond full scale is clipping that happened at the source: clip there, before resampling
     # (and again after, as the resampler's ringing can overshoot).
     y = np.clip(samples, -1.0, 1.0)
-    y = y.mean(axis=1) if y.ndim == 2 else y
+    if y.ndim == 2:  # the channels' mean, column by column (a strided axis-1 mean is ~20x slower)
+        y = sum(y[:, c] for c in range(y.shape[1])) * np.float32(1.0 / y.shape[1])
     if int(orig_sr) != int(sr):
         import librosa
         y = librosa.resample(y, orig_sr=float(orig_sr), target_sr=float(sr), res_type="soxr_hq")
@@ -212,10 +213,13 @@ def _check_frames(frames, what="frames"):
 @lru_cache(maxsize=32)
 def _mel_basis(sr, n_fft, n_mels, fmin, fmax):
     import librosa
-    # float64 so the product with the float64 spectrum stays one BLAS call (mixed dtypes do not)
-    return np.ascontiguousarray(
-        librosa.filters.mel(sr=sr, n_fft=n_fft, n_mels=n_mels, fmin=fmin, fmax=fmax).T,
-        dtype=np.float64)
+    # Sparse (each triangle spans a few bins): the product is ~0.1 ms for a clip; the dense
+    # (T, 513) @ (513, 40) product goes through multi-threaded BLAS, whose thread start-up costs
+    # tens of times more than the arithmetic at this size (measured on the shared 2-core box).
+    import scipy.sparse
+    return scipy.sparse.csr_matrix(
+        librosa.filters.mel(sr=sr, n_fft=n_fft, n_mels=n_mels, fmin=fmin, fmax=fmax).astype(
+            np.float64))
 
 
 @lru_cache(maxsize=32)
@@ -254,9 +258,9 @@ def mfcc(frames, sr, *, n_mfcc=13, n_mels=40, fmin=0.0, fmax=None, n_fft=None, a
     n_fft = n_fft or _n_fft(frames.shape[1])
     z = np.fft.rfft(frames * _window("hann", frames.shape[1]), n=n_fft, axis=1)
     spec = z.real ** 2 + z.imag ** 2                                        # (T, 1 + n_fft // 2)
-    mel = spec @ _mel_basis(float(sr), n_fft, n_mels, float(fmin),
-                            None if fmax is None else float(fmax))          # (T, n_mels)
-    log_mel = librosa.power_to_db(mel.T, ref=1.0, amin=amin, top_db=None)  # (n_mels, T)
+    mel_t = _mel_basis(float(sr), n_fft, n_mels, float(fmin),
+                       None if fmax is None else float(fmax)) @ spec.T     # (n_mels, T)
+    log_mel = librosa.power_to_db(np.asarray(mel_t), ref=1.0, amin=amin, top_db=None)
     return librosa.feature.mfcc(S=log_mel, n_mfcc=n_mfcc).T.astype(np.float32)
 
 
