@@ -30,7 +30,12 @@ __all__ = ["labelled_frames", "build_from_corpus", "track_clip", "track_corpus",
 
 TRACKS_FORMAT = "facegraph.corpus_tracks"
 TRACKS_VERSION = 1
-SAMPLE_VERSION = 1  # bump when the sample model's recipe changes (invalidates caches)
+SAMPLE_VERSION = 2  # bump when the sample model's recipe changes (invalidates caches)
+# The sample model is built from the labels of the first 40 training clips: measured on the 30
+# held-out clips (benchmarks/bench_aam.py), models from more labelled clips tracked *worse*
+# (40 clips: 0.0108 IOD, 100: 0.0121, all 270: 0.0153), their larger appearance subspaces
+# projecting out more of the alignment signal.
+SAMPLE_TRAIN_CLIPS = 40
 
 
 def _clip_map(corpus, clips):
@@ -254,8 +259,9 @@ def sample_model(data_root=None, cache_dir=None, n_train=None, *, bootstrap_mode
                  progress=None, **options):
     """GRID s1's default person-specific AAM and its tracks of all 300 clips, cached.
 
-    Built from the sparse labels of the training clips of
-    :func:`facegraph.nodes.common.split_clips` (the first ``n_train`` of them when given),
+    Built from the sparse labels of the first ``n_train`` training clips of
+    :func:`facegraph.nodes.common.split_clips` (default :data:`SAMPLE_TRAIN_CLIPS` = 40, the
+    best measured; ``n_train=0`` uses all 270),
     optionally rebuilt from the converged tracked frames of the training clips
     (``bootstrap_model``), then every clip of the corpus tracked with the final model. The
     result is cached under ``cache_dir`` (default ``cache_root() / "sample_model"``); a second
@@ -272,7 +278,9 @@ def sample_model(data_root=None, cache_dir=None, n_train=None, *, bootstrap_mode
     recipe = {"version": SAMPLE_VERSION, "n_train": n_train, "bootstrap": bool(bootstrap_model),
               "options": {k: (list(v) if isinstance(v, tuple) else v)
                           for k, v in sorted(options.items())}}
-    default = n_train is None and not bootstrap_model and not options
+    n_train = SAMPLE_TRAIN_CLIPS if n_train is None else int(n_train)
+    recipe["n_train"] = n_train
+    default = n_train == SAMPLE_TRAIN_CLIPS and not bootstrap_model and not options
     folder = base if default else base / "variants" / hashlib.sha1(
         json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
     info_path = folder / "recipe.json"

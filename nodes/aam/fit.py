@@ -31,7 +31,7 @@ __all__ = ["Fitter", "track"]
 class _Level:
     """Precomputed project-out inverse-compositional quantities for one fitting level."""
 
-    def __init__(self, aam, level):
+    def __init__(self, aam, level, n_app=None, prior=1.0):
         ref = level.ref
         self.level = level
         self.ref = ref
@@ -47,12 +47,22 @@ class _Level:
         gx = gx.ravel()[ref.flat_index][:, None]
         gy = gy.ravel()[ref.flat_index][:, None]
         SD = gx * Jx + gy * Jy
-        A = level.app_modes.astype(np.float64)
+        A = level.app_modes[:n_app].astype(np.float64)
         SD -= A.T @ (A @ SD)  # project out the appearance variation
         H = SD.T @ SD
-        self.R = np.linalg.solve(H, SD.T).astype(np.float32)  # (m, n_pixels)
+        # Gaussian prior on the shape parameters (MAP Gauss-Newton): with residual noise
+        # sigma_n (grey levels) and mode standard deviations sd (level pixels), the Hessian
+        # gains sigma_n^2 / sd^2 on the shape diagonal. Without it, directions the image barely
+        # constrains (the jaw over smooth cheeks) random-walk while tracking.
+        self.sigma = level.scale  # level pixels per reference pixel
+        noise = float(aam.train_residual[0]) ** 2
+        lam = np.zeros(len(J))
+        lam[4:] = prior * noise / np.maximum(aam.shape_sd * self.sigma, 1e-6) ** 2
+        Hp = H + np.diag(lam)
+        self.R = np.linalg.solve(Hp, SD.T).astype(np.float32)  # (m, n_pixels)
+        self.P = np.linalg.solve(Hp, np.diag(lam))[:, 4:] * self.sigma  # (m, n_shape), per p
         self.A0 = level.app_mean.astype(np.float32)
-        self.A = level.app_modes.astype(np.float32)
+        self.A = A.astype(np.float32)
         tri = aam.triangles
         r = s0[tri]  # (n_tri, 3, 2)
         E = np.stack([r[:, 1] - r[:, 0], r[:, 2] - r[:, 0]], axis=-1)  # columns are edges
@@ -68,6 +78,16 @@ class _Level:
         # only the masked pixels are sampled: the remap runs over a (1, n_pixels) map
         self.Bm = (Bm * self.scale).tocsr()
         self.tol_scale = level.scale  # a level pixel is 1/scale reference (~ frame) pixels
+        # one product gives the update (R e) and the appearance projection (A e) for the cost
+        self.RA = np.ascontiguousarray(np.vstack([self.R, self.A]))
+        self.m = len(self.R)
+
+    def project(self, e):
+        """``(delta, cost)`` of a residual ``e``: the Gauss-Newton update (m,) and the squared
+        norm of ``e`` outside the appearance subspace."""
+        y = self.RA @ e
+        c = y[self.m:]
+        return y[:self.m].astype(np.float64), float(e @ e - c @ c)
 
     def residual(self, pyr, L):
         """Warped frame minus the mean appearance, (n_pixels,) float32."""
@@ -77,11 +97,6 @@ class _Level:
         out = cv2.remap(pyr[self.level.pyramid], mx, my, cv2.INTER_LINEAR,
                         borderMode=cv2.BORDER_REPLICATE)
         return out.ravel() - self.A0
-
-    def cost(self, e):
-        """Squared norm of the residual ``e`` (n_pixels,) outside the appearance subspace."""
-        c = self.A @ e
-        return float(e @ e - c @ c)
 
     def vertex_jacobians(self, L):
         """dW/dx (n_points, 2, 2) at each vertex: the average of the incident triangles'
@@ -118,13 +133,20 @@ class Fitter:
         Solve the colour appearance parameters after the shape (else lambda = 0).
     levels : sequence of int or None
         Which of the model's fitting levels to use (default: all).
+    prior : float
+        Weight of the Gaussian prior on the shape parameters (0: none; 1: the MAP weight for
+        the training frames' residual noise).
+    n_app : int or None
+        Project out only the first ``n_app`` grey appearance modes of each level (default: all
+        the model has).
     """
 
     def __init__(self, aam, *, max_iters=None, warm_levels=1, warm_iters=None, tol=0.05,
-                 lost_factor=2.0, shape_limit=3.0, appearance=True, levels=None):
+                 lost_factor=2.0, shape_limit=3.0, appearance=True, levels=None, n_app=None,
+                 prior=10.0):
         self.aam = aam
         idx = list(range(len(aam.levels))) if levels is None else list(levels)
-        self.levels = [_Level(aam, aam.levels[i]) for i in idx]
+        self.levels = [_Level(aam, aam.levels[i], n_app, prior) for i in idx]
         if max_iters is None:  # coarse levels do the travelling; the finest one refines
             max_iters = [20] * (len(self.levels) - 1) + [10]
         self.max_iters = _per_level(max_iters, len(self.levels), "max_iters")
@@ -205,23 +227,34 @@ class Fitter:
                 return self._failed(frame, None, detected=True)
             warm = False
         L = check_shapes(init, "init", self.aam.n_points)[0]
-        L, sim, p = self._constrain(L)
         levels = self.levels[-self.warm_levels:] if warm else self.levels
-        pyr = grey_pyramid(frame, max(lv.level.pyramid for lv in levels))
+        off = np.zeros(2)
+        image = frame
+        if warm:  # a warm start stays near its start: work on a crop around it
+            H, W = frame.shape[:2]
+            lo, hi = L.min(0), L.max(0)
+            pad = 0.5 * (hi - lo).max() + 8
+            x0, y0 = (int(max(np.floor(v - pad), 0)) for v in lo)
+            x1, y1 = int(min(np.ceil(hi[0] + pad), W)), int(min(np.ceil(hi[1] + pad), H))
+            if x1 - x0 > 16 and y1 - y0 > 16:
+                image = frame[y0:y1, x0:x1]
+                off = np.array([x0, y0], dtype=np.float64)
+        L, sim, p = self._constrain(L - off)
+        pyr = grey_pyramid(image, max(lv.level.pyramid for lv in levels))
         total = 0
         settled = False
         iters = iters or (self.warm_iters if warm else self.max_iters)
         for lv, n_it in zip(levels, iters):
             e = lv.residual(pyr, L)
-            cost = lv.cost(e)
+            delta, cost = lv.project(e)
             step = 1.0
             for _ in range(n_it):
-                delta = lv.R @ e
+                delta = delta + lv.P @ p  # the prior pulls p towards the mean shape
                 d = -(delta @ lv.J).reshape(-1, 2)  # inverse of the incremental warp, ref pixels
                 M = lv.vertex_jacobians(L)
                 L_new, sim_new, p_new = self._constrain(L + step * np.einsum("nij,nj->ni", M, d))
                 e_new = lv.residual(pyr, L_new)
-                cost_new = lv.cost(e_new)
+                delta_new, cost_new = lv.project(e_new)
                 total += 1
                 move = np.abs(L_new - L).max()
                 if cost_new > cost:  # the linearisation overshot: halve the step (backtracking)
@@ -230,13 +263,15 @@ class Fitter:
                     if settled:
                         break
                     continue
-                L, sim, p, e, cost = L_new, sim_new, p_new, e_new, cost_new
+                L, sim, p, delta, cost = L_new, sim_new, p_new, delta_new, cost_new
                 step = min(1.0, step * 2)
                 settled = move * lv.tol_scale < self.tol
                 if settled:
                     break
         lv = self.levels[-1]
-        rms = float(np.sqrt(cost / lv.ref.n_pixels))
+        rms = float(np.sqrt(max(cost, 0.0) / lv.ref.n_pixels))
+        L = L + off
+        sim = sim + np.r_[0.0, 0.0, off]
         ok = self._plausible(frame, L, sim) and rms <= self._threshold
         lam = (self.aam.appearance_params(frame, L) if self.appearance
                else np.zeros(self.aam.n_app))

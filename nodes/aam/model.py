@@ -40,9 +40,10 @@ DEFAULTS = {
     "max_shape": 20,          # cap on shape modes
     "app_variance": 0.98,     # fraction of the colour appearance variance kept
     "max_app": 30,            # cap on colour appearance modes (rendering model)
-    "max_app_fit": 30,        # cap on grey appearance modes per fitting level (project-out)
+    "max_app_fit": 15,        # cap on grey appearance modes per fitting level (project-out)
     "scales": (0.25, 0.5, 1.0),  # fitting levels, relative to the reference frame (coarse first)
-    "margin": 3,              # pixels around the mean shape in the reference frame
+    "margin": 5,              # pixels around the mean shape in the reference frame
+    "fit_margin": 0,          # fitting levels also sample this far outside the shape (pixels)
     "max_app_frames": 2000,   # appearance PCA uses at most this many frames (evenly spread)
 }
 
@@ -85,10 +86,10 @@ class FitLevel:
     app_modes : (k, n_pixels) float32 orthonormal rows
     """
 
-    def __init__(self, scale, pyramid, points, triangles, size, app_mean, app_modes):
+    def __init__(self, scale, pyramid, points, triangles, size, app_mean, app_modes, dilate=0):
         self.scale = float(scale)
         self.pyramid = int(pyramid)
-        self.ref = ReferenceFrame(points, triangles, size)
+        self.ref = ReferenceFrame(points, triangles, size, dilate)
         self.app_mean = np.asarray(app_mean, dtype=np.float32)
         self.app_modes = np.asarray(app_modes, dtype=np.float32)
 
@@ -135,7 +136,7 @@ class AAM:
         for i, lv in enumerate(manifest["levels"]):
             self.levels.append(FitLevel(lv["scale"], lv["pyramid"], a[f"level{i}_points"],
                                         self.triangles, lv["size"], a[f"level{i}_app_mean"],
-                                        a[f"level{i}_app_modes"]))
+                                        a[f"level{i}_app_modes"], lv.get("dilate", 0)))
         self._arrays = {k: np.asarray(v) for k, v in a.items()}
         self._fitter = None
 
@@ -225,8 +226,10 @@ class AAM:
 
     def appearance_params(self, frame, shape):
         """lambda (n_app,) of an RGB frame (H, W, 3) whose face has ``shape`` (n, 2)."""
-        v = self.reference.sample(frame, shape).ravel() - self.app_mean.ravel()
-        return (self.app_modes @ v).astype(np.float64)
+        if getattr(self, "_mean_proj", None) is None:  # modes @ mean, once
+            self._mean_proj = self.app_modes @ self.app_mean.ravel()
+        v = self.reference.sample(frame, shape).reshape(-1)
+        return (self.app_modes @ v - self._mean_proj).astype(np.float64)
 
     # --- rendering --------------------------------------------------------------------
     def render(self, params, frame_size=None, background=None, alpha=1.0, feather=0):
@@ -461,8 +464,10 @@ def build_aam(landmarks, frames, *, progress=None, **options):
     for s in scales:
         pts = s0_raw * s + margin
         size = (int(np.ceil(pts[:, 1].max())) + margin + 1, int(np.ceil(pts[:, 0].max())) + margin + 1)
+        dilate = int(round(opt["fit_margin"] * s)) if opt["fit_margin"] else 0
+        dilate = max(dilate, 1) if opt["fit_margin"] else 0
         levels.append({"scale": s, "pyramid": _pyramid_level(s), "size": list(size),
-                       "ref": ReferenceFrame(pts, triangles, size)})
+                       "dilate": dilate, "ref": ReferenceFrame(pts, triangles, size, dilate)})
     n_pyr = max(lv["pyramid"] for lv in levels)
     colour = np.empty((len(subset), ref.n_pixels * 3), np.float32)
     grey = [np.empty((len(subset), lv["ref"].n_pixels), np.float32) for lv in levels]
@@ -499,7 +504,7 @@ def build_aam(landmarks, frames, *, progress=None, **options):
             e -= (e @ md.T) @ md
             residual = np.sqrt((e ** 2).mean(1))
     arrays["train_residual"] = np.percentile(residual, [50, 90, 99, 100])
-    arrays["detector_calibration"] = _calibrate_detector(frames, L, s0, subset[:200])
+    arrays["detector_calibration"] = _calibrate_detector(frames, L, s0, _even_subset(N, 100))
     manifest = {
         "format": FORMAT_NAME, "format_version": FORMAT_VERSION,
         "built_by": "facegraph.nodes.aam.build_aam",
@@ -510,8 +515,8 @@ def build_aam(landmarks, frames, *, progress=None, **options):
         "ref_size": list(ref_size), "frame_size": [int(H), int(W)],
         "shape_variance": (shape_sd ** 2).tolist(),
         "app_variance": app_ev.tolist(),
-        "levels": [{"scale": lv["scale"], "pyramid": lv["pyramid"], "size": lv["size"]}
-                   for lv in levels],
+        "levels": [{"scale": lv["scale"], "pyramid": lv["pyramid"], "size": lv["size"],
+                    "dilate": lv["dilate"]} for lv in levels],
         "train_residual_percentiles": {"50": float(arrays["train_residual"][0]),
                                        "90": float(arrays["train_residual"][1]),
                                        "99": float(arrays["train_residual"][2]),

@@ -44,6 +44,9 @@ class ReferenceFrame:
     triangles : np.ndarray [shape=(n_tri, 3)]
     size : (int, int)
         ``(h, w)``.
+    dilate : int
+        Grow the mask by this many pixels outside the shape (fitting levels use it so the
+        face's outline, e.g. the jaw against the neck, is seen from both sides).
 
     Attributes
     ----------
@@ -55,7 +58,7 @@ class ReferenceFrame:
         ``B @ shape`` gives the image position of every rectangle pixel.
     """
 
-    def __init__(self, points, triangles, size):
+    def __init__(self, points, triangles, size, dilate=0):
         self.points = np.asarray(points, dtype=np.float64)
         self.triangles = np.asarray(triangles, dtype=np.int64)
         self.size = (int(size[0]), int(size[1]))
@@ -74,6 +77,15 @@ class ReferenceFrame:
             bary[s:s + 4096] = lam[np.arange(len(best)), best]
             inside[s:s + 4096] = score[np.arange(len(best)), best] >= -1e-9
         self.tri_of_pixel, self.bary = tri, bary
+        if dilate > 0:
+            import cv2 as _cv2
+            k = 2 * int(dilate) + 1
+            grown = _cv2.dilate(inside.reshape(h, w).astype(np.uint8),
+                                _cv2.getStructuringElement(_cv2.MORPH_ELLIPSE, (k, k)))
+            grown[[0, -1], :] = 0  # keep a one-pixel border for gradients
+            grown[:, [0, -1]] = 0
+            inside = grown.ravel().astype(bool) | inside
+        self.dilate = int(dilate)
         self.mask = inside.reshape(h, w)
         self.flat_index = np.flatnonzero(inside)
         self.pixels = np.stack(np.divmod(self.flat_index, w), axis=1)
