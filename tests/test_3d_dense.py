@@ -219,3 +219,25 @@ def test_nodes_build_a_dense_model(grid, tmp_path):
     assert np.array_equal(loaded["mean3d"], dense["mean3d"])
     with pytest.raises(InputError, match="connect tracks, corpus or landmarks"):
         run_node(NRSfMNode, {}, {})
+
+
+def test_nrsfm_node_from_corpus_and_tracks():
+    """aam.nrsfm reads a Corpus's sparse labels (training split) or CorpusTracks' converged
+    frames; a track without converged frames is a clear error."""
+    from facegraph.nodes.aam.nodes_3d import NRSfMNode, shapes_from_tracks
+    from facegraph.runtime import run_node
+    from test_3d_support import grid_corpus
+
+    out = run_node(NRSfMNode, {"n_modes": 1, "prior": "regularise", "max_frames": 60},
+                          {"corpus": grid_corpus()})
+    assert out["basis"]["x2d"].shape == (60, 68, 2)
+    L = np.random.default_rng(0).normal(100, 5, (75, 68, 2))
+    conv = np.zeros(75, bool)
+    conv[::3] = True
+    tracks = {f"c{i:02d}": {"landmarks": L, "converged": conv} for i in range(12)}
+    X = shapes_from_tracks(tracks, "train")          # 11 training clips of 12, 25 frames each
+    assert X.shape == (11 * 25, 68, 2)
+    with pytest.raises(InputError, match="no converged frames"):
+        shapes_from_tracks({"a": {"landmarks": L, "converged": np.zeros(75, bool)}}, "all")
+    with pytest.raises(InputError, match="no clips named"):
+        shapes_from_tracks(tracks, ["zz"])
