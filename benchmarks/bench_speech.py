@@ -17,6 +17,8 @@ net_articulation       held-out predicted / real standard deviation (aim 0.8..1.
 net_articulation_raw   the same without the articulation gain (the least-squares output)
 net_linear_corr        the linear map (CCA + least squares) on the same clips, for comparison
 net_linear_articulation
+net_mouth_corr         held-out per-clip r of the mouth opening (inner-lip gap from the landmarks)
+net_linear_mouth_corr  the same for the linear map
 net_train_s            seconds to train the default network on the training clips
 net_stream_latency_ms  live mode: paced audio file -> MFCC -> network; mean delay from a frame's
                        instant to its face (aim <= context * 40 ms + 50 ms)
@@ -36,7 +38,8 @@ from pathlib import Path
 import numpy as np
 
 FIGURES = ["net_corr", "net_articulation", "net_articulation_raw", "net_linear_corr",
-           "net_linear_articulation", "net_train_s", "net_stream_latency_ms"]
+           "net_linear_articulation", "net_mouth_corr", "net_linear_mouth_corr", "net_train_s",
+           "net_stream_latency_ms"]
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -71,6 +74,27 @@ def evaluate(model, feats, tracks, clips):
     predict = getattr(model, "predict_clip", None) or model.predict
     pred = {c: predict(feats[c]) for c in clips}
     return evaluate_clips(pred, tracks, clips)
+
+
+UPPER_LIP, LOWER_LIP = 62, 66   # inner-lip midpoints in the iBUG 68-point scheme (0-based)
+
+
+def mouth_corr(model, feats, tracks, clips, aam):
+    """Per-clip Pearson correlation between the predicted and the tracked mouth opening (the
+    inner-lip gap in pixels, from the AAM landmarks), averaged over ``clips``: the movement that
+    speech drives, whatever the AAM's mode order (GRID s1's first shape modes are mostly head
+    pose, which the audio does not carry)."""
+    from facegraph.nodes.speech.common import full_params, pearson
+    predict = getattr(model, "predict_clip", None) or model.predict
+    rs, arts = [], []
+    for c in clips:
+        lm = aam.landmarks(full_params(predict(feats[c]), aam.default_similarity))
+        pred = np.linalg.norm(lm[:, LOWER_LIP] - lm[:, UPPER_LIP], axis=1)
+        real_lm = np.asarray(tracks[c]["landmarks"])
+        real = np.linalg.norm(real_lm[:, LOWER_LIP] - real_lm[:, UPPER_LIP], axis=1)
+        rs.append(float(pearson(pred[:, None], real[:, None])[0]))
+        arts.append(pred.std() / max(real.std(), 1e-9))
+    return float(np.mean(rs)), float(np.mean(arts))
 
 
 def train_net(feats, tracks, clips, aam, **params):
@@ -142,9 +166,14 @@ def run(quick=False):
     net = train_net(feats, tracks, clips, aam, hidden=DEFAULT_HIDDEN, context=DEFAULT_CONTEXT)
     train_s = time.perf_counter() - t0
     r = evaluate(net, feats, tracks, held)
-    net.gain_ = np.ones_like(net.gain_)
+    mouth = mouth_corr(net, feats, tracks, held, aam)
+    gain = net.gain_
+    net.gain_ = np.ones_like(gain)
     raw = evaluate(net, feats, tracks, held)
-    lin = evaluate(train_linear(feats, tracks, clips, aam), feats, tracks, held)
+    net.gain_ = gain
+    linear = train_linear(feats, tracks, clips, aam)
+    lin = evaluate(linear, feats, tracks, held)
+    lin_mouth = mouth_corr(linear, feats, tracks, held, aam)
     where = f"{len(held)} held-out GRID s1 clips, trained on {len(clips)}"
     out = {
         "net_corr": {"value": r["corr"], "unit": "r", "aim": ">= 0.7 and > linear",
@@ -156,13 +185,15 @@ def run(quick=False):
         "net_linear_corr": {"value": lin["corr"], "unit": "r", "note": where},
         "net_linear_articulation": {"value": lin["articulation"], "unit": "ratio",
                                     "note": where},
+        "net_mouth_corr": {"value": mouth[0], "unit": "r",
+                           "note": f"{where}; opening std ratio {mouth[1]:.2f}"},
+        "net_linear_mouth_corr": {"value": lin_mouth[0], "unit": "r",
+                                  "note": f"{where}; opening std ratio {lin_mouth[1]:.2f}"},
         "net_train_s": {"value": train_s, "unit": "s",
                         "note": f"H={DEFAULT_HIDDEN}, C={DEFAULT_CONTEXT}, {net.n_iter_} "
                                 f"L-BFGS iterations, {len(clips)} clips"},
     }
     with tempfile.TemporaryDirectory() as tmp:
-        net = train_net(feats, tracks, clips, aam, hidden=DEFAULT_HIDDEN,
-                        context=DEFAULT_CONTEXT)
         net.save(Path(tmp) / "net")
         clip = next(c for c in corpus.clips if c.name == held[0])
         delays, drops, n = stream_latency(Path(tmp) / "net", clip.video, DEFAULT_CONTEXT)
@@ -188,7 +219,7 @@ def study(quick=False, sample=None):
     from facegraph.nodes.speech.nodes_network import DEFAULT_CONTEXT, DEFAULT_HIDDEN
     from facegraph.runtime import InputError
     aam, tracks, feats, train, held, _ = sample or load_sample()
-    seeds = (0,) if quick else (0, 1, 2)
+    seeds = (0,) if quick else (0, 1)
     rows = []
 
     def net_row(axis, n_clips, hidden, context):
@@ -204,17 +235,18 @@ def study(quick=False, sample=None):
                 return {"axis": axis, "model": "network", "clips": len(clips), "hidden": hidden,
                         "context": context, "corr": None, "corr_sd": None,
                         "articulation": None, "articulation_raw": None, "train_s": None,
-                        "note": f"too little data (needs about {need} clips)"}
+                        "mouth_r": None, "note": f"too little data (needs about {need} clips)"}
             r = evaluate(net, feats, tracks, held)
+            m = mouth_corr(net, feats, tracks, held, aam)[0]
             gain = net.gain_
             net.gain_ = np.ones_like(gain)
             raw = evaluate(net, feats, tracks, held)
-            got.append((r["corr"], r["articulation"], raw["articulation"], net.train_s_))
+            got.append((r["corr"], r["articulation"], raw["articulation"], net.train_s_, m))
         g = np.array(got)
         row = {"axis": axis, "model": "network", "clips": len(clips), "hidden": hidden,
                "context": context, "corr": g[:, 0].mean(), "corr_sd": g[:, 0].std(),
                "articulation": g[:, 1].mean(), "articulation_raw": g[:, 2].mean(),
-               "train_s": g[:, 3].mean(), "note": ""}
+               "train_s": g[:, 3].mean(), "mouth_r": g[:, 4].mean(), "note": ""}
         print(f"  {axis:8s} clips={len(clips):3d} H={hidden:2d} C={context} "
               f"r={row['corr']:.3f}+-{row['corr_sd']:.3f} art={row['articulation']:.2f} "
               f"(raw {row['articulation_raw']:.2f}) {row['train_s']:.1f}s", flush=True)
@@ -225,17 +257,63 @@ def study(quick=False, sample=None):
         data_clips = data_clips[::2] + ([len(train)] if data_clips[-1::2] != [len(train)] else [])
     for n in data_clips:
         rows.append(net_row("data", n, DEFAULT_HIDDEN, DEFAULT_CONTEXT))
-        lin = evaluate(train_linear(feats, tracks, train[:n], aam), feats, tracks, held)
+        linear = train_linear(feats, tracks, train[:n], aam)
+        lin = evaluate(linear, feats, tracks, held)
         rows.append({"axis": "data", "model": "linear", "clips": n, "hidden": None,
                      "context": 2, "corr": lin["corr"], "corr_sd": 0.0,
                      "articulation": lin["articulation"], "articulation_raw": lin["articulation"],
-                     "train_s": None, "note": "CCA + least squares"})
+                     "train_s": None, "mouth_r": mouth_corr(linear, feats, tracks, held, aam)[0],
+                     "note": "CCA + least squares"})
         print(f"  data     clips={n:3d} linear r={lin['corr']:.3f} "
               f"art={lin['articulation']:.2f}", flush=True)
     for h in HIDDEN:
         rows.append(net_row("hidden", len(train), h, DEFAULT_CONTEXT))
     for c in (CONTEXTS[::2] if quick else CONTEXTS):
         rows.append(net_row("context", len(train), DEFAULT_HIDDEN, c))
+    rows.extend(sklearn_rows(feats, tracks, train, held, aam, DEFAULT_HIDDEN, DEFAULT_CONTEXT))
+    return rows
+
+
+def sklearn_rows(feats, tracks, train, held, aam, hidden, context):
+    """scikit-learn's MLPRegressor on the same standardised inputs and outputs: L-BFGS with the
+    same penalty (no early stopping: it has none for L-BFGS), and Adam with its own early
+    stopping (on a random 15% of *frames*)."""
+    from sklearn.neural_network import MLPRegressor
+
+    from facegraph.nodes.speech.common import Standardizer, stack_context, visual_params
+    from facegraph.nodes.speech.network import VoiceNetwork
+    xs = Standardizer().fit(np.concatenate([feats[c] for c in train]))
+    ys = Standardizer().fit(np.concatenate([visual_params(tracks[c]["params"]) for c in train]))
+
+    def design(c):
+        return stack_context(xs.transform(feats[c]), context, context)
+
+    X = np.concatenate([design(c) for c in train])
+    Y = ys.transform(np.concatenate([visual_params(tracks[c]["params"]) for c in train]))
+    alpha = VoiceNetwork().alpha
+    rows = []
+    for solver, extra in (("lbfgs", {"max_iter": 400}),
+                          ("adam", {"max_iter": 200, "early_stopping": True,
+                                    "validation_fraction": 0.15, "n_iter_no_change": 10})):
+        t0 = time.perf_counter()
+        m = MLPRegressor((hidden,), activation="tanh", solver=solver, alpha=alpha,
+                         random_state=0, **extra).fit(X, Y)
+        secs = time.perf_counter() - t0
+
+        class Wrapped:
+            def predict(self, f):
+                return ys.inverse_transform(m.predict(stack_context(xs.transform(f), context,
+                                                                    context)))
+
+        r = evaluate(Wrapped(), feats, tracks, held)
+        row = {"axis": "sklearn", "model": f"MLPRegressor {solver}", "clips": len(train),
+               "hidden": hidden, "context": context, "corr": r["corr"], "corr_sd": 0.0,
+               "articulation": r["articulation"], "articulation_raw": r["articulation"],
+               "train_s": secs, "mouth_r": mouth_corr(Wrapped(), feats, tracks, held, aam)[0],
+               "note": f"{m.n_iter_} iterations, no articulation gain"}
+        print(f"  sklearn  {solver}: r={r['corr']:.3f} art={r['articulation']:.2f} "
+              f"{secs:.1f}s", flush=True)
+        rows.append(row)
     return rows
 
 
@@ -251,7 +329,7 @@ def write_study(rows, held, n_train):
 
     RESULTS.mkdir(parents=True, exist_ok=True)
     cols = ["axis", "model", "clips", "hidden", "context", "corr", "corr_sd", "articulation",
-            "articulation_raw", "train_s", "note"]
+            "articulation_raw", "mouth_r", "train_s", "note"]
     tmp = RESULTS / ".speech_study.csv.tmp"
     with open(tmp, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols)
@@ -262,21 +340,24 @@ def write_study(rows, held, n_train):
 
     fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), dpi=110)
     d = [r for r in rows if r["axis"] == "data"]
-    for model, style in (("network", "o-"), ("linear", "s--")):
-        pts = [(r["clips"], r["corr"]) for r in d if r["model"] == model and r["corr"] is not None]
-        if pts:
-            axes[0].plot(*zip(*pts), style, label=model)
+    for model, color in (("network", "C3"), ("linear", "C0")):
+        for key, style, what in (("corr", "o-", "p1-p3"), ("mouth_r", "s--", "mouth")):
+            pts = [(r["clips"], r[key]) for r in d if r["model"] == model and r[key] is not None]
+            if pts:
+                axes[0].plot(*zip(*pts), style, color=color, label=f"{model}, {what}")
     axes[0].set_xscale("log")
     axes[0].set_xlabel("training clips (75 frames each)")
     axes[0].set_title("training data")
     axes[0].legend(fontsize=8)
     for ax, axis, key, label in ((axes[1], "hidden", "hidden", "hidden units"),
                                  (axes[2], "context", "context", "context frames each side")):
-        pts = [(r[key], r["corr"], r["corr_sd"]) for r in rows
+        pts = [(r[key], r["corr"], r["corr_sd"], r["mouth_r"]) for r in rows
                if r["axis"] == axis and r["corr"] is not None]
         if pts:
-            x, y, e = zip(*pts)
-            ax.errorbar(x, y, yerr=e, fmt="o-", capsize=3)
+            x, y, e, m = zip(*pts)
+            ax.errorbar(x, y, yerr=e, fmt="o-", color="C3", capsize=3, label="p1-p3")
+            ax.plot(x, m, "s--", color="C3", label="mouth opening")
+            ax.legend(fontsize=8)
         ax.set_xlabel(label)
         ax.set_title(label)
     if rows[0]:
@@ -284,7 +365,7 @@ def write_study(rows, held, n_train):
         axes[1].set_xticks(HIDDEN)
         axes[1].set_xticklabels([str(h) for h in HIDDEN])
     for ax in axes:
-        ax.set_ylabel("held-out r (first 3 shape params)")
+        ax.set_ylabel("held-out r")
         ax.grid(True, alpha=0.3)
     fig.suptitle(f"Voice network on GRID s1: {len(held)} held-out clips", fontsize=10)
     fig.tight_layout()
@@ -293,14 +374,15 @@ def write_study(rows, held, n_train):
     plt.close(fig)
     os.replace(tmp, RESULTS / "speech_study.png")
 
-    lines = ["| axis | model | clips | hidden | context | held-out r | sd over seeds | "
-             "articulation | articulation (no gain) | train s | note |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| axis | model | clips | hidden | context | r (p1-p3) | sd over seeds | "
+             "mouth r | articulation | articulation (no gain) | train s | note |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append("| " + " | ".join([
             r["axis"], r["model"], str(r["clips"]), "" if r["hidden"] is None else str(r["hidden"]),
-            str(r["context"]), _fmt(r["corr"]), _fmt(r["corr_sd"]), _fmt(r["articulation"], ".2f"),
-            _fmt(r["articulation_raw"], ".2f"), _fmt(r["train_s"], ".1f"), r["note"]]) + " |")
+            str(r["context"]), _fmt(r["corr"]), _fmt(r["corr_sd"]), _fmt(r["mouth_r"]),
+            _fmt(r["articulation"], ".2f"), _fmt(r["articulation_raw"], ".2f"),
+            _fmt(r["train_s"], ".1f"), r["note"]]) + " |")
     return "\n".join(lines)
 
 

@@ -45,9 +45,10 @@ ACTIVATIONS = {
 }
 
 
-def n_weights(n_in, hidden, n_out):
-    """Number of trainable weights (and biases) of the network."""
-    return (n_in + 1) * hidden + (hidden + 1) * n_out
+def n_weights(n_in, hidden, n_out, skip=False):
+    """Number of trainable weights (and biases) of the network (``skip``: with the direct
+    linear input-to-output layer)."""
+    return (n_in + 1) * hidden + (hidden + 1) * n_out + (n_in * n_out if skip else 0)
 
 
 class VoiceNetwork:
@@ -78,6 +79,14 @@ class VoiceNetwork:
         much as a real one. ``"none"`` keeps the raw least-squares output.
     max_gain : float
         Upper limit of the articulation gain.
+    output_scaling : {"each", "block"}
+        How outputs are standardised for the loss (see :meth:`_output_scale`).
+    n_shape : int or None
+        Number of leading outputs that are shape parameters (the ``"block"`` scaling).
+    skip : bool
+        Add a direct linear layer from inputs to outputs (``y = W2 g(W1 x) + Wl x + b``): the
+        hidden units then model what a linear map cannot, and with little data the network
+        degrades gracefully to (ridge-)linear instead of below it.
     random_state : int
         Seed for the weight initialisation and the validation split: same seed, same data ->
         the same network, bit for bit.
@@ -95,7 +104,8 @@ class VoiceNetwork:
         Range of the training outputs (unstandardised); predictions are clipped to it.
     gain_ : np.ndarray [shape=(K,)]
         Articulation gain per output (ones with ``articulation="none"``).
-    W1_ : (n_in, H), b1_ : (H,), W2_ : (H, K), b2_ : (K,)
+    W1_ : (n_in, H), b1_ : (H,), W2_ : (H, K), b2_ : (K,), Wl_ : (n_in, K)
+        Wl_ is the skip layer (zeros without ``skip``).
     n_iter_ : int
         Iterations run.
     best_iter_ : int
@@ -111,9 +121,9 @@ class VoiceNetwork:
         with the model.
     """
 
-    def __init__(self, hidden=10, context=4, *, activation="tanh", alpha=1.0, max_iter=400,
-                 validation_fraction=0.15, patience=25, articulation="match", max_gain=2.0,
-                 random_state=0):
+    def __init__(self, hidden=10, context=4, *, activation="tanh", alpha=30.0, max_iter=400,
+                 validation_fraction=0.15, patience=50, articulation="match", max_gain=2.0,
+                 output_scaling="each", n_shape=None, skip=False, random_state=0):
         self.hidden = hidden
         self.context = context
         self.activation = activation
@@ -123,11 +133,15 @@ class VoiceNetwork:
         self.patience = patience
         self.articulation = articulation
         self.max_gain = max_gain
+        self.output_scaling = output_scaling
+        self.n_shape = n_shape
+        self.skip = skip
         self.random_state = random_state
         self.meta = {}
 
     _PARAMS = ("hidden", "context", "activation", "alpha", "max_iter", "validation_fraction",
-               "patience", "articulation", "max_gain", "random_state")
+               "patience", "articulation", "max_gain", "output_scaling", "n_shape", "skip",
+               "random_state")
 
     def get_params(self):
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -144,6 +158,11 @@ class VoiceNetwork:
             bad("activation", f"one of {sorted(ACTIVATIONS)}")
         if self.articulation not in ("match", "none"):
             bad("articulation", "'match' or 'none'")
+        if self.output_scaling not in ("each", "block"):
+            bad("output_scaling", "'each' or 'block'")
+        if self.n_shape is not None and (isinstance(self.n_shape, bool) or not isinstance(
+                self.n_shape, (int, np.integer)) or self.n_shape < 0):
+            bad("n_shape", "None or an integer >= 0")
         if not (self.alpha >= 0):
             bad("alpha", ">= 0")
         if not (self.max_gain >= 1):
@@ -183,7 +202,7 @@ class VoiceNetwork:
         order = rng.permutation(n)
         val, train = sorted(order[:n_val].tolist()), sorted(order[n_val:].tolist())
         n_train_frames = int(sum(masks[i].sum() for i in train))
-        need = n_weights((2 * C + 1) * D, H, K)
+        need = n_weights((2 * C + 1) * D, H, K, self.skip)
         if not train or n_train_frames < need:
             per_clip = np.mean([m.sum() for m in masks])
             clips = int(np.ceil(need / max(per_clip, 1) / (1 - self.validation_fraction)))
@@ -201,7 +220,7 @@ class VoiceNetwork:
         self.x_mean_ = Xt.mean(0)
         self.x_scale_ = _safe_scale(Xt.std(0))
         self.y_mean_ = Yt.mean(0)
-        self.y_scale_ = _safe_scale(Yt.std(0))
+        self.y_scale_ = self._output_scale(Yt.std(0))
         Zt = (Xt - self.x_mean_) / self.x_scale_
         self.x_lo_, self.x_hi_ = Zt.min(0), Zt.max(0)
         self.y_lo_, self.y_hi_ = Yt.min(0), Yt.max(0)
@@ -221,7 +240,7 @@ class VoiceNetwork:
         Xtr, Ytr, ctr = design(train)
         Xva, Yva, cva = design(val)
         n_in = Xtr.shape[1]
-        shapes = [(n_in, H), (H,), (H, K), (K,)]
+        shapes = [(n_in, H), (H,), (H, K), (K,)] + ([(n_in, K)] if self.skip else [])
         sizes = [int(np.prod(s)) for s in shapes]
 
         def unpack(theta):
@@ -236,28 +255,35 @@ class VoiceNetwork:
             return rng.uniform(-bound, bound, (fan_in, fan_out))
 
         theta0 = np.concatenate([glorot(n_in, H).ravel(), np.zeros(H),
-                                 glorot(H, K).ravel(), np.zeros(K)])
+                                 glorot(H, K).ravel(), np.zeros(K)]
+                                + ([np.zeros(n_in * K)] if self.skip else []))
         act, dact = ACTIVATIONS[self.activation]
         N, alpha, f32 = len(Xtr), float(self.alpha), np.float32
 
         def forward(theta, X):
-            W1, b1, W2, b2 = unpack(theta)
+            W1, b1, W2, b2, *Wl = unpack(theta)
             A = act(X @ W1.astype(f32) + b1.astype(f32))
-            return A, A @ W2.astype(f32) + b2.astype(f32)
+            out = A @ W2.astype(f32) + b2.astype(f32)
+            if Wl:
+                out += X @ Wl[0].astype(f32)
+            return A, out
 
         def loss_grad(theta):
-            W1, _, W2, _ = unpack(theta)
+            W1, _, W2, _, *Wl = unpack(theta)
             A, out = forward(theta, Xtr)
             E = out - Ytr
-            loss = (0.5 * np.mean(E * E, dtype=np.float64)
-                    + 0.5 * alpha * (np.sum(W1 * W1) + np.sum(W2 * W2)) / N)
+            penalty = np.sum(W1 * W1) + np.sum(W2 * W2) + (np.sum(Wl[0] ** 2) if Wl else 0.0)
+            loss = 0.5 * np.mean(E * E, dtype=np.float64) + 0.5 * alpha * penalty / N
             G = E / f32(E.size)                        # d loss / d output
             gW2 = (A.T @ G).astype(np.float64) + alpha * W2 / N
             gb2 = G.sum(0, dtype=np.float64)
             GA = (G @ W2.astype(f32).T) * dact(A)
             gW1 = (Xtr.T @ GA).astype(np.float64) + alpha * W1 / N
             gb1 = GA.sum(0, dtype=np.float64)
-            return loss, np.concatenate([gW1.ravel(), gb1, gW2.ravel(), gb2])
+            grads = [gW1.ravel(), gb1, gW2.ravel(), gb2]
+            if Wl:
+                grads.append(((Xtr.T @ G).astype(np.float64) + alpha * Wl[0] / N).ravel())
+            return loss, np.concatenate(grads)
 
         state = {"best": np.inf, "theta": theta0.copy(), "it": 0, "since": 0}
         self.loss_curve_, self.val_curve_ = [], []
@@ -290,7 +316,9 @@ class VoiceNetwork:
                          "ftol": 1e-10})
         self.train_s_ = time.perf_counter() - t0
         theta = state["theta"] if self.loss_curve_ else res.x
-        self.W1_, self.b1_, self.W2_, self.b2_ = [a.copy() for a in unpack(theta)]
+        parts = [a.copy() for a in unpack(theta)]
+        self.W1_, self.b1_, self.W2_, self.b2_ = parts[:4]
+        self.Wl_ = parts[4] if self.skip else np.zeros((n_in, K))
         self.n_iter_ = len(self.loss_curve_)
         self.best_iter_ = state["it"]
         self.train_clips_, self.val_clips_ = train, val
@@ -308,6 +336,22 @@ class VoiceNetwork:
         return self
 
     # --- prediction ------------------------------------------------------------------------
+    def _output_scale(self, sd):
+        """Per-output divisor. ``"each"``: every output to unit variance (all parameters count
+        alike in the loss). ``"block"``: one divisor per block (the first ``n_shape`` outputs,
+        the rest), the block's RMS standard deviation: the blocks count alike, and within a
+        block the parameters keep their relative variance, so the loss goes where the face
+        moves (the first modes) rather than to high, barely audible modes."""
+        sd = _safe_scale(sd)
+        if self.output_scaling == "each":
+            return sd
+        k = int(self.n_shape) if self.n_shape is not None else len(sd)
+        out = np.empty_like(sd)
+        for sl in (slice(0, k), slice(k, len(sd))):
+            if sd[sl].size:
+                out[sl] = np.sqrt(np.mean(sd[sl] ** 2))
+        return out
+
     def _standardise(self, X):
         Z = (np.asarray(X, dtype=np.float64) - self.x_mean_) / self.x_scale_
         return np.clip(Z, self.x_lo_, self.x_hi_) if hasattr(self, "x_lo_") else Z
@@ -344,12 +388,12 @@ class VoiceNetwork:
         Z = self._standardise(X)
         Z = stack_context_valid(Z, C, C) if padded else stack_context(Z, C, C)
         act = ACTIVATIONS[self.activation][0]
-        Y = (act(Z @ self.W1_ + self.b1_) @ self.W2_ + self.b2_) * self.gain_
+        Y = (act(Z @ self.W1_ + self.b1_) @ self.W2_ + self.b2_ + Z @ self.Wl_) * self.gain_
         return np.clip(Y * self.y_scale_ + self.y_mean_, self.y_lo_, self.y_hi_)
 
     # --- model folder ----------------------------------------------------------------------
     _ARRAYS = ("x_mean_", "x_scale_", "x_lo_", "x_hi_", "y_mean_", "y_scale_", "y_lo_", "y_hi_",
-               "gain_", "W1_", "b1_", "W2_", "b2_")
+               "gain_", "W1_", "b1_", "W2_", "b2_", "Wl_")
 
     def save(self, folder):
         """Write the model folder (``manifest.json`` + ``arrays.npz``) atomically."""
@@ -466,6 +510,8 @@ def train_voice_network(features, tracks, clips, *, feature="mfcc", feature_opti
         X.append(f)
         Y.append(v)
         M.append(np.ones(len(v), bool) if conv is None else np.asarray(conv, bool))
+    if aam is not None:
+        params.setdefault("n_shape", int(aam.n_shape))
     net = VoiceNetwork(**params).fit(X, Y, M)
     sims = np.concatenate([np.asarray(tracks[c]["params"], float)[:, :N_SIMILARITY]
                            for c in clips])

@@ -14,10 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from facegraph.nodes.common import split_clips
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 
-from .common import corpus_features
+from .common import corpus_features, select_training_clips
 from .network import ACTIVATIONS, VoiceNetwork, predict_params, train_voice_network
 
 DEFAULT_CONTEXT = 4   # frames each side, chosen from the study (docs/speech_network.md)
@@ -57,11 +56,11 @@ class TrainNetwork(Node):
         "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
                          doc="frames of audio context on each side"),
         "activation": Param(str, "tanh", choices=tuple(ACTIVATIONS), doc="hidden activation"),
-        "alpha": Param(float, 1.0, range=(0, None), doc="L2 weight penalty"),
+        "alpha": Param(float, 30.0, range=(0, None), doc="L2 weight penalty"),
         "max_iter": Param(int, 400, range=(1, 100000), doc="maximum L-BFGS iterations"),
         "validation_fraction": Param(float, 0.15, range=(0, 0.9),
                                      doc="fraction of clips held back for early stopping"),
-        "patience": Param(int, 25, range=(1, None),
+        "patience": Param(int, 50, range=(1, None),
                           doc="iterations without a better validation loss before stopping"),
         "articulation": Param(str, "match", choices=("match", "none"),
                               doc="scale output movement to the real one (validation clips)"),
@@ -84,13 +83,8 @@ class TrainNetwork(Node):
             if v is None:
                 raise InputError(f"{self.ctx.node_id}: input {name!r} is not connected")
         p = self.p
-        names = sorted(set(tracks) & set(corpus.names()))
-        clips = split_clips(names)[0] if p["clips"] == "train" else names
-        if p["n_clips"]:
-            clips = clips[:p["n_clips"]]
-        if len(clips) < 2:
-            raise InputError(f"{self.ctx.node_id}: {len(clips)} tracked clips to train on "
-                             f"(corpus and tracks share {len(names)}); need at least 2")
+        clips = select_training_clips(corpus, tracks, p["clips"], p["n_clips"],
+                                      where=self.ctx.node_id, minimum=2)
         options = self._feature_options()
         feats = corpus_features(
             corpus, p["feature"], clips=clips,
