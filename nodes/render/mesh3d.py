@@ -124,6 +124,7 @@ class MeshRenderer:
         self.antialias = bool(antialias)
         self.off_screen = off_screen
         self._nop = vertex_normals_operator(self.triangles, len(self.uv))
+        self._light = np.array([0.3, 0.4, 1.0]) / np.linalg.norm([0.3, 0.4, 1.0])
         self.plotter = None
         self._grabber = None
         self._tex_shape = None
@@ -173,7 +174,9 @@ class MeshRenderer:
                                      clim=(0.0, 1.0), n_colors=self.levels,
                                      interpolate_before_map=True, lighting=False,
                                      show_scalar_bar=False)
-            pl.add_silhouette(mesh, color="black", line_width=self.outline_width)
+            sil = pl.add_silhouette(mesh, color="black", line_width=self.outline_width)
+            # the open mesh's rim is a border, not a silhouette edge: draw it too
+            sil.GetMapper().GetInputAlgorithm().BorderEdgesOn()
         pl.enable_parallel_projection() if self.parallel else None
         pl.camera_position = "xy"
         pl.reset_camera()
@@ -182,6 +185,15 @@ class MeshRenderer:
         cam.elevation = self.pitch
         cam.zoom(self.zoom)
         pl.reset_camera_clipping_range()
+        if self.style == "toon":  # light from the camera's upper right, as the camera light
+            d = np.subtract(cam.position, cam.focal_point)
+            d /= np.linalg.norm(d)
+            up = np.asarray(cam.up, float)
+            up = up - (up @ d) * d
+            up /= np.linalg.norm(up)
+            light = 0.3 * np.cross(up, d) + 0.4 * up + d
+            self._light = light / np.linalg.norm(light)
+            mesh.point_data["shade"][:] = self._toon_intensity(mesh.points)
         self.plotter = pl
         return pl
 
@@ -194,9 +206,7 @@ class MeshRenderer:
 
     def _toon_intensity(self, points_vtk):
         n = vertex_normals(points_vtk, self.triangles, self._nop)
-        light = np.array([0.3, 0.4, 1.0])
-        light /= np.linalg.norm(light)
-        return np.clip(n @ light, 0.0, 1.0)
+        return np.clip(n @ self._light, 0.0, 1.0)
 
     def close(self):
         if self.plotter is not None:
