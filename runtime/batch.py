@@ -205,7 +205,13 @@ class BatchScheduler:
                 while ready and error is None:
                     n = ready.pop(0)
                     futures[pool.submit(execute, n)] = n
-                done, _ = wait(list(futures), return_when=FIRST_COMPLETED)
+                try:
+                    done, _ = wait(list(futures), return_when=FIRST_COMPLETED)
+                except KeyboardInterrupt:  # Ctrl-C: start nothing more; running nodes finish
+                    for f in futures:
+                        f.cancel()
+                    self.events.emit("warning", node=None, message="interrupted: stopping")
+                    raise
                 for f in done:
                     n = futures.pop(f)
                     exc = f.exception()

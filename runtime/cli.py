@@ -121,6 +121,9 @@ def cmd_run(args):
                 print(f"  {nid:<16} packets {st['packets']:>6}  drops {st['drops']:>5}  "
                       f"errors {st['errors']:>3}  latency mean {st['latency_mean_ms']:.2f} ms  "
                       f"p95 {st['latency_p95_ms']:.2f} ms")
+        if getattr(result, "interrupted", False):
+            print("facegraph: interrupted (the graph drained and stopped)", file=sys.stderr)
+            return 130
         return 0
     finally:
         events.emit("run_done", ok=ok, seconds=round(time.perf_counter() - t0, 4))

@@ -38,6 +38,7 @@
 from __future__ import annotations
 
 import queue
+import signal
 import threading
 import time
 from collections import deque
@@ -213,7 +214,7 @@ class StreamScheduler:
                 threads.append(t)
                 self._started[n] = time.perf_counter()
                 t.start()
-            self._join(threads)
+            self._join_with_sigint(threads)
         finally:
             for n, node in nodes.items():
                 if getattr(node, "_fg_closed", False):
@@ -256,16 +257,38 @@ class StreamScheduler:
                 out[port] = self._result.values[key]
         return out
 
+    def _join_with_sigint(self, threads):
+        """Wait for the node threads. Ctrl-C (SIGINT) only bumps a counter that the wait loop
+        reads, so no KeyboardInterrupt is raised half-way through the scheduler's own code."""
+        self._sigints = 0
+        previous = None
+        if threading.current_thread() is threading.main_thread():
+            def on_sigint(signum, frame):
+                self._sigints += 1
+            try:
+                previous = signal.signal(signal.SIGINT, on_sigint)
+            except ValueError:  # not the main interpreter
+                previous = None
+        try:
+            self._join(threads)
+        finally:
+            if previous is not None:
+                signal.signal(signal.SIGINT, previous)
+
     def _join(self, threads, abort_grace=5.0):
         drain_deadline = abort_deadline = None
+        seen = 0
         while True:
             alive = [t for t in threads if t.is_alive()]
             if not alive:
                 return
             try:
                 alive[0].join(0.1)
-            except KeyboardInterrupt:
-                if self._stopping.is_set():
+            except KeyboardInterrupt:  # no handler of ours (not the main thread)
+                self._sigints = getattr(self, "_sigints", 0) + 1
+            if getattr(self, "_sigints", 0) > seen:
+                seen = self._sigints
+                if seen >= 2:
                     self._abort.set()  # second Ctrl-C: leave now
                 self._stopping.set()
                 self.events.emit("warning", node=None, message="interrupted: stopping")

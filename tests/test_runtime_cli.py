@@ -221,3 +221,30 @@ def test_nodes_and_schema(cli, tmp_path):
                 {"facegraph": 1, "nodes": {"a": {"type": "test.scale"}}}):
         with pytest.raises(jsonschema.ValidationError):
             jsonschema.validate(bad, schema)
+
+
+def test_sigint_stops_a_live_run_cleanly(tmp_path):
+    import signal
+    import time
+    p = tmp_path / "live.json"
+    p.write_text(json.dumps({"facegraph": 1, "mode": "stream", "nodes": {
+        "src": {"type": "test.counter", "params": {"n": 100000, "paced": True}},
+        "col": {"type": "test.collect", "in": {"x": "src.x"}},
+        "w": {"type": "test.write", "in": {"value": "col.data"},
+              "params": {"path": "out/live.json"}}}}))
+    proc = subprocess.Popen([sys.executable, "-m", "facegraph", "run", str(p), "--events",
+                             "ev.jsonl"], cwd=tmp_path, env=subprocess_env(
+                                 FACEGRAPH_CACHE=str(tmp_path / "c")),
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ev = tmp_path / "ev.jsonl"
+    deadline = time.time() + 60
+    while time.time() < deadline and not (ev.exists() and '"node_start"' in ev.read_text()):
+        time.sleep(0.1)
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGINT)
+    out, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "interrupted" in err
+    data = json.loads((tmp_path / "out" / "live.json").read_text())
+    assert len(data["t_us"]) >= 5 and data["t_us"][:3] == [0, 40000, 80000]
+    assert json.loads(ev.read_text().splitlines()[-1])["event"] == "run_done"
