@@ -51,6 +51,15 @@ def test_mp4_with_audio_round_trip(tmp_path, grid):
     assert [p for p in os.listdir(tmp_path) if p.startswith(".")] == []  # no temp file left
 
 
+def test_truncated_mp4_is_detected(tmp_path, grid):
+    data = write_mp4(tmp_path / "whole.mp4", grid[0][:40], 25).read_bytes()
+    assert data.find(b"moov") < data.find(b"mdat")  # faststart: the index comes first
+    for fraction in (0.3, 0.9):
+        (tmp_path / "cut.mp4").write_bytes(data[:int(len(data) * fraction)])
+        with pytest.raises(InputError, match="cut.mp4.*truncated"):
+            media.read_video(tmp_path / "cut.mp4", warn=lambda m: None)
+
+
 def test_incremental_writer_streaming_audio(tmp_path, grid):
     frames, t_us, fps, audio = grid
     mono = audio.mono()

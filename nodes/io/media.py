@@ -5,16 +5,20 @@ Timestamps are integer microseconds relative to the first frame. Frames are RGB 
 
 Damage and truncation. FFmpeg's decoders conceal damaged data instead of failing, so a
 truncated or corrupt file decodes "successfully" into fewer or broken frames. The video readers
-here capture the decoder's error messages per packet (``av.logging.Capture``) and
+here look at the flags FFmpeg sets on what it read (``packet.is_corrupt``, ``frame.is_corrupt``,
+no log parsing) and
 
-- raise :class:`InputError` when the **last** packet of the stream is damaged (a file cut short
-  ends in a partial packet: every truncation point we tried on GRID clips shows this), or when
+- raise :class:`InputError` when the **last** frame is damaged (a file cut short ends in a
+  partial frame: every truncation point we tried on GRID clips, 40 of them, shows this), or when
   more than ``max(2, 1%)`` of the frames so far are damaged (a corrupt file);
 - otherwise report each damaged frame through ``warn`` (GRID s1 ``sgib8n`` has one damaged
-  frame and is still usable).
+  frame, 46, and is still usable).
 
 A file cut exactly at a packet boundary cannot be told from a shorter file (MPEG program
 streams carry no frame count); MP4 files declare their frame count and are checked against it.
+
+FFmpeg's log stays off (PyAV's default): routing it into Python deadlocks with threaded codecs
+(PyAV issues #751, #909).
 """
 
 from __future__ import annotations
@@ -33,11 +37,6 @@ IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
 
 def _av():
     import av
-    import av.logging
-    # PyAV silences FFmpeg's log by default; decoder errors must reach av.logging.Capture.
-    level = av.logging.get_level()
-    if level is None or level < av.logging.ERROR:
-        av.logging.set_level(av.logging.ERROR)
     return av
 
 
@@ -99,13 +98,6 @@ def iter_image_frames(folder, start=0, stop=None, fps=25.0):
         yield int(round((start + i) * 1e6 / fps)), rgb
 
 
-def _damage(logs):
-    """The decoder error messages among captured FFmpeg log records."""
-    import av.logging
-    return [f"{name}: {msg.strip()}" for level, name, msg in logs
-            if level is not None and level <= av.logging.ERROR]
-
-
 def iter_video_frames(path, start=0, stop=None, fps=None, warn=None):
     """Yield ``(t_us, rgb)`` per decoded frame, ``rgb`` uint8 (H, W, 3).
 
@@ -130,7 +122,6 @@ def iter_video_frames(path, start=0, stop=None, fps=None, warn=None):
     if path.is_dir():
         yield from iter_image_frames(path, start, stop, fps or 25.0)
         return
-    av = _av()
     warn = warn or (lambda m: warnings.warn(m, stacklevel=3))
     container = _open(path)
     try:
@@ -140,60 +131,55 @@ def iter_video_frames(path, start=0, stop=None, fps=None, warn=None):
         stream.thread_type = "AUTO"
         rate = float(stream.average_rate or stream.guessed_rate or 25)
         declared = int(stream.frames or 0)
-        state = {"i": 0, "t0": None, "done": False}
+        state = {"i": 0, "t0": None, "damaged": 0}
 
-        def emit(frames):
-            for frame in frames:
-                i = state["i"]
-                if stop is not None and i >= stop:
-                    state["done"] = True
-                    return
-                t = (float(frame.pts * frame.time_base)
-                     if frame.pts is not None and frame.time_base is not None else i / rate)
-                state["t0"] = t if state["t0"] is None else state["t0"]
-                if i >= start:
-                    yield int(round((t - state["t0"]) * 1e6)), frame.to_ndarray(format="rgb24")
-                state["i"] = i + 1
+        def convert(frame):
+            i = state["i"]
+            t = (float(frame.pts * frame.time_base)
+                 if frame.pts is not None and frame.time_base is not None else i / rate)
+            state["t0"] = t if state["t0"] is None else state["t0"]
+            state["i"] = i + 1
+            return int(round((t - state["t0"]) * 1e6)), frame.to_ndarray(format="rgb24")
 
-        damaged = 0
-        pending = []          # frames of the newest packet, held until the next packet shows
-        pending_damage = []   # that it was not the (possibly partial) last one
+        held = None  # the newest frame, held back until the next shows it was not the last
+        held_bad = False
         try:
             for packet in container.demux(stream):
-                with av.logging.Capture(local=True) as logs:
-                    frames = packet.decode()
-                errors = _damage(logs)
-                if packet.is_corrupt:
-                    errors.append("demuxer flagged the packet as corrupt")
-                if packet.size == 0:  # the flush packet at the end: its frames are whole
-                    pending.extend(frames)
-                    continue
-                yield from emit(pending)
-                if state["done"]:
-                    return
-                if pending_damage:
-                    damaged += 1
-                    n = state["i"]
-                    if damaged > max(2, 0.01 * n):
-                        raise InputError(
-                            f"{path}: corrupt video: {damaged} damaged frames in the first {n} "
-                            f"({pending_damage[0]})")
-                    warn(f"{path}: frame {max(n - 1, 0)} is damaged ({pending_damage[0]})")
-                pending, pending_damage = list(frames), errors
-            if pending_damage:
-                raise InputError(f"{path}: truncated or corrupt video: the last packet "
-                                 f"(after frame {state['i']}) is damaged ({pending_damage[0]})")
-            yield from emit(pending)
-            if state["done"]:
-                return
+                bad_packet = bool(packet.is_corrupt)
+                for frame in packet.decode():
+                    if held is not None:
+                        i = state["i"]
+                        if stop is not None and i >= stop:
+                            return
+                        t, rgb = convert(held)
+                        if held_bad:
+                            state["damaged"] += 1
+                            if state["damaged"] > max(2, 0.01 * state["i"]):
+                                raise InputError(
+                                    f"{path}: corrupt video: {state['damaged']} damaged frames "
+                                    f"in the first {state['i']}")
+                            warn(f"{path}: frame {i} is damaged (decoded with concealment)")
+                        if i >= start:
+                            yield t, rgb
+                    held, held_bad = frame, bool(frame.is_corrupt or bad_packet)
+            if held is not None:
+                if held_bad:
+                    raise InputError(f"{path}: truncated or corrupt video: the last frame read "
+                                     f"(frame {state['i']}) is damaged")
+                if stop is None or state["i"] < stop:
+                    i = state["i"]
+                    t, rgb = convert(held)
+                    if i >= start:
+                        yield t, rgb
         except InputError:
             raise
         except Exception as exc:
-            raise InputError(f"{path}: video decoding failed at frame {state['i']} ({exc})") from None
+            what = "truncated or corrupt video" if state["i"] else "video decoding failed"
+            raise InputError(f"{path}: {what} at frame {state['i']} ({exc})") from None
         i = state["i"]
         if i == 0:
             raise InputError(f"{path}: video has no frames")
-        if declared and i < declared:
+        if declared and i < declared and (stop is None or i < stop):
             raise InputError(f"{path}: truncated video: the container declares {declared} "
                              f"frames but only {i} decode")
     finally:

@@ -125,7 +125,9 @@ class Mp4Writer:
         import av
         self._tmp = _temp_beside(self.path, ".mp4")
         try:
-            c = av.open(self._tmp, "w", format="mp4")
+            # faststart: the index goes in front (a second pass at close), so players and
+            # browsers can start before the whole file has arrived
+            c = av.open(self._tmp, "w", format="mp4", options={"movflags": "+faststart"})
             vs = c.add_stream("libx264", rate=Fraction(self.fps).limit_denominator(1001))
             vs.width, vs.height = w + (w % 2), h + (h % 2)
             vs.pix_fmt = "yuv420p"
