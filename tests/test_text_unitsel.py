@@ -14,7 +14,7 @@ from facegraph.nodes.text import align as A
 from facegraph.nodes.text import espeak as E
 from facegraph.nodes.text.nodes_text import BuildUnits, TrackOut, UnitSelect
 from facegraph.nodes.text.phones import PHONE_INDEX, PHONES
-from facegraph.nodes.text.unitsel import UnitIndex
+from facegraph.nodes.text.unitsel import UnitIndex, build_units
 from facegraph.runtime import InputError, RunContext, run_node
 
 @pytest.fixture(scope="session")
@@ -31,10 +31,7 @@ def text_corpus(grid_s1, grid_aam, grid_tracks):
 @pytest.fixture(scope="session")
 def units(text_corpus):
     aam, tracks, alignment, train, _ = text_corpus
-    return UnitIndex().fit({c: tracks[c]["params"] for c in train},
-                           {c: alignment["clips"][c] for c in train}, n_shape=aam.n_shape,
-                           shape_sd=aam.shape_sd, app_sd=aam.app_sd,
-                           default_similarity=aam.default_similarity)
+    return build_units(aam, tracks, alignment, train)
 
 
 def test_similarity_matrix_table_and_visemes(units):
@@ -55,16 +52,19 @@ def test_similarity_matrix_table_and_visemes(units):
 
 def test_heldout_synthesis_follows_the_tracked_mouth(text_corpus, units):
     aam, tracks, alignment, _, held = text_corpus
+    # the shape mode that moves the lips most (iBUG points 48-67): the mouth opening
+    modes = aam.shape_modes.reshape(aam.n_shape, -1, 2)
+    j = 4 + int(np.argmax((modes[:, 48:68] ** 2).sum(axis=(1, 2))))
     rs = []
-    for c in held:
+    for c in [c for c in held if c in alignment["clips"]]:
         synth, rep = units.synthesize(alignment["clips"][c], k=3, context=1)
         real = np.asarray(tracks[c]["params"])
         T = min(len(real), len(synth))
         assert abs(len(synth) - len(real)) <= 2
         assert np.allclose(synth[:, :4], aam.default_similarity)
-        rs.append(np.corrcoef(real[:T, 4], synth[:T, 4])[0, 1])
-    # the first shape parameter (jaw opening in GRID s1) follows the real one
-    assert np.mean(rs) > 0.3, rs
+        rs.append(np.corrcoef(real[:T, j], synth[:T, j])[0, 1])
+    # the synthesised mouth opening follows the tracked one of clips the index never saw
+    assert np.mean(rs) > 0.4, rs
 
 
 def test_missing_phone_backs_off_and_is_reported(units):

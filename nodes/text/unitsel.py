@@ -307,7 +307,7 @@ class UnitIndex:
                 s[:, i] = s[:, j]
         return np.nan_to_num(s, nan=0.0)
 
-    def select(self, phone_ids, durations, *, k=5, context=1, duration_weight=0.5,
+    def select(self, phone_ids, durations, *, which=None, k=5, context=1, duration_weight=0.5,
                position_weight=0.0, positions=None, decay=0.5):
         """The ``k`` best instances for each target phone.
 
@@ -315,6 +315,8 @@ class UnitIndex:
         ----------
         phone_ids : np.ndarray [shape=(n,), dtype=int]   target phones (after back-off)
         durations : np.ndarray [shape=(n,)]              target durations (s)
+        which : np.ndarray of int, optional   select for these targets only (contexts still
+                                              come from the whole sequence); default all
         k : int
         context : int            context phones compared on each side (<= max_context)
         duration_weight : float  weight of ``|log(d_instance / d_target)|`` in the cost
@@ -324,22 +326,22 @@ class UnitIndex:
 
         Returns
         -------
-        np.ndarray [shape=(n, k), dtype=int]
+        np.ndarray [shape=(len(which), k), dtype=int]
             Instance indices (a phone with fewer than ``k`` instances repeats its best ones).
         """
         self._check_fitted()
         W = self.max_context
         context = int(min(max(context, 0), W))
         s = self._context_similarity()
-        n = len(phone_ids)
+        which = np.arange(len(phone_ids)) if which is None else np.asarray(which, int)
         pad = np.full(W, PHONE_INDEX["SIL"])
         padded = np.concatenate([pad, phone_ids, pad])
-        out = np.zeros((n, k), dtype=np.int64)
+        out = np.zeros((len(which), k), dtype=np.int64)
         inst_dur = self.inst_t1_ - self.inst_t0_
         order = np.argsort(self.inst_phone_, kind="stable")
         bounds = np.searchsorted(self.inst_phone_[order], np.arange(len(PHONES) + 1))
         weights = decay ** np.arange(context)
-        for i in range(n):
+        for row, i in enumerate(which):
             cand = order[bounds[phone_ids[i]]:bounds[phone_ids[i] + 1]]
             cost = duration_weight * np.abs(np.log(np.maximum(inst_dur[cand], 1e-3)
                                                     / max(durations[i], 1e-3)))
@@ -356,7 +358,7 @@ class UnitIndex:
             else:
                 best = cand[np.argsort(cost)]
                 best = np.resize(best, k)
-            out[i] = best
+            out[row] = best
         return out
 
     def synthesize(self, track, *, k=5, context=1, smoothing=0.06, duration_weight=0.5,
@@ -402,9 +404,9 @@ class UnitIndex:
         t_lo, t_hi = f0 / fps - h, (f1 - 1) / fps + h
         live = np.flatnonzero((te + h >= t_lo) & (ts - h <= t_hi))
         pos = utterance_position(ts, te)
-        sel = self.select(ids[live], (te - ts)[live], k=k, context=context,
+        sel = self.select(ids, te - ts, which=live, k=k, context=context,
                           duration_weight=duration_weight, position_weight=position_weight,
-                          positions=pos[live]) if len(live) else np.zeros((0, k), int)
+                          positions=pos) if len(live) else np.zeros((0, k), int)
         # (frame, phone) pairs: every frame within [ts - h, te + h] of a live phone
         lo = np.maximum(np.ceil((ts[live] - h) * fps - 1e-9).astype(int), f0)
         hi = np.minimum(np.floor((te[live] + h) * fps - 1e-9).astype(int) + 1, f1)
