@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import os
 import tempfile
 import time
 from pathlib import Path
@@ -74,4 +75,7 @@ def run(quick=False):
     out["io_corpus_read_s"] = {
         "value": time.perf_counter() - t0, "unit": "s",
         "note": f"index GRID s1 (300 clips, .align transcripts) + read {n_lm} .pts files"}
+    load = os.getloadavg()[0]
+    for fig in out.values():  # the machine is shared: say how busy it was
+        fig["note"] += f"; load avg {load:.1f} on {os.cpu_count()} cores"
     return out
