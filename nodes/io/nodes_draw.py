@@ -21,7 +21,9 @@ def _rgb(node, name):
 
 class Overlay(Node):
     """Draw landmarks as dots over frames, with the triangle mesh of an AAM (its
-    ``triangles``) when a model is connected."""
+    ``triangles``) when a model is connected. In batch mode every frame is kept and sparse
+    landmarks draw on their own frames; when streaming, the scheduler joins the two inputs by
+    timestamp, so frames without landmarks are dropped: stream dense landmarks (a tracker's)."""
 
     type_name = "io.overlay"
     version = "1"
