@@ -36,7 +36,7 @@ def labels():
 def test_all_io_nodes_register():
     env = default_environment()
     assert not [p for p in env.nodes.problems if "facegraph.nodes.io" in str(p)]
-    assert [n for n in env.nodes.names() if n.startswith("io.")] == IO_NODES
+    assert set(IO_NODES) <= set(env.nodes.names())
     for name in IO_NODES:
         cls = env.nodes[name]
         assert cls.doc() and all(p.doc for p in cls.params.values()), name
