@@ -1,8 +1,9 @@
 """AAM core figures: rendering, warping, tracking speed and accuracy, building and bootstrapping.
 
-Models are built from the sparse labels of GRID s1 training clips (``split_clips``; 100 clips,
-``--quick``: 40) and measured on held-out clips (30, ``--quick``: 6), on one core (BLAS and
-OpenCV limited to one thread). Tracking starts from the label of frame 0 and the error is the
+The measured model is the default recipe of ``sample_model``: the sparse labels of the first 40
+GRID s1 training clips (``split_clips``); ``aam_build_s`` builds from 100 clips' labels as the
+issue asks, and the table has a row for that model too. Tracking is measured on the held-out
+clips (30, ``--quick``: 6), on one core (BLAS and OpenCV limited to one thread). Tracking starts from the label of frame 0 and the error is the
 mean point-to-point distance over the inter-ocular distance (outer eye corners 36, 45) at the
 other labelled frames (15, 30, 45, 60). Speeds are CPU time of this process
 (``time.process_time``, one thread), so other jobs on a shared machine do not inflate them. A table of variants (shape modes, appearance modes,
@@ -78,22 +79,27 @@ def run(quick=False):
     corpus = read_grid_corpus(data_root() / "grid_s1")
     by = {c.name: c for c in corpus.clips}
     train, held = split_clips(corpus.names())
-    n_train, n_held = (40, 6) if quick else (100, 30)
-    train, held = train[:n_train], held[:n_held]
-    L, F, _ = labelled_frames(corpus, train)
+    from facegraph.nodes.aam.corpus import SAMPLE_TRAIN_CLIPS
+    n_build, n_held = (40, 6) if quick else (100, 30)
+    held = held[:n_held]
+    L100, F100, _ = labelled_frames(corpus, train[:n_build])
     clips = [(read_video(by[c].video)[0], read_clip_landmarks(by[c])) for c in held]
     out = {}
 
     tracemalloc.start()
     t0 = time.process_time()
-    aam = build_aam(L, F)
+    aam100 = build_aam(L100, F100)
     build_s = time.process_time() - t0
     peak = tracemalloc.get_traced_memory()[1] / 2**20
     tracemalloc.stop()
-    out["aam_build_s"] = {"value": build_s, "unit": "CPU s", "note": f"{len(L)} labelled frames of "
-                          f"{n_train} clips, {aam!r} (frames decoded beforehand)"}
+    out["aam_build_s"] = {"value": build_s, "unit": "CPU s", "note": f"{len(L100)} labelled "
+                          f"frames of {n_build} clips, {aam100!r} (frames decoded beforehand)"}
     out["aam_build_peak_mb"] = {"value": peak, "unit": "MiB",
                                 "note": "peak traced allocations while building (tracemalloc)"}
+    n_train = SAMPLE_TRAIN_CLIPS
+    train = train[:n_train]
+    L, F, _ = labelled_frames(corpus, train)
+    aam = build_aam(L, F)
 
     # render and warp
     frames0, labels0 = clips[0]
@@ -129,11 +135,12 @@ def run(quick=False):
                 f"> 0.05: {(derrs > 0.05).mean():.3f})"}
 
     # bootstrapping: track the training clips' frames, rebuild from the converged ones
-    boot_clips = train[:10] if quick else train
+    all_train = split_clips(corpus.names())[0]
+    boot_clips, boot_from = (train[:10], aam) if quick else (all_train[:n_build], aam100)
     tracemalloc.start()
     t0 = time.process_time()
-    tracks = track_corpus(aam, corpus, boot_clips)
-    boot = bootstrap(aam, corpus, tracks, boot_clips)
+    tracks = track_corpus(boot_from, corpus, boot_clips)
+    boot = bootstrap(boot_from, corpus, tracks, boot_clips)
     boot_s = time.process_time() - t0
     peak = tracemalloc.get_traced_memory()[1] / 2**20
     tracemalloc.stop()
@@ -144,7 +151,8 @@ def run(quick=False):
                                       "(decoding included) and rebuild"}
     out["aam_bootstrap_peak_mb"] = {"value": peak, "unit": "MiB", "note": "tracemalloc peak"}
     out["aam_bootstrap_error_iod"] = {"value": float(berrs.mean()), "unit": "IOD",
-                                      "note": "held-out tracking error of the bootstrapped model"}
+                                      "note": f"held-out tracking error of the model bootstrapped"
+                                              f" from {len(boot_clips)} clips"}
 
     # the variants table (error and speed against modes, scales and iterations)
     variants = [
@@ -161,10 +169,13 @@ def run(quick=False):
     ]
     if quick:
         variants = [variants[0], variants[2], variants[5], variants[6]]
-    rows = [("default", aam.n_shape, aam.levels[-1].app_modes.shape[0],
+    else:
+        variants.append((f"{n_build} labelled clips", "aam100", {}))
+    rows = [(f"default ({n_train} clips)", aam.n_shape, aam.levels[-1].app_modes.shape[0],
              [lv.scale for lv in aam.levels], float(errs.mean()), fps)]
     for name, build_opts, fit_opts in variants:
-        model = aam if build_opts is None else build_aam(L, F, **build_opts)
+        model = (aam if build_opts is None else aam100 if build_opts == "aam100"
+                 else build_aam(L, F, **build_opts))
         e, f = _evaluate(model, clips, fitter=Fitter(model, **fit_opts))
         rows.append((name, model.n_shape, model.levels[-1].app_modes.shape[0],
                      [lv.scale for lv in model.levels], float(e.mean()), f))

@@ -19,3 +19,40 @@ def data_root() -> Path:
 @pytest.fixture(scope="session")
 def grid_s1(data_root) -> Path:
     return data_root / "grid_s1"
+
+
+# --- aam (issue 3): a small GRID s1 model and its tracks, built once per test session --------
+GRID_AAM_TRAIN_CLIPS = 40    # sparse labels of the first 40 training clips (~200 frames)
+GRID_TRACKS_TRAIN_CLIPS = 24  # tracked: the first 24 training clips ...
+GRID_TRACKS_HELDOUT_CLIPS = 6  # ... and the first 6 held-out clips
+
+
+@pytest.fixture(scope="session")
+def grid_corpus(grid_s1):
+    from facegraph.nodes.io.corpus import read_grid_corpus
+    return read_grid_corpus(grid_s1)
+
+
+@pytest.fixture(scope="session")
+def grid_aam(grid_corpus, tmp_path_factory):
+    """An AAM from the sparse labels of the first 40 GRID s1 training clips (split_clips),
+    saved to and loaded back from a session tmp folder."""
+    from facegraph.nodes.aam import AAM, build_from_corpus
+    from facegraph.nodes.common import split_clips
+    train, _ = split_clips(grid_corpus.names())
+    folder = tmp_path_factory.mktemp("grid_aam") / "model"
+    build_from_corpus(grid_corpus, train[:GRID_AAM_TRAIN_CLIPS]).save(folder)
+    return AAM.load(folder)
+
+
+@pytest.fixture(scope="session")
+def grid_tracks(grid_aam, grid_corpus, tmp_path_factory):
+    """``{clip: ClipTrack}``: grid_aam's tracks of every frame of the first 24 training clips
+    and the first 6 held-out clips (CorpusTracks codec round trip through a tmp folder)."""
+    from facegraph.nodes.aam import load_tracks, save_tracks, track_corpus
+    from facegraph.nodes.common import split_clips
+    train, held = split_clips(grid_corpus.names())
+    clips = train[:GRID_TRACKS_TRAIN_CLIPS] + held[:GRID_TRACKS_HELDOUT_CLIPS]
+    folder = tmp_path_factory.mktemp("grid_tracks") / "tracks"
+    save_tracks(track_corpus(grid_aam, grid_corpus, clips), folder)
+    return load_tracks(folder)

@@ -142,13 +142,24 @@ class ReferenceFrame:
 
 
 def triangle_affines(src, dst, triangles):
-    """Per-triangle affine maps (n_tri, 2, 3) taking ``src`` triangles onto ``dst`` triangles
-    (both (n, 2) or batches (..., n, 2))."""
+    """Per-triangle affine maps (..., n_tri, 2, 3) taking ``src`` triangles onto ``dst``
+    triangles (both (n, 2) or batches (..., n, 2)); closed form (2 x 2 inverses), since it runs
+    once per rendered frame."""
     s = np.asarray(src, dtype=np.float64)[..., triangles, :]  # (..., n_tri, 3, 2)
     d = np.asarray(dst, dtype=np.float64)[..., triangles, :]
-    S = np.concatenate([s, np.ones(s.shape[:-1] + (1,))], axis=-1)  # (..., n_tri, 3, 3)
-    # A @ [x, y, 1]^T = dst for the 3 corners: A = D^T S^-T
-    return np.swapaxes(np.linalg.solve(S, d), -1, -2)
+    e1, e2 = s[..., 1, :] - s[..., 0, :], s[..., 2, :] - s[..., 0, :]
+    f1, f2 = d[..., 1, :] - d[..., 0, :], d[..., 2, :] - d[..., 0, :]
+    det = e1[..., 0] * e2[..., 1] - e2[..., 0] * e1[..., 1]
+    det = np.where(np.abs(det) < 1e-9, np.inf, det)  # a flat triangle maps to its first corner
+    # inverse of the source edge matrix [e1 e2] (columns)
+    i00, i01 = e2[..., 1] / det, -e2[..., 0] / det
+    i10, i11 = -e1[..., 1] / det, e1[..., 0] / det
+    out = np.empty(s.shape[:-2] + (2, 3))
+    for r in range(2):  # linear part: [f1 f2] @ inv([e1 e2])
+        out[..., r, 0] = f1[..., r] * i00 + f2[..., r] * i10
+        out[..., r, 1] = f1[..., r] * i01 + f2[..., r] * i11
+    out[..., :, 2] = d[..., 0, :] - np.einsum("...ij,...j->...i", out[..., :, :2], s[..., 0, :])
+    return out
 
 
 def render_into(canvas, ref_image, ref_points, shape, triangles, alpha=1.0, feather=0):
