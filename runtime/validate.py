@@ -223,7 +223,9 @@ def check_graph(gdoc: GraphDoc, env):
     for comp in nx.strongly_connected_components(g):
         if len(comp) > 1 or any(g.has_edge(n, n) for n in comp):
             try:
-                cyc = [u for u, _ in nx.find_cycle(g.subgraph(comp))]
+                cyc = [u for u, _ in nx.find_cycle(g.subgraph(comp), source=min(comp))]
+                first = cyc.index(min(cyc))  # deterministic: start at the smallest id
+                cyc = cyc[first:] + cyc[:first]
             except nx.NetworkXNoCycle:  # pragma: no cover
                 cyc = sorted(comp)
             names = " -> ".join(cyc + [cyc[0]])
