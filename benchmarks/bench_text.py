@@ -42,7 +42,7 @@ def _alignment(root, names):
     return out, secs
 
 
-def evaluate(aam, tracks, alignment, heldout, *, k=5, context=1, smoothing=0.06, n_params=3):
+def evaluate(aam, tracks, alignment, heldout, *, k=12, context=1, smoothing=0.1, n_params=3):
     """Index every clip but ``heldout`` (the global split_clips held-out list); per held-out clip: Pearson r of the first ``n_params`` shape parameters, DTW cost per
     frame (sd-normalised), and the synthesis time. Returns dict of lists and the index."""
     import librosa
@@ -115,7 +115,7 @@ def run(quick=False):
     figs["unitsel_corr"] = {"value": float(np.nanmean(r)), "unit": "r",
                             "note": f"{len(r)} held-out clips, first 3 shape params "
                                     f"(per param {np.round(np.nanmean(r, 0), 2).tolist()}), "
-                                    "k=5 context=1 smoothing=0.06",
+                                    "k=12 context=1 smoothing=0.1 (defaults)",
                             "aim": ">= 0.75"}
     figs["unitsel_dtw"] = {"value": float(np.mean(res["dtw"])), "unit": "sd/frame",
                            "note": "DTW cost per path step, first 3 shape params / shape_sd"}

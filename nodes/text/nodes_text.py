@@ -151,7 +151,7 @@ class BuildUnits(Node):
     trajectories), Table 1 and viseme clusters."""
 
     type_name = "text.build_units"
-    version = "1"
+    version = "2"
     inputs = {
         "model": value("AAMModel", "the AAM the tracks belong to"),
         "tracks": value("CorpusTracks", "{clip: {params, converged, ...}}"),
@@ -198,7 +198,7 @@ class UnitSelect(Node):
     from the index back off to the most similar present phone (reported)."""
 
     type_name = "text.unit_select"
-    version = "1"
+    version = "2"
     inputs = {
         "phones": value("PhoneTrack", "target phones with times"),
         "units": value("UnitIndex", "text.build_units output"),
@@ -210,11 +210,11 @@ class UnitSelect(Node):
         "report": value("Json", "back-offs, frames"),
     }
     params = {
-        "k": Param(int, 5, range=(1, 50), doc="instances averaged per phone"),
+        "k": Param(int, 12, range=(1, 100), doc="instances averaged per phone"),
         "context": Param(int, 1, range=(0, 5), doc="context phones compared on each side"),
-        "smoothing": Param(float, 0.06, range=(0.0, 1.0),
+        "smoothing": Param(float, 0.1, range=(0.0, 1.0),
                            doc="cross-fade half-width across joins, s"),
-        "duration_weight": Param(float, 0.5, range=(0.0, None),
+        "duration_weight": Param(float, 0.2, range=(0.0, None),
                                  doc="weight of duration mismatch in the selection cost"),
         "piece_s": Param(float, 10.0, range=(0.5, None), doc="output chunk length, s"),
     }
