@@ -113,9 +113,11 @@ class Environment:
     plugins: list = field(default_factory=list)  # names loaded
     extra: list = field(default_factory=list)  # (name, module name, folder) of direct plugins
 
+    entry_points: bool = True  # whether the facegraph.plugins entry points were loaded
+
     def spec(self):
         """What another process (a Dask worker) needs to load the same plugins."""
-        return {"extra": list(self.extra)}
+        return {"extra": list(self.extra), "entry_points": self.entry_points}
 
 
 def _disabled():
@@ -142,7 +144,8 @@ def load_spec(spec) -> Environment:
             sys.path.insert(0, folder)
         extra.append((name, modname))
     known = {m for _, m in _env_plugins()}
-    return load_environment(extra_plugins=[e for e in extra if e[1] not in known])
+    return load_environment(extra_plugins=[e for e in extra if e[1] not in known],
+                            use_entry_points=(spec or {}).get("entry_points", True))
 
 
 def _strict():
@@ -163,7 +166,7 @@ def load_environment(extra_plugins=(), use_entry_points=True) -> Environment:
     pm.add_hookspecs(hookspecs)
     types = TypeRegistry()
     register_builtin_types(types)
-    env = Environment(types=types, nodes=NodeRegistry(types))
+    env = Environment(types=types, nodes=NodeRegistry(types), entry_points=use_entry_points)
     disabled = _disabled()
 
     candidates = []  # (name, distribution, loader)
