@@ -265,3 +265,19 @@ def test_graph_in_stream_scheduler(tmp_path):
     assert (info["width"], info["n_frames"], info["has_audio"]) == (720, 75, True)
     assert media.read_audio(tmp_path / "s.mp4").duration_s > 2.9
     assert media.read_image(tmp_path / "p.png").shape == (280, 800, 3)
+
+
+def test_write_video_keeps_sound_in_sync_when_first_frames_are_missing(tmp_path, video):
+    import av
+    late = video["frames"][slice(10, 75)]  # a live stream that lost its first 10 frames
+    out = run_node(WriteVideo, {"path": str(tmp_path / "late.mp4")},
+                   {"frames": late, "audio": video["audio"]})
+    with av.open(out["path"]) as c:
+        v, a = c.streams.video[0], c.streams.audio[0]
+        start_v = float(v.start_time * v.time_base)
+        start_a = float(a.start_time * a.time_base)
+    assert start_v - start_a == pytest.approx(0.4, abs=0.03)  # the picture starts at 0.4 s
+    silent = run_node(WriteVideo, {"path": str(tmp_path / "silent.mp4")}, {"frames": late})
+    with av.open(silent["path"]) as c:  # without sound, the file starts at the first frame
+        v = c.streams.video[0]
+        assert float(v.start_time * v.time_base) == pytest.approx(0, abs=0.03)

@@ -48,7 +48,10 @@ class WriteVideo(Node):
             return {}
         if self.writer is None:
             fps = self.p["fps"] or c.meta.get("fps") or 25.0
+            # with sound, stream time 0 is the sound's start: frames dropped at the start of
+            # a live stream leave a gap instead of pulling the picture ahead of the sound
             self.writer = W.Mp4Writer(out_path(self, "path"), float(fps), self.audio,
+                                      t0_us=0 if self.audio is not None else None,
                                       crf=self.p["crf"], preset=self.p["preset"])
         self.writer.write(c.data, c.t_us)
         return {}

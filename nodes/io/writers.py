@@ -72,6 +72,10 @@ class Mp4Writer:
         when it is longer than the video).
     audio_sr, audio_channels : int or None
         For audio that arrives in pieces through :meth:`write_audio` instead (streaming).
+    t0_us : int or None
+        The stream time that becomes file time 0 when frames come with timestamps; ``None``:
+        the first frame's. Give 0 when the audio starts at stream time 0, so a stream whose
+        first packets were dropped keeps its sound in sync (the file then starts late).
     crf : int in [0, 51]
         x264 quality (lower is better; 18 is visually lossless for most content).
     preset : str
@@ -89,7 +93,7 @@ class Mp4Writer:
     """
 
     def __init__(self, path, fps=25.0, audio=None, *, audio_sr=None, audio_channels=None,
-                 crf=18, preset="veryfast"):
+                 t0_us=None, crf=18, preset="veryfast"):
         given = fps
         try:
             fps = float(fps)
@@ -116,7 +120,7 @@ class Mp4Writer:
         self._tmp = None
         self._size = None        # (H, W) of the frames given
         self._last_pts = -1
-        self._t0 = None
+        self._t0 = None if t0_us is None else int(t0_us)
         self._audio_pts = 0      # samples sent to the encoder
         self.n_frames = 0
 
