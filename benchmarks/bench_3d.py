@@ -16,7 +16,9 @@ import warnings
 
 import numpy as np
 
-FIGURES = ["nrsfm_rel_error", "nrsfm_error_table", "nrsfm_rel_error_rot10_none",
+FIGURES = ["nrsfm_rel_error", "nrsfm_error_table", "nrsfm_rel_error_dai",
+           "nrsfm_rel_error_big_deformation_rigid", "nrsfm_rel_error_big_deformation_dai",
+           "nrsfm_rel_error_rot10_none",
            "nrsfm_rel_error_rot10_regularise", "rbf_fit_ms", "render3d_fps",
            "render3d_pipeline_fps"]
 
@@ -26,10 +28,11 @@ def _nrsfm(quick):
 
     seeds = [0] if quick else [0, 1, 2]
 
-    def err(K, noise, rot=30.0, prior="none", **kw):
+    def err(K, noise, rot=30.0, prior="none", synth=None, **kw):
         out = []
         for s in seeds:
-            g = make_synthetic(200, K, noise=noise, max_rotation_deg=rot, seed=s)
+            g = make_synthetic(200, K, noise=noise, max_rotation_deg=rot, seed=s,
+                               **(synth or {}))
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore", NRSfMWarning)
                 m = NRSfM(n_modes=K, prior=prior, **kw).fit(g["x2d"])
@@ -49,6 +52,17 @@ def _nrsfm(quick):
             table.append(f"K={K} noise={noise:.0%}: {err(K, noise):.4f}")
     figs["nrsfm_error_table"] = {"value": len(table), "unit": "cells",
                                  "note": "; ".join(table)}
+    figs["nrsfm_rel_error_dai"] = {
+        "value": err(5, 0.02, init="dai"), "unit": "ratio",
+        "note": "as nrsfm_rel_error, started from Dai, Li & He's rotations"}
+    big = {"deformation": 0.3}
+    figs["nrsfm_rel_error_big_deformation_rigid"] = {
+        "value": err(3, 0.02, synth=big), "unit": "ratio",
+        "note": "3 modes, deformation sd 30% of the radius (3x the default), rigid start "
+                "(falls back when the rigid upgrade degenerates)"}
+    figs["nrsfm_rel_error_big_deformation_dai"] = {
+        "value": err(3, 0.02, synth=big, init="dai"), "unit": "ratio",
+        "note": "the same, started from Dai, Li & He's rotations"}
     figs["nrsfm_rel_error_rot10_none"] = {
         "value": err(5, 0.02, rot=10.0, min_rotation_deg=0.0), "unit": "ratio",
         "note": "as above but only +-10 deg of head rotation, prior-free"}

@@ -128,3 +128,16 @@ def test_real_grid_labels():
     assert 0.3 < d / w < 1.2, (w, h, d)
     nose, ear = b.mean_[30, 2], b.mean_[0, 2]  # nose tip in front of the jaw's end
     assert nose > ear
+
+
+def test_dai_rotations_where_the_rigid_start_fails():
+    """Large deformations make the rigid metric upgrade degenerate (the rigid start falls back);
+    Dai, Li & He's rotations from the rank-3K factorisation recover the shapes."""
+    g = make_synthetic(120, 3, noise=0.02, deformation=0.3, seed=1)
+    with pytest.warns(NRSfMWarning, match="rigid metric upgrade is degenerate"):
+        NRSfM(n_modes=3).fit(g["x2d"])
+    m = _fit(g, n_modes=3, init="dai")
+    assert m.info_["init"] == "Dai, Li & He rotations"
+    assert nrsfm_error(m, g) < 0.05
+    with pytest.raises(InputError, match="init must be one of"):
+        NRSfM(init="xiao").fit(g["x2d"])

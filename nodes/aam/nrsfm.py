@@ -27,9 +27,13 @@ Method (:class:`NRSfM`), prior-free by default:
    head rotation to see depth, takes the depth from the generic mesh: the 3D mean is the mean
    2D shape with the generic face's depth, the modes are the in-plane (2D) deformation modes.
 
-This is not Xiao, Chai & Kanade's closed form nor Dai, Li & He's trace-norm method; it is the
-alternating family, which is simple, fast (one 2T x 3(K+1) solve per sweep) and needs no
-convex solver. Its accuracy on synthetic ground truth is measured in ``benchmarks/bench_3d.py``.
+``init="dai"`` starts step 2 from Dai, Li & He's (2012) prior-free rotation recovery instead
+of the rigid factorisation (:func:`dai_rotations`: the rank-3 PSD corrective matrix of the
+rank-3K factorisation, found by alternating projections rather than their trace-norm SDP).
+It matters when deformations are large enough to make the rigid metric upgrade degenerate.
+Shapes are then refined by the alternation above, not by Dai's nuclear-norm shape step, and
+Xiao, Chai & Kanade's closed form (basis constraints) is not implemented. Accuracy on
+synthetic ground truth is measured in ``benchmarks/bench_3d.py``.
 """
 
 from __future__ import annotations
@@ -44,6 +48,7 @@ from facegraph.runtime import InputError
 from .dense import apply_similarity, load_face_mesh, procrustes_error, similarity_fit
 
 PRIORS = ("none", "regularise", "rigid")
+INITS = ("rigid", "dai")
 
 
 class NRSfMWarning(UserWarning):
@@ -122,6 +127,63 @@ def rigid_factorisation(W):
     return _complete(R2), scales, shape, ok
 
 
+def _sym_coefficients(u, v):
+    """Rows c with ``c @ q = u_t^T Q v_t`` for each t, q the upper triangle of symmetric Q.
+    u, v (T, r) -> (T, r (r + 1) / 2)."""
+    r = u.shape[1]
+    iu = np.triu_indices(r)
+    outer = u[:, :, None] * v[:, None, :]
+    c = (outer + outer.transpose(0, 2, 1))[:, iu[0], iu[1]]
+    c[:, iu[0] == iu[1]] /= 2
+    return c
+
+
+def dai_rotations(W, n_bases, *, n_iter=300):
+    """Per-frame rotations from the rank-3K factorisation alone (Dai, Li & He 2012).
+
+    The first column triple g (3K x 3) of the corrective matrix satisfies the orthonormality
+    constraints of every frame through Q = g g^T (PSD, rank 3). Dai et al. find Q by a
+    trace-norm SDP; here (no convex solver in the dependencies) by alternating projections
+    between the affine set of the linear constraints (with a scale normalisation) and the
+    rank-3 PSD matrices, started from the least-norm solution.
+
+    Parameters
+    ----------
+    W : np.ndarray [shape=(T, P, 2)]
+        Centred 2D shapes.
+    n_bases : int
+        K: rank 3K of the measurement matrix (mean + modes).
+
+    Returns
+    -------
+    rotations : (T, 3, 3), scales : (T,), residual : float (constraint residual)
+    """
+    T, P, _ = W.shape
+    r = 3 * n_bases
+    Wm = W.transpose(0, 2, 1).reshape(2 * T, P)
+    U, S, _ = np.linalg.svd(Wm, full_matrices=False)
+    Mh = U[:, :r] * np.sqrt(S[:r])
+    a, b = Mh[0::2], Mh[1::2]
+    caa, cbb = _sym_coefficients(a, a), _sym_coefficients(b, b)
+    C = np.vstack([caa - cbb, _sym_coefficients(a, b), ((caa + cbb) / 2).mean(0)])
+    d = np.zeros(len(C))
+    d[-1] = 1.0
+    Cp = np.linalg.pinv(C)
+    iu = np.triu_indices(r)
+    q = Cp @ d
+    for _ in range(n_iter):
+        q = q - Cp @ (C @ q - d)                       # onto {C q = d}
+        Q = np.zeros((r, r))
+        Q[iu] = q
+        Q = Q + Q.T - np.diag(np.diag(Q))
+        w, V = np.linalg.eigh(Q)                       # onto rank-3 PSD
+        w3 = np.clip(w[-3:], 0, None)
+        q = ((V[:, -3:] * w3) @ V[:, -3:].T)[iu]
+    g = V[:, -3:] * np.sqrt(w3)
+    scales, R2 = _polar_rows((Mh @ g).reshape(T, 2, 3))
+    return _complete(R2), scales, float(np.linalg.norm(C @ q - d))
+
+
 def _poses(shapes, W):
     """Per-frame scaled-orthographic poses: affine least squares ``W_t ~ S_t M_t^T``, projected
     onto scaled orthonormal rows. shapes (T, P, 3), W (T, P, 2) -> rotations (T, 3, 3), scales."""
@@ -147,6 +209,9 @@ class NRSfM:
     prior_shape : np.ndarray [shape=(P, 3)] or None
         The generic 3D face at the landmarks (x, y down, z to the camera); default: the
         generic mesh's mapped vertices (:func:`facegraph.nodes.aam.dense.load_face_mesh`).
+    init : {"rigid", "dai"}
+        Starting rotations: the rigid factorisation, or :func:`dai_rotations` (Dai, Li & He's
+        prior-free rotation recovery from the rank-3K factorisation).
     n_iter : int
         Alternation sweeps of the last stage (earlier stages, one per added mode, run at most
         15).
@@ -174,8 +239,10 @@ class NRSfM:
     """
 
     def __init__(self, n_modes=5, *, prior="none", prior_weight=0.005, prior_shape=None,
-                 n_iter=60, tol=1e-4, min_frames=None, min_rotation_deg=5.0, ridge=1e-6):
+                 init="rigid", n_iter=60, tol=1e-4, min_frames=None, min_rotation_deg=5.0,
+                 ridge=1e-6):
         self.n_modes = n_modes
+        self.init = init
         self.prior = prior
         self.prior_weight = prior_weight
         self.prior_shape = prior_shape
@@ -187,6 +254,8 @@ class NRSfM:
 
     # ---------------------------------------------------------------------------------------
     def _validate(self, X):
+        if self.init not in INITS:
+            raise InputError(f"NRSfM: init must be one of {INITS}, got {self.init!r}")
         if self.prior not in PRIORS:
             raise InputError(f"NRSfM: prior must be one of {PRIORS}, got {self.prior!r}")
         if not (isinstance(self.n_modes, (int, np.integer)) and self.n_modes >= 0):
@@ -230,6 +299,7 @@ class NRSfM:
         self.translations_ = X.mean(1)
         W = X - self.translations_[:, None]
         self.fallback_ = None
+        self.init_ = None
         min_frames = self.min_frames or max(10, 3 * (K + 1))
         reason = None
         if self.prior == "rigid":
@@ -237,7 +307,17 @@ class NRSfM:
         elif T < min_frames:
             reason = f"too few frames ({T} < {min_frames}) to recover 3D"
         else:
-            rots, scales, shape, ok = rigid_factorisation(W)
+            self.init_ = "rigid factorisation"
+            if self.init == "dai" and K > 0:
+                rots, scales, _ = dai_rotations(W, K + 1)
+                # the rigid shape that best explains the images under these poses
+                Rs = (scales[:, None, None] * rots[:, :2, :]).reshape(2 * T, 3)
+                shape = np.linalg.lstsq(Rs, W.transpose(0, 2, 1).reshape(2 * T, P),
+                                        rcond=None)[0].T
+                ok = True
+                self.init_ = "Dai, Li & He rotations"
+            else:
+                rots, scales, shape, ok = rigid_factorisation(W)
             spread = float(np.percentile(rotation_spread_deg(rots), 90)) if ok else 0.0
             if not ok:
                 reason = ("too little head rotation: the rigid metric upgrade is degenerate "
@@ -245,7 +325,6 @@ class NRSfM:
             elif spread < self.min_rotation_deg:
                 reason = (f"too little head rotation (90th percentile {spread:.1f} deg < "
                           f"min_rotation_deg {self.min_rotation_deg})")
-        self.init_ = "rigid factorisation"
         if reason is not None and self.prior == "regularise" and T >= min_frames:
             # The generic face supplies the depth the rotations cannot: start from it.
             rots, scales, shape = self._init_from_prior(W, prior)
