@@ -179,7 +179,8 @@ class BatchScheduler:
                       if port.kind == "value" and p in out}
             streams = {p: out[p] for p, port in spec.cls.outputs.items()
                        if port.kind == "stream" and p in out}
-            if self.use_cache:
+            # stream-only nodes that feed others have nothing worth storing
+            if self.use_cache and (values or graph.nx.out_degree(nid) == 0):
                 why = self.cache.save(sigs[nid], spec, values, seconds)
                 if why:
                     self.events.emit("warning", node=nid, message=f"not cached: {why}")

@@ -8,6 +8,7 @@
     facegraph schema
     facegraph dot GRAPH [--set k=v ...]
     facegraph plugins [--json]
+    facegraph cache [--clear]
 
 Exit codes: 0 success; 1 a graph with problems, a failing node or item; 2 bad input (a graph
 file that cannot be read or parsed, a bad option); 130 interrupted (Ctrl-C). Errors print one
@@ -33,6 +34,8 @@ def _env():
 
 def _load(args, env):
     from .graphfile import load_graph_doc
+    if getattr(args, "data", None):  # node code asking paths.data_root() (and Dask workers) see it
+        os.environ["FACEGRAPH_DATA"] = os.path.abspath(os.path.expanduser(args.data))
     return load_graph_doc(args.graph, sets=args.set or [], data=getattr(args, "data", None),
                           migrations=env.migrations)
 
@@ -203,6 +206,25 @@ def cmd_plugins(args):
     return 0
 
 
+def cmd_cache(args):
+    from .paths import cache_root
+    root = cache_root(args.cache)
+    entries, size = 0, 0
+    if root.is_dir():
+        for manifest in root.glob("??/*/manifest.json"):
+            entries += 1
+        for f in root.rglob("*"):
+            if f.is_file():
+                size += f.stat().st_size
+    if args.clear:
+        import shutil
+        shutil.rmtree(root, ignore_errors=True)
+        print(f"cleared {root} ({entries} entries, {size / 2**20:.1f} MiB)")
+    else:
+        print(f"{root}: {entries} entries, {size / 2**20:.1f} MiB")
+    return 0
+
+
 def build_parser():
     ap = argparse.ArgumentParser(prog="facegraph", description="Run and inspect facegraph graphs.")
     sub = ap.add_subparsers(dest="command", required=True)
@@ -248,6 +270,12 @@ def build_parser():
     p = sub.add_parser("dot", help="print the graph as Graphviz DOT")
     graph_args(p)
     p.set_defaults(fn=cmd_dot)
+
+    p = sub.add_parser("cache", help="show (or --clear) the on-disk cache")
+    p.add_argument("--cache", metavar="DIR", help="cache folder (default $FACEGRAPH_CACHE or "
+                                                  ".facegraph_cache)")
+    p.add_argument("--clear", action="store_true", help="delete every cached value")
+    p.set_defaults(fn=cmd_cache)
 
     p = sub.add_parser("plugins", help="list loaded plugins and plugin problems")
     p.add_argument("--json", action="store_true")

@@ -150,6 +150,10 @@ def test_run_validate_and_cache_through_the_cli(cli, tmp_path):
     assert json.loads(out)["executed"] == ["src", "sum", "w"]
     rc, out, _ = cli("dot", p)
     assert rc == 0 and '"sum" -> "w"' in out
+    rc, out, _ = cli("cache")
+    assert rc == 0 and "2 entries" in out  # sum and w (n=5); a stream-only node stores nothing
+    rc, out, _ = cli("cache", "--clear")
+    assert rc == 0 and not (tmp_path / "cache").exists()
 
 
 def test_cli_bad_input_exit_codes_and_no_tracebacks(cli, tmp_path):
