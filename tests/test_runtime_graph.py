@@ -213,3 +213,25 @@ def test_dot_output(tmp_path, env):
     dot = g.to_dot()
     assert dot.startswith('digraph "chain"') and '"src" -> "scale" [label="x -> x"]' in dot
     assert "factor=3.0" in dot
+
+
+def test_hook_facegraph_migrations_renames_an_old_node_type(tmp_path):
+    from facegraph.runtime import hookimpl
+
+    class Renamer:
+        @hookimpl
+        def facegraph_migrations(self, migrations):
+            def rename(doc):  # runs after the runtime's own 0 -> 1 step
+                for node in doc["nodes"].values():
+                    if node.get("type") == "test.multiply":
+                        node["type"] = "test.scale"
+                return doc
+            migrations[(0, "renamer")] = rename
+
+    env = load_environment(extra_plugins=[("testnodes", runtime_testnodes),
+                                          ("renamer", Renamer())], use_entry_points=False)
+    assert (0, "renamer") in env.migrations
+    v0 = {"facegraph": 0, "nodes": [{"id": "src", "type": "test.counter"},
+                                    {"id": "m", "type": "test.multiply", "inputs": {"x": "src.x"}}]}
+    g = build_graph(load_graph_doc(write(tmp_path, v0), migrations=env.migrations), env)
+    assert g.nodes["m"].type == "test.scale"
