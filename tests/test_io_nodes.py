@@ -281,3 +281,18 @@ def test_write_video_keeps_sound_in_sync_when_first_frames_are_missing(tmp_path,
     with av.open(silent["path"]) as c:  # without sound, the file starts at the first frame
         v = c.streams.video[0]
         assert float(v.start_time * v.time_base) == pytest.approx(0, abs=0.03)
+
+
+def test_read_video_aligns_sound_to_a_late_picture(tmp_path, video):
+    """A file whose picture starts 0.4 s after its sound reads back in sync."""
+    late = video["frames"][slice(10, 75)]
+    path = run_node(WriteVideo, {"path": str(tmp_path / "late.mp4")},
+                    {"frames": late, "audio": video["audio"]})["path"]
+    back = run_node(ReadVideo, {"path": path})
+    assert len(back["frames"]) == 65 and back["frames"].t_us[0] == 0
+    got, want = back["audio"].mono(), video["audio"].mono()[int(0.4 * 44100):]
+    n = min(len(got), len(want)) - 2000
+    lag = max(range(-800, 800, 4), key=lambda k: np.dot(want[1000:1000 + n],
+                                                        got[1000 + k:1000 + k + n]))
+    corr = np.corrcoef(want[1000:1000 + n], got[1000 + lag:1000 + lag + n])[0, 1]
+    assert abs(lag) < 100 and corr > 0.9  # the same sound, within 2.3 ms

@@ -186,26 +186,37 @@ def iter_video_frames(path, start=0, stop=None, fps=None, warn=None):
         container.close()
 
 
+def _start_s(stream):
+    if stream.start_time is None or stream.time_base is None:
+        return 0.0
+    return float(stream.start_time * stream.time_base)
+
+
 def video_info(path, fps=None):
-    """``{"fps", "width", "height", "has_audio", "n_frames"}`` of a video file or image folder.
+    """``{"fps", "width", "height", "has_audio", "n_frames", "video_start_s",
+    "audio_start_s"}`` of a video file or image folder.
 
     ``n_frames`` is the count the container declares (0 when it declares none, as MPEG
-    program streams do); for an image folder, the number of images.
+    program streams do); for an image folder, the number of images. The start times (seconds
+    of file time; ``audio_start_s`` is ``None`` without audio) tell where the first frame sits
+    against the sound.
     """
     path = Path(path)
     if path.is_dir():
         files = image_files(path)
         h, w = read_image(files[0]).shape[:2]
         return {"fps": float(fps or 25.0), "width": w, "height": h, "has_audio": False,
-                "n_frames": len(files)}
+                "n_frames": len(files), "video_start_s": 0.0, "audio_start_s": None}
     container = _open(path)
     try:
         if not container.streams.video:
             raise InputError(f"{path}: has no video stream")
         s = container.streams.video[0]
+        a = container.streams.audio[0] if container.streams.audio else None
         return {"fps": float(s.average_rate or s.guessed_rate or 25),
                 "width": s.codec_context.width, "height": s.codec_context.height,
-                "has_audio": bool(container.streams.audio), "n_frames": int(s.frames or 0)}
+                "has_audio": a is not None, "n_frames": int(s.frames or 0),
+                "video_start_s": _start_s(s), "audio_start_s": _start_s(a) if a else None}
     finally:
         container.close()
 

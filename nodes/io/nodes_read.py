@@ -25,7 +25,8 @@ from .writers import read_track
 class ReadVideo(Node):
     """Decode a video file (GRID .mpg, MP4, anything FFmpeg reads) or a folder of images into a
     stream of RGB frames, and its sound into an Audio value. Timestamps start at 0 at the first
-    frame read; the audio is cut to start at that frame too, so both stay in sync."""
+    frame read; the audio is cut (or led with silence) to start at that frame too, so both stay
+    in sync."""
 
     type_name = "io.read_video"
     version = "1"
@@ -58,9 +59,14 @@ class ReadVideo(Node):
         self.audio = None
         if self.p["audio"] and info["has_audio"]:
             w = media.read_audio(self.path)
-            a = int(round(start / self.fps * w.sr))
-            b = None if stop is None else int(round(stop / self.fps * w.sr))
-            self.audio = Waveform(w.samples[a:b], w.sr, w.source)
+            # sample 0 of the output is the first frame read (streams may start apart)
+            lead = info["video_start_s"] - info["audio_start_s"]
+            a = int(round((lead + start / self.fps) * w.sr))
+            b = None if stop is None else int(round((lead + stop / self.fps) * w.sr))
+            samples = w.samples[max(a, 0):b]
+            if a < 0:  # the sound starts after the picture: silence until it does
+                samples = np.concatenate([np.zeros((-a, samples.shape[1]), np.float32), samples])
+            self.audio = Waveform(samples, w.sr, w.source)
 
     def generate(self):
         pacer = Pacer() if self.paced() else None
