@@ -65,7 +65,7 @@ def _nrsfm(quick):
         "note": "the same, started from Dai, Li & He's rotations"}
     figs["nrsfm_rel_error_rot10_none"] = {
         "value": err(5, 0.02, rot=10.0, min_rotation_deg=0.0), "unit": "ratio",
-        "note": "as above but only +-10 deg of head rotation, prior-free"}
+        "note": "5 modes, 2% noise, only +-10 deg of head rotation, prior-free"}
     figs["nrsfm_rel_error_rot10_regularise"] = {
         "value": err(5, 0.02, rot=10.0, prior="regularise"), "unit": "ratio",
         "note": "+-10 deg, generic-face prior (note: the synthetic truth is built on the same "

@@ -19,7 +19,7 @@ from facegraph.runtime import InputError, Node, Param, Port, value
 from facegraph.runtime.paths import resolve_input_path
 
 from .dense import DenseAAM, load_face_mesh
-from .nrsfm import PRIORS, NRSfM, NRSfMWarning
+from .nrsfm import INITS, PRIORS, NRSfM, NRSfMWarning
 
 
 def _even(n, k):
@@ -108,6 +108,8 @@ class NRSfMNode(Node):
                        "(pull the mean towards it), rigid (take its depth)"),
         "prior_weight": Param(float, 0.005, range=(0.0, None), doc="weight of the prior, "
                               "relative to the data term"),
+        "init": Param(str, "rigid", choices=INITS, doc="starting rotations: rigid "
+                      "factorisation, or dai (Dai, Li & He; for large deformations)"),
         "clips": Param(str, "train", choices=("train", "all"), doc="clips of tracks/corpus used"),
         "max_frames": Param(int, 300, range=(10, None), doc="shapes used at most (evenly "
                             "spread); more frames cost time, not accuracy"),
@@ -140,7 +142,7 @@ class NRSfMNode(Node):
         X = self._shapes()
         X = X[_even(len(X), self.p["max_frames"])]
         model = NRSfM(n_modes=self.p["n_modes"], prior=self.p["prior"],
-                      prior_weight=self.p["prior_weight"],
+                      prior_weight=self.p["prior_weight"], init=self.p["init"],
                       prior_shape=load_face_mesh(self.ctx.data_root or None,
                                                  n_landmarks=X.shape[1]).landmarks,
                       min_rotation_deg=self.p["min_rotation_deg"])
