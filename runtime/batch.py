@@ -9,8 +9,9 @@
    load, and **skipped** otherwise; so a fully cached graph executes nothing;
 3. the nodes to run execute in dependency order on a thread pool (independent branches in
    parallel: numpy, OpenCV and PyAV release the GIL), each exactly as
-   :func:`facegraph.runtime.node.run_node` runs it (same context padding), and their value
-   outputs are stored in the cache.
+   :func:`facegraph.runtime.node.run_node` runs it (same context padding; a ``paced`` parameter
+   is switched off: batch mode never waits for the wall clock), and their value outputs are
+   stored in the cache.
 """
 
 from __future__ import annotations
@@ -72,6 +73,15 @@ class RunResult:
         return _jsonable({"graph": self.graph.name, "executed": self.executed,
                           "cached": self.cached, "seconds": self.seconds, "outputs": sinks,
                           "stats": self.stats})
+
+
+def unpaced(spec):
+    """A node's parameters for a batch run: ``paced`` (real-time release) is off, since batch
+    mode processes whole recordings as fast as it can. ``paced`` never changes a node's results,
+    so it is not part of cache signatures either."""
+    if spec.params.get("paced") and "paced" in spec.cls.params:
+        return {**spec.params, "paced": False}
+    return spec.params
 
 
 def _wrap_error(spec, exc, t_us=None):
@@ -171,7 +181,7 @@ class BatchScheduler:
             self.events.emit("node_start", node=nid, type=spec.type)
             t0 = time.perf_counter()
             try:
-                out = run_node(spec.cls, spec.params, inputs, self.context(spec, graph))
+                out = run_node(spec.cls, unpaced(spec), inputs, self.context(spec, graph))
             except Exception as exc:
                 raise _wrap_error(spec, exc) from exc
             seconds = time.perf_counter() - t0

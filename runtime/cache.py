@@ -1,6 +1,7 @@
 """The batch scheduler's on-disk cache of value outputs, keyed by node signature.
 
-A node's **signature** is a SHA-256 over its type and version, its parameters, the contents of
+A node's **signature** is a SHA-256 over its type and version, its parameters (except ``paced``,
+which only changes when packets are released), the contents of
 its input files (``Param("path")``: the bytes of a file; for a folder, the names, sizes and
 modification times of everything under it) and, for each input, the producer's signature and
 port. Change one parameter and only that node and what depends on it get new signatures.
@@ -83,7 +84,7 @@ def signatures(graph, salt=""):
     sigs = {}
     for nid in graph.order():
         spec = graph.nodes[nid]
-        params = dict(spec.params)
+        params = {k: v for k, v in spec.params.items() if k != "paced"}  # timing only
         for name, path in spec.input_paths.items():
             params[name] = {"name": Path(path).name, "digest": path_digest(path)}
         body = {

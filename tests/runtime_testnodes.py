@@ -49,11 +49,14 @@ class WithValue(Node):
 
     type_name = "test.withvalue"
     outputs = {"x": Port("Array"), "n": value("Number")}
-    params = {"n": Param(int, 4, range=(1, None))}
+    params = {"n": Param(int, 4, range=(1, None)),
+              "paced": Param(bool, False, doc="sleep 40 ms per packet, as a file replay does")}
 
     def generate(self):
         _count(self.type_name)
         for i in range(self.p["n"]):
+            if self.p["paced"]:
+                time.sleep(0.04)
             yield {"x": Chunk(np.array([[float(i)]]), [i * 40000])}
 
     def finish(self):

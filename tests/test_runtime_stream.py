@@ -197,3 +197,18 @@ def test_source_with_stream_and_value_runs_in_both_phases(env, tmp_path):
     assert res.values[("col", "data")]["x"].ravel().tolist() == [4.0, 5.0, 6.0, 7.0]
     b = BatchScheduler(env, use_cache=False).run(g)
     np.testing.assert_array_equal(b.values[("col", "data")]["x"], res.values[("col", "data")]["x"])
+
+
+def test_paced_source_in_both_phases_replays_once(env, tmp_path):
+    from facegraph.runtime.cache import signatures
+    nodes = {"av": {"type": "test.withvalue", "params": {"n": 25, "paced": True}},
+             "off": {"type": "test.offset", "in": {"x": "av.x", "offset": "av.n"}},
+             "col": {"type": "test.collect", "in": {"x": "off.y"}}}
+    g = graph(env, nodes)
+    unpaced = graph(env, {**nodes, "av": {"type": "test.withvalue", "params": {"n": 25}}})
+    assert signatures(g) == signatures(unpaced)  # paced is timing, not part of the result
+    t0 = time.perf_counter()
+    res, _ = stream(env, g, tmp_path, use_cache=False)
+    wall = time.perf_counter() - t0
+    assert res.values[("col", "data")]["x"].shape == (25, 1)
+    assert wall < 1.7  # the value phase ran unpaced; only the live phase took real time (1 s)
