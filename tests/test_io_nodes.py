@@ -67,11 +67,16 @@ def test_read_video_without_audio(data_root):
 
 
 def test_paced_replay_takes_real_time():
+    from facegraph.runtime import RunContext
     t0 = time.monotonic()
-    out = run_node(ReadVideo, {"path": VIDEO, "paced": True, "stop": 10, "audio": False})
+    out = run_node(ReadVideo, {"path": VIDEO, "paced": True, "stop": 10, "audio": False},
+                   ctx=RunContext(mode="stream"))
     took = time.monotonic() - t0
     assert len(out["frames"]) == 10
     assert took >= 0.36 - 0.01  # frame 9 is released 9 x 40 ms after frame 0
+    t0 = time.monotonic()  # in batch mode pacing is moot: one chunk either way
+    run_node(ReadVideo, {"path": VIDEO, "paced": True, "stop": 10, "audio": False})
+    assert time.monotonic() - t0 < took
 
 
 def test_read_video_truncated_names_file(tmp_path, grid_s1):

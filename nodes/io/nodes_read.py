@@ -2,7 +2,10 @@
 
 Sources yield one packet (a length-1 chunk) per frame; the batch scheduler concatenates them
 into one chunk, the streaming scheduler passes them on as they come. A paced source sleeps
-until each frame's time (wall clock from the first packet), so a file replays in real time.
+until each frame's time (wall clock from the first packet), so a file replays in real time;
+only when streaming (``ctx.mode == "stream"``): in batch mode the whole stream becomes one
+chunk anyway, and the streaming scheduler's value phase runs sources in batch mode (a paced
+video reader feeding its audio value would otherwise sleep through the clip first).
 """
 
 from __future__ import annotations
@@ -69,7 +72,7 @@ class ReadVideo(Node):
             self.audio = Waveform(samples, w.sr, w.source)
 
     def generate(self):
-        pacer = Pacer() if self.paced() else None
+        pacer = Pacer() if self.paced() and self.ctx.mode == "stream" else None
         t_first = None
         for t, rgb in media.iter_video_frames(self.path, self.p["start"], self.p["stop"],
                                               fps=self.fps, warn=warner(self)):
@@ -196,7 +199,7 @@ class ReadTrack(Node):
             self.meta["frame_size"] = tuple(int(v) for v in self.track["frame_size"])
 
     def generate(self):
-        pacer = Pacer() if self.paced() else None
+        pacer = Pacer() if self.paced() and self.ctx.mode == "stream" else None
         t = self.track["timestamps_us"]
         ports = [k for k in self.outputs if k in self.track]
         for k in range(len(t)):
