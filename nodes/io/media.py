@@ -9,8 +9,9 @@ here look at the flags FFmpeg sets on what it read (``packet.is_corrupt``, ``fra
 no log parsing) and
 
 - raise :class:`InputError` when the **last** frame is damaged (a file cut short ends in a
-  partial frame: every truncation point we tried on GRID clips, 40 of them, shows this), or when
-  more than ``max(2, 1%)`` of the frames so far are damaged (a corrupt file);
+  partial frame: of 40 cuts of a GRID clip between 2% and 99.5% of its length, 39 show this;
+  the 40th cut only trailing data and all 75 frames decode whole), or when more than
+  ``max(2, 1%)`` of the frames so far are damaged (a corrupt file);
 - otherwise report each damaged frame through ``warn`` (GRID s1 ``sgib8n`` has one damaged
   frame, 46, and is still usable).
 
@@ -35,13 +36,8 @@ from facegraph.runtime import InputError
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
 
 
-def _av():
-    import av
-    return av
-
-
 def _open(path):
-    av = _av()
+    import av
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file")
@@ -268,7 +264,7 @@ def read_audio(path, sr=None, mono=False):
     Waveform
         ``samples`` float32 (n, channels) in [-1, 1], channels 1 or 2.
     """
-    av = _av()
+    import av
     if sr is not None and (not isinstance(sr, (int, np.integer)) or sr <= 0):
         raise InputError(f"{path}: sr must be a positive integer, got {sr!r}")
     container = _open(path)
