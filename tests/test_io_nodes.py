@@ -118,6 +118,12 @@ def test_read_landmarks(labels, tmp_path, grid_s1):
         run_node(ReadLandmarks, {"path": str(tmp_path)})
 
 
+def test_read_landmarks_of_named_files(data_root):
+    out = run_node(ReadLandmarks, {"path": str(data_root / "faces68")})  # einstein.pts, ...
+    assert out["landmarks"].data.shape == (3, 68, 2)
+    np.testing.assert_array_equal(out["frame_index"], [0, 1, 2])  # sorted order, not numbers
+
+
 def test_camera_without_camera_is_a_clear_error():
     import cv2
     index = 63  # no machine running these tests has 64 cameras
