@@ -62,6 +62,7 @@ def test_subsets(grid_s1, corpus):
     assert tr.names() == train and len(tr.clips) == 270
     assert not set(held.names()) & set(tr.names())
     assert read_grid_corpus(grid_s1, count=5).names() == corpus.names()[:5]
+    assert read_grid_corpus("data:grid_s1", count=5).names() == corpus.names()[:5]
     assert read_grid_corpus(grid_s1, split="heldout", count=2).names() == heldout[:2]
     some = read_grid_corpus(grid_s1, clips=["swai1s", "bbaf2n"])
     assert some.names() == ["bbaf2n", "swai1s"]

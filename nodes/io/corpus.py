@@ -21,6 +21,7 @@ from facegraph.nodes.common import Clip, Corpus, split_clips
 from facegraph.nodes.io.media import video_info
 from facegraph.nodes.io.pts import read_pts
 from facegraph.runtime import InputError
+from facegraph.runtime.paths import resolve_input_path
 
 ALIGN_UNITS_PER_S = 25000.0  # GRID .align times: 1000 units = one 40 ms video frame
 SILENCE = ("sil", "sp")
@@ -145,7 +146,7 @@ def read_grid_corpus(root, clips=None, count=None, split=None):
     ----------
     root : str or Path
         The corpus folder (holding ``video/``, optionally ``align/`` and ``landmarks/``), or a
-        folder of videos.
+        folder of videos; ``"data:grid_s1"`` is under the data root.
     clips : list of str or None
         Keep only these clip names (an unknown name is an :class:`InputError`).
     count : int >= 1 or None
@@ -161,7 +162,7 @@ def read_grid_corpus(root, clips=None, count=None, split=None):
         (or ``None``) and ``transcript`` (the ``.align`` words without ``sil``/``sp``; without
         an ``.align``, the sentence a GRID clip name spells, else ``""``).
     """
-    root = Path(root)
+    root = resolve_input_path(root) if str(root).startswith("data:") else Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: no such corpus folder")
     found = _scan(root)
