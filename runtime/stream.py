@@ -370,8 +370,11 @@ class StreamScheduler:
                     raise _Abort() from None
 
     def _emit(self, n, out, born, origins):
-        """Send a node's output chunks downstream, packet by packet."""
+        """Send a node's output chunks downstream, packet by packet; returns how many packets
+        were sent (one per consumer). The flow limiter's references for all of them are taken
+        before the first is sent, so a fast consumer cannot release the origin early."""
         st = self._stats[n]
+        sends = []
         for port, chunk in out.items():
             if chunk is None:
                 continue
@@ -380,10 +383,13 @@ class StreamScheduler:
                 continue
             for pkt in _split(chunk):
                 st.out += 1
-                if self._track and origins:
-                    self._acquire(origins, len(targets))
-                for c, cport in targets:
-                    self._put(c, (cport, _Packet(pkt, born, origins)), origins)
+                packet = _Packet(pkt, born, origins)
+                sends.extend((c, (cport, packet)) for c, cport in targets)
+        if self._track and origins and sends:
+            self._acquire(origins, len(sends))
+        for c, item in sends:
+            self._put(c, item, origins)
+        return len(sends)
 
     # reference counts of packets in flight, for the flow limiter
     def _acquire(self, origins, k):
@@ -447,14 +453,10 @@ class StreamScheduler:
                     born = time.perf_counter()
                     origins = ((n, seq),) if paced and consumers else ()
                     seq += 1
-                    if origins:
-                        self._acquire(origins, 0)
-                    self._emit(n, by_t[t], born, origins)
-                    if origins:
-                        with self._lock:  # no consumer took it (all closed): it left already
-                            if self._refs.get(origins[0], 0) <= 0 and origins[0] in self._refs:
-                                self._refs.pop(origins[0])
-                                self._in_flight[n] -= 1
+                    sent = self._emit(n, by_t[t], born, origins)
+                    if origins and not sent:  # admitted, but nothing downstream took it
+                        with self._lock:
+                            self._in_flight[n] -= 1
                     st.latency.append(time.perf_counter() - born)
         finally:
             gen.close()
@@ -579,3 +581,7 @@ class StreamScheduler:
             flush_window()
         inbox.closed = True
         self._drain(inbox)
+        if self._track:  # packets left waiting for a partner that will never come
+            for p in ports:
+                for pkt in buffers[p]:
+                    self._release(pkt.origins)

@@ -212,3 +212,19 @@ def test_paced_source_in_both_phases_replays_once(env, tmp_path):
     wall = time.perf_counter() - t0
     assert res.values[("col", "data")]["x"].shape == (25, 1)
     assert wall < 1.7  # the value phase ran unpaced; only the live phase took real time (1 s)
+
+
+def test_flow_limiter_counts_fan_out_and_joins(env, tmp_path):
+    g = graph(env, {"src": {"type": "test.counter", "params": {"n": 40, "paced": True}},
+                    "slow": {"type": "test.slow", "in": {"x": "src.x"}, "params": {"ms": 60}},
+                    "fast": {"type": "test.scale", "in": {"x": "src.x"}},
+                    "add": {"type": "test.add", "in": {"a": "slow.y", "b": "fast.y"}},
+                    "col": {"type": "test.collect", "in": {"x": "add.y"}}})
+    sched = StreamScheduler(env, events=NullEvents(), cache_dir=tmp_path / "cache")
+    res = sched.run(g)
+    st = res.stats
+    assert 0.35 <= st["src"]["drops"] / 40 <= 0.6
+    assert st["col"]["packets"] == st["src"]["packets"] and st["add"]["drops"] == 0
+    assert sched._in_flight == {"src": 0} and sched._refs == {}  # every packet accounted for
+    x = res.values[("col", "data")]["x"].ravel()
+    np.testing.assert_array_equal(x, 3 * res.values[("col", "data")]["t_us"] / 40000)
