@@ -11,7 +11,8 @@
     facegraph cache [--clear]
 
 Exit codes: 0 success; 1 a graph with problems, a failing node or item; 2 bad input (a graph
-file that cannot be read or parsed, a bad option); 130 interrupted (Ctrl-C). Errors print one
+file that cannot be read or parsed, a bad option, a node rejecting its input with InputError);
+130 interrupted (Ctrl-C). Errors print one
 clear message, never a traceback (set ``FACEGRAPH_DEBUG=1`` to see one for a node's error).
 """
 
@@ -294,7 +295,7 @@ def main(argv=None):
         print(f"facegraph: error: {exc}", file=sys.stderr)
         if os.environ.get("FACEGRAPH_DEBUG") and exc.__cause__ is not None:
             traceback.print_exception(exc.__cause__)
-        return 1
+        return 2 if isinstance(exc.__cause__, InputError) else 1
     except InputError as exc:
         print(f"facegraph: error: {exc}", file=sys.stderr)
         return 2
