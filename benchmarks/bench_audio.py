@@ -116,13 +116,13 @@ def run(quick=False):
     mf = corpus_features(corpus, "mfcc", clips=names, n_frames=n_frames, cache_dir=cache,
                          options={"n_mfcc": 13})
     model = train_linear_map(mf, tracks, train, feature="mfcc", feature_options={"n_mfcc": 13},
-                             context=2, aam=aam)
+                             context=4, n_components=5, aam=aam)
     pred = {c: model.predict_clip(mf[c]) for c in held}
     train_mean = np.concatenate([np.asarray(tracks[c]["params"])[:, 4:] for c in train]).mean(0)
     ev = evaluate_clips(pred, tracks, held, columns=(0, 1, 2), baseline_mean=train_mean)
     out["linear_corr"] = {"value": round(ev["corr"], 4), "unit": "pearson",
                           "note": f"first 3 shape params, {len(held)} held-out clips, "
-                                  f"MFCC+-2 frames, trained on {len(train)} clips"}
+                                  f"MFCC +-4 frames, 5 canonical factors, trained on {len(train)} clips"}
     out["linear_articulation"] = {"value": round(ev["articulation"], 3), "unit": "std ratio",
                                   "note": "predicted / tracked std, first 3 shape params "
                                           "(1 = full; under 1 = under-articulated)"}
@@ -133,7 +133,7 @@ def run(quick=False):
     # Figure 6: real against synthesised trajectory of shape parameter 1 on a held-out clip
     clip = held[0]
     real = np.asarray(tracks[clip]["params"])[:, 4:]
-    for i in range(2):
+    for i in range(3):
         plot_trajectories(real, pred[clip], OUT / f"figure6_linear_{clip}_p{i + 1}.png", index=i,
                           label=f"shape parameter p{i + 1}",
                           title=f"{clip} (held out): tracked vs linear map")

@@ -20,7 +20,12 @@ from .common import (corpus_features, full_params, select_training_clips,
                      stack_context_valid)
 from .linear import MAX_CONTEXT, LinearVoiceMap, train_linear_map
 
-DEFAULT_CONTEXT = 2
+# Chosen on validation clips taken from the training clips (the last 40 of split_clips' 270;
+# the held-out 30 never used): context 0/2/4 x components 3/5/8/all, best mean correlation of
+# the first 3 shape parameters at context 4 with 5 canonical factors (0.49 vs 0.34 at context 0
+# with all factors). The library defaults (LinearVoiceMap, train_linear_map) stay the plain map.
+DEFAULT_CONTEXT = 4
+DEFAULT_COMPONENTS = 5
 
 
 def save_linear(model, folder):
@@ -67,8 +72,8 @@ class TrainLinear(Node):
         "n_mfcc": Param(int, 13, range=(2, 64), doc="MFCC coefficients (feature mfcc)"),
         "deltas": Param(bool, False, doc="append MFCC deltas (feature mfcc)"),
         "order": Param(int, 12, range=(2, 48), doc="LPC order (features lpc, lsf, formants)"),
-        "n_components": Param(int, None, range=(1, None),
-                              doc="canonical factors kept (default: all)"),
+        "n_components": Param(int, DEFAULT_COMPONENTS, range=(1, None),
+                              doc="canonical factors kept (null: all)"),
         "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
                          doc="frames of audio context stacked on each side"),
         "reg": Param(float, 1e-3, range=(0.0, 10.0), doc="CCA ridge, fraction of mean variance"),
