@@ -84,6 +84,7 @@ class _TrackSink(Node):
         self.parts = {k: [] for k in self.stream_inputs()}
         self.times = {k: [] for k in self.stream_inputs()}
         self.frame_size = None
+        self.layout = {}
 
     def process(self, chunks):
         for k, c in chunks.items():
@@ -93,6 +94,10 @@ class _TrackSink(Node):
             self.times[k].append(c.t_us)
             if self.frame_size is None and c.meta.get("frame_size"):
                 self.frame_size = np.asarray(c.meta["frame_size"], np.int64)
+            if k == "params":  # the AAMParams layout, so a reader can split the columns
+                for key in ("n_shape", "n_app"):
+                    if c.meta.get(key) is not None:
+                        self.layout[key] = np.int64(c.meta[key])
         return {}
 
     def collect(self):
@@ -111,6 +116,7 @@ class _TrackSink(Node):
         track["timestamps_us"] = t
         if self.frame_size is not None:
             track["frame_size"] = self.frame_size
+        track.update(self.layout)
         return track
 
 
