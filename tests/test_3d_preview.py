@@ -57,6 +57,9 @@ def test_window_plays_frames_and_shows_a_face(display, grid):
         assert w.index == 0 and np.abs(first.astype(int) - moved).sum() > 0
         with pytest.raises(InputError, match="columns"):
             w.push(np.zeros((1, 3)))
+        # the window manager's close button (the interactor's exit callback) ends the loop
+        w.renderer.plotter.iren.interactor.ExitCallback()
+        assert w.step() is False and w.closed
     finally:
         w.close()
 

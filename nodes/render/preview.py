@@ -197,7 +197,10 @@ class PreviewWindow:
             self.renderer.update(*self._geometry(row))
             self._shown = (self.index, self.offsets.tobytes())
         pl.update(1, force_redraw=True)
-        if pl.render_window is None or getattr(pl, "_closed", False):
+        # the window manager's close button ends the interactor (ExitCallback -> Done)
+        iren = getattr(pl.iren, "interactor", None) if pl.iren is not None else None
+        done = bool(iren.GetDone()) if iren is not None and hasattr(iren, "GetDone") else False
+        if done or pl.render_window is None or getattr(pl, "_closed", False):
             self._closed.set()
             return False
         return True
