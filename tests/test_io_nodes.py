@@ -176,9 +176,9 @@ def test_writers(tmp_path, video, labels):
     params = Chunk(np.random.default_rng(2).normal(size=(5, 10)), lm.t_us,
                    {"n_shape": 4, "n_app": 2, "frame_size": (288, 360)})
     run_node(WriteTrack, {"path": str(tmp_path / "p.npz")}, {"params": params})
-    back = read_track(tmp_path / "p.npz")
-    assert (int(back["n_shape"]), int(back["n_app"])) == (4, 2)
-    assert back["frame_size"].tolist() == [288, 360]
+    pback = read_track(tmp_path / "p.npz")
+    assert (int(pback["n_shape"]), int(pback["n_app"])) == (4, 2)
+    assert pback["frame_size"].tolist() == [288, 360]
     with pytest.raises(InputError, match="different timestamps"):
         run_node(WriteTrack, {"path": str(tmp_path / "u.npz")},
                  {"landmarks": lm, "converged": conv[slice(0, 4)]})
