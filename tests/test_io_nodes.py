@@ -179,6 +179,8 @@ def test_writers(tmp_path, video, labels):
     pback = read_track(tmp_path / "p.npz")
     assert (int(pback["n_shape"]), int(pback["n_app"])) == (4, 2)
     assert pback["frame_size"].tolist() == [288, 360]
+    meta = run_node(ReadTrack, {"path": str(tmp_path / "p.npz")})["params"].meta
+    assert (meta["n_shape"], meta["n_app"], meta["frame_size"]) == (4, 2, (288, 360))
     with pytest.raises(InputError, match="different timestamps"):
         run_node(WriteTrack, {"path": str(tmp_path / "u.npz")},
                  {"landmarks": lm, "converged": conv[slice(0, 4)]})

@@ -197,6 +197,9 @@ class ReadTrack(Node):
             self.meta["fps"] = 1e6 / self.meta["period_us"]
         if "frame_size" in self.track:
             self.meta["frame_size"] = tuple(int(v) for v in self.track["frame_size"])
+        for key in ("n_shape", "n_app"):  # the AAMParams layout, when the writer knew it
+            if key in self.track:
+                self.meta[key] = int(self.track[key])
 
     def generate(self):
         pacer = Pacer() if self.paced() and self.ctx.mode == "stream" else None
