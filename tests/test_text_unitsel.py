@@ -36,11 +36,13 @@ def units(text_corpus):
 
 def test_similarity_matrix_table_and_visemes(units):
     s = units.similarity_
-    present = [PHONE_INDEX[p] for p in PHONES if units.present(p)]
+    rep = units.similarity_report(n_visemes=8)
+    # every phone with at least 3 instances has a row
+    assert set(rep["phones"]) == {p for p in PHONES if units.counts_[PHONE_INDEX[p]] >= 3}
+    present = [PHONE_INDEX[p] for p in rep["phones"]]
     sub = s[np.ix_(present, present)]
     assert np.all(np.isfinite(sub)) and sub.min() >= 0 and sub.max() <= 1
     assert np.allclose(np.diag(sub), 1) and np.allclose(sub, sub.T)
-    rep = units.similarity_report(n_visemes=8)
     assert len(rep["table"]) == len(present)
     assert all(len(row["similar"]) == 3 for row in rep["table"])
     assert sorted(p for g in rep["visemes"] for p in g) == sorted(rep["phones"])

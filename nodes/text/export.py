@@ -9,9 +9,9 @@ trajectories (:meth:`UnitIndex.similarity_report`), named ``V1``, ``V2``, ... la
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
+from facegraph.nodes.io.pts import atomic_write_text
 from facegraph.runtime import InputError
 
 from .phones import PHONES, check_track
@@ -80,14 +80,6 @@ def timeline_tsv(tl, key="mouthCues"):
     return "\n".join(rows) + "\n"
 
 
-def _atomic_write(path, text):
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
 def write_timeline(path, tl):
     """Write ``<stem>.json`` (everything) and ``<stem>.tsv`` (mouth cues) and
     ``<stem>.phones.tsv`` beside each other; returns the paths written."""
@@ -95,7 +87,8 @@ def write_timeline(path, tl):
     stem = path.with_suffix("") if path.suffix.lower() in (".json", ".tsv") else path
     out = [stem.with_suffix(".json"), stem.with_suffix(".tsv"),
            stem.with_name(stem.name + ".phones.tsv")]
-    _atomic_write(out[0], json.dumps(tl, indent=1))
-    _atomic_write(out[1], timeline_tsv(tl, "mouthCues"))
-    _atomic_write(out[2], timeline_tsv(tl, "phones"))
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out[0], json.dumps(tl, indent=1))
+    atomic_write_text(out[1], timeline_tsv(tl, "mouthCues"))
+    atomic_write_text(out[2], timeline_tsv(tl, "phones"))
     return [str(p) for p in out]

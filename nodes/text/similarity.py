@@ -84,7 +84,7 @@ def dtw_costs(a, b):
 
 
 def phone_distances(trajectories, phone_ids, *, n_phones=len(PHONES), max_per_phone=20,
-                    random_state=0):
+                    min_instances=3, random_state=0):
     """Mean DTW distance between phones from their instance trajectories.
 
     Parameters
@@ -95,11 +95,14 @@ def phone_distances(trajectories, phone_ids, *, n_phones=len(PHONES), max_per_ph
         Index into :data:`~.phones.PHONES` of each instance's phone.
     max_per_phone : int
         At most this many instances per phone (random, reproducible) take part.
+    min_instances : int
+        Phones with fewer instances get no row (NaN): too few to say how they look.
 
     Returns
     -------
     distance : np.ndarray [shape=(n_phones, n_phones)]
-        Corrected mean distance (>= 0, 0 on the diagonal); NaN where a phone has no instance.
+        Corrected mean distance (>= 0, 0 on the diagonal); NaN for phones with fewer than
+        ``min_instances`` instances.
     raw : np.ndarray [shape=(n_phones, n_phones)]
         The mean DTW cost over instance pairs (within-phone pairs exclude self-pairs).
     counts : np.ndarray [shape=(n_phones,), dtype=int]
@@ -108,7 +111,7 @@ def phone_distances(trajectories, phone_ids, *, n_phones=len(PHONES), max_per_ph
     rng = np.random.default_rng(random_state)
     counts = np.bincount(phone_ids, minlength=n_phones)
     picks = {}
-    for p in np.flatnonzero(counts):
+    for p in np.flatnonzero(counts >= min_instances):
         idx = np.flatnonzero(phone_ids == p)
         if len(idx) > max_per_phone:
             idx = np.sort(rng.choice(idx, max_per_phone, replace=False))

@@ -291,13 +291,19 @@ class UnitIndex:
         return PHONES[int(np.argmax(self.counts_))]
 
     def _context_similarity(self):
-        """Similarity with NaN (absent phones) replaced through the back-off table."""
+        """Similarity with NaN rows (absent or rare phones) taken from the first phone of the
+        back-off list that has a row."""
         s = np.array(self.similarity_, float)
+        has_row = np.isfinite(np.diag(s))
         for i, p in enumerate(PHONES):
-            if not np.isfinite(s[i, i]):
-                j = PHONE_INDEX[self.backoff(p)]
-                s[i, :] = s[j, :]
-                s[:, i] = s[:, j]
+            if not has_row[i]:
+                for q in BACKOFF.get(p, "").split() + list(FALLBACK):
+                    j = PHONE_INDEX[q]
+                    if has_row[j]:
+                        s[i, :] = s[j, :]
+                        s[:, i] = s[:, j]
+                        s[i, i] = 1.0
+                        break
         return np.nan_to_num(s, nan=0.0)
 
     def select(self, phone_ids, durations, *, which=None, k=12, context=1,
@@ -445,10 +451,11 @@ class UnitIndex:
         the paper reports (/p b m/ and /f v/ in one viseme)."""
         self._check_fitted()
         groups = sim.viseme_clusters(self.distance_, n_visemes=n_visemes)
-        present = [p for p in PHONES if self.present(p)]
+        present = [p for p in PHONES if np.isfinite(self.similarity_[PHONE_INDEX[p],
+                                                                     PHONE_INDEX[p]])]
         return {
             "phones": present,
-            "counts": {p: int(self.counts_[PHONE_INDEX[p]]) for p in present},
+            "counts": {p: int(self.counts_[PHONE_INDEX[p]]) for p in PHONES if self.present(p)},
             "table": sim.top_similar(self.similarity_, k=top),
             "visemes": groups,
             "pbm_together": sim.together(groups, [p for p in ("P", "B", "M") if p in present]),
