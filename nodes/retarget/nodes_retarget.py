@@ -37,6 +37,8 @@ class RetargetBuild(Node):
         "gain": Param(float, 1.0, range=(0, 10), doc="exaggerate (>1) or attenuate (<1)"),
         "scaling": Param(str, "sd", choices=SCALINGS,
                          doc="sd: match each person's range of motion; geometric: same pixels"),
+        "max_sd_ratio": Param(float, 1.5, range=(1, 100),
+                              doc="bound on the sd scaling relative to the geometric one"),
         "appearance": Param(bool, True, doc="map appearance too"),
         "append_missing": Param(bool, False,
                                 doc="append source directions the target lacks as extra modes"),
@@ -61,6 +63,7 @@ class RetargetBuild(Node):
         neutrals = {k: (read_pts(p[k]) if p[k] else None)
                     for k in ("source_neutral", "target_neutral")}
         r = Retargeting(clamp=p["clamp"], gain=p["gain"], scaling=p["scaling"],
+                        max_sd_ratio=p["max_sd_ratio"],
                         appearance=p["appearance"], append_missing=p["append_missing"],
                         min_missing=p["min_missing"], pose=p["pose"], **neutrals)
         r.fit(self.values["source"], self.values["target"], source_name=p["source_name"],

@@ -185,7 +185,10 @@ def build_target(name, *, source=None, augment=True, data_root=None, cache_dir=N
     if (folder / "manifest.json").exists():
         return AAM.load(folder)
 
-    short = augment and source is not None
+    # Augment only short clips (a GRID clip is 75 frames): judged from the last labelled
+    # frame, so a long video (FGNET: 4800 frames) is never held in memory whole.
+    labels = read_clip_landmarks(lm_dir, image_size=None)
+    short = augment and source is not None and bool(labels) and max(labels) < 300
     idx, lms, frames, every = labelled_frames(video, lm_dir, all_frames=short)
     if short and len(every) > 300:
         short, every = False, None
