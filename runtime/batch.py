@@ -84,6 +84,22 @@ def unpaced(spec):
     return spec.params
 
 
+def source_values(node_cls, params, inputs, ctx):
+    """A source's value outputs without its stream: ``setup``, ``finish``, ``close``.
+
+    The node contract says a source's value outputs (a video file's sound track, say) must not
+    depend on its stream having been generated, so they are known before the stream starts.
+    """
+    node = node_cls(params, ctx)
+    try:
+        node.setup({k: inputs.get(k) for k, p in node_cls.inputs.items() if p.kind == "value"})
+        out = node.finish() or {}
+    finally:
+        node.close()
+    return {k: v for k, v in out.items() if node_cls.outputs.get(k, None) is not None
+            and node_cls.outputs[k].kind == "value"}
+
+
 def _wrap_error(spec, exc, t_us=None):
     """A :class:`NodeError` naming the node for any exception a node raised."""
     if isinstance(exc, NodeError) and exc.node_id == spec.id:
@@ -142,11 +158,18 @@ class BatchScheduler:
                 need[src].add(sport)
         return state, need
 
-    def run(self, graph, targets=None, keep_streams=False) -> RunResult:
-        """Run ``graph`` (or only what ``targets`` need); raises NodeError on a node failure."""
+    def run(self, graph, targets=None, keep_streams=False, values_only=()) -> RunResult:
+        """Run ``graph`` (or only what ``targets`` need); raises NodeError on a node failure.
+
+        ``values_only``: sources whose value outputs are computed by ``setup`` + ``finish``
+        alone, without generating their stream, when nothing here needs that stream (the
+        streaming scheduler's value phase: a live camera or file replay is not drained twice).
+        """
         targets = list(targets) if targets is not None else graph.sinks()
         sigs = signatures(graph)
         state, need = self.plan(graph, sigs, targets)
+        values_only = {n for n in values_only if graph.nodes[n].cls.is_source() and not any(
+            graph.nodes[n].cls.outputs[p].kind == "stream" for p in need[n])}
         result = RunResult(graph, signatures=sigs)
         run_nodes = [n for n in graph.order() if state[n] == "run"]
         load_lock = threading.Lock()
@@ -181,7 +204,11 @@ class BatchScheduler:
             self.events.emit("node_start", node=nid, type=spec.type)
             t0 = time.perf_counter()
             try:
-                out = run_node(spec.cls, unpaced(spec), inputs, self.context(spec, graph))
+                if nid in values_only:
+                    out = source_values(spec.cls, unpaced(spec), inputs,
+                                        self.context(spec, graph))
+                else:
+                    out = run_node(spec.cls, unpaced(spec), inputs, self.context(spec, graph))
             except Exception as exc:
                 raise _wrap_error(spec, exc) from exc
             seconds = time.perf_counter() - t0

@@ -2,6 +2,7 @@
 
     facegraph run GRAPH [--set k=v ...] [--mode batch|stream] [--executor local|dask]
                         [--scheduler ADDR] [--map name=a,b,c] [--events FILE] [--no-cache]
+                        [--max-in-flight N]
                         [--data DIR] [--cache DIR] [--json]
     facegraph validate GRAPH [--set k=v ...] [--json]
     facegraph nodes [TYPE] [--json]
@@ -105,7 +106,8 @@ def cmd_run(args):
         if mode == "stream":
             from .stream import StreamScheduler
             result = StreamScheduler(env, events=events, use_cache=not args.no_cache,
-                                     cache_dir=args.cache).run(graph)
+                                     cache_dir=args.cache,
+                                     max_in_flight=args.max_in_flight).run(graph)
         else:
             from .batch import BatchScheduler
             result = BatchScheduler(env, events=events, use_cache=not args.no_cache,
@@ -247,6 +249,10 @@ def build_parser():
     p.add_argument("--scheduler", metavar="ADDR", help="join this Dask scheduler (tcp://...)")
     p.add_argument("--map", metavar="NAME=ITEMS",
                    help="run once per item: name=a,b,c | name=@file | name=stem:PATTERN")
+    p.add_argument("--max-in-flight", type=int, default=1, metavar="N",
+                   help="streaming: packets of a paced source inside the graph at once before "
+                        "new ones are dropped (default 1; more lets a chain of nodes pipeline, "
+                        "at the cost of latency)")
     p.add_argument("--events", metavar="FILE", help="append JSON-lines events to FILE")
     p.add_argument("--no-cache", action="store_true", help="run every node, store nothing")
     p.add_argument("--cache", metavar="DIR", help="cache folder (default $FACEGRAPH_CACHE or "

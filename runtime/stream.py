@@ -136,8 +136,9 @@ class StreamScheduler:
         """``(value_phase, live)``: the node ids the batch scheduler runs first (everything a
         stream node's value inputs depend on, and pure-value branches), and the node ids that run
         live, in order (nodes with stream ports, the value nodes downstream of them, and every
-        stream producer of a live node: a source that also yields a value, like a video reader
-        with its audio track, runs in both phases, once for the value and once live)."""
+        stream producer of a live node). A source that also yields a value, like a video reader
+        with its sound track, is in both: its values come first from ``setup`` + ``finish``
+        alone (or the cache), then it runs live for its stream."""
         streaming = {n for n, s in graph.nodes.items()
                      if s.cls.stream_inputs() or s.cls.stream_outputs()}
         feeders = {src for n in streaming for port, (src, sport) in graph.nodes[n].inputs.items()
@@ -167,7 +168,9 @@ class StreamScheduler:
         # a node in both phases runs live for its streams; its values come from the batch phase
         targets = [n for n in targets if n not in live or any(
             p.kind == "value" for p in graph.nodes[n].cls.outputs.values())]
-        result = self.batch.run(graph, targets=targets) if value_phase else RunResult(graph)
+        both = [n for n in live if n in value_phase]  # live sources that also yield values
+        result = (self.batch.run(graph, targets=targets, values_only=both) if value_phase
+                  else RunResult(graph))
         result.interrupted = False
         if not live:
             return result

@@ -187,13 +187,15 @@ def test_setup_error_names_node_and_closes(env, tmp_path):
         stream(env, g, tmp_path)
 
 
-def test_source_with_stream_and_value_runs_in_both_phases(env, tmp_path):
+def test_source_with_stream_and_value_generates_once(env, tmp_path):
     g = graph(env, {"av": {"type": "test.withvalue", "params": {"n": 4}},
                     "off": {"type": "test.offset", "in": {"x": "av.x", "offset": "av.n"}},
                     "col": {"type": "test.collect", "in": {"x": "off.y"}}})
     value_phase, live = StreamScheduler.partition(g)
     assert value_phase == {"av"} and live == ["av", "off", "col"]
+    CALLS.clear()
     res, _ = stream(env, g, tmp_path)
+    assert CALLS["test.withvalue"] == 1  # its value came from setup + finish: one generate
     assert res.values[("col", "data")]["x"].ravel().tolist() == [4.0, 5.0, 6.0, 7.0]
     b = BatchScheduler(env, use_cache=False).run(g)
     np.testing.assert_array_equal(b.values[("col", "data")]["x"], res.values[("col", "data")]["x"])
