@@ -136,7 +136,7 @@ def run(quick=False):
 
     # bootstrapping: track the training clips' frames, rebuild from the converged ones
     all_train = split_clips(corpus.names())[0]
-    boot_clips, boot_from = (train[:10], aam) if quick else (all_train[:n_build], aam100)
+    boot_clips, boot_from = (train[:5], aam) if quick else (all_train[:n_build], aam100)
     tracemalloc.start()
     t0 = time.process_time()
     tracks = track_corpus(boot_from, corpus, boot_clips)
@@ -162,13 +162,15 @@ def run(quick=False):
         ("app_fit 60", {"max_app_fit": 60}, {}),
         ("scales 0.5,1", {"scales": (0.5, 1.0)}, {}),
         ("scales 0.25,0.5", {"scales": (0.25, 0.5)}, {}),
+        ("scales 0.25,0.5, shape 10", {"scales": (0.25, 0.5), "max_shape": 10}, {}),
+        ("scales 0.25,0.5,0.75", {"scales": (0.25, 0.5, 0.75)}, {}),
         ("default, 2 iters", None, {"warm_iters": 2}),
         ("default, 6 iters", None, {"warm_iters": 6}),
         ("default, 2 warm levels", None, {"warm_levels": 2, "warm_iters": (3, 3)}),
         ("default, no appearance", None, {"appearance": False}),
     ]
     if quick:
-        variants = [variants[0], variants[2], variants[5], variants[6]]
+        variants = [variants[2], variants[5], variants[6]]
     else:
         variants.append((f"{n_build} labelled clips", "aam100", {}))
     rows = [(f"default ({n_train} clips)", aam.n_shape, aam.levels[-1].app_modes.shape[0],
