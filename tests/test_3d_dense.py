@@ -127,9 +127,9 @@ def test_similarity_fit_recovers_a_transform():
 # --- the dense 2D+3D model of a real AAM --------------------------------------------------
 
 @pytest.fixture(scope="module")
-def grid():
-    from test_3d_support import small_aam, small_dense
-    return small_aam(), small_dense()
+def grid(grid_aam):
+    from test_3d_support import dense_for
+    return grid_aam, dense_for(grid_aam)
 
 
 def test_dense_model_follows_the_sparse_aam(grid, mesh):
@@ -142,11 +142,12 @@ def test_dense_model_follows_the_sparse_aam(grid, mesh):
     d2 = dense.vertices2d(p)
     # the dense mesh passes through the sparse shape (pixels of the reference frame)
     assert np.abs(d2[:, mesh.landmark_index] - sparse).max() < 0.05
-    # and equals the RBF fit of each shape (the linear shortcut is exact)
+    # and matches the RBF fit of each shape to a fraction of a pixel (the linear shortcut
+    # holds the alignment at the mean shape's; the full fit re-aligns per shape)
     f = RBFMeshFitter(mesh)
     direct = f.fit(dense.mean2d[mesh.landmark_index] + (sparse[0] - aam.shape_instance(
         np.zeros(aam.n_shape))))[:, :2]
-    assert np.abs(direct - d2[0]).max() < 0.05
+    assert np.abs(direct - d2[0]).max() < 0.25
     # texture coordinates inside the frame; the landmarks' ones at their reference pixels
     assert (dense.uv >= 0).all() and (dense.uv <= 1).all()
     h, w = aam.ref_size

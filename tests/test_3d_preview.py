@@ -18,10 +18,9 @@ def display():
 
 
 @pytest.fixture(scope="module")
-def grid():
-    from test_3d_support import small_aam, small_dense, train_shapes
-    aam = small_aam()
-    return aam, small_dense(), aam.params_from_landmarks(train_shapes()[:30])
+def grid(grid_aam):
+    from test_3d_support import dense_for, train_shapes
+    return grid_aam, dense_for(grid_aam), grid_aam.params_from_landmarks(train_shapes()[:30])
 
 
 def _skin_fraction(img):

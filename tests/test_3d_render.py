@@ -14,9 +14,9 @@ BG = (30, 30, 36)
 
 
 @pytest.fixture(scope="module")
-def grid():
-    from test_3d_support import small_aam, small_dense
-    return small_aam(), small_dense()
+def grid(grid_aam):
+    from test_3d_support import dense_for
+    return grid_aam, dense_for(grid_aam)
 
 
 def _hull_mask(points, size):

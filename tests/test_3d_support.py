@@ -1,6 +1,6 @@
-"""Shared, cached inputs for the 3D tests (no tests here): a small GRID s1 AAM built from the
-sparse labels of a few training clips, and its dense 2D+3D model (NRSfM on the sparse labels
-of the training clips, generic-face prior)."""
+"""Shared, cached inputs for the 3D tests (no tests here): the dense 2D+3D model of the
+session's ``grid_aam`` (tests/conftest.py), from NRSfM on the sparse labels of the training
+clips with the generic-face prior, and a virtual X display."""
 
 from __future__ import annotations
 
@@ -24,17 +24,6 @@ def grid_corpus():
 
 
 @functools.lru_cache(maxsize=None)
-def small_aam():
-    """An AAM from the sparse labels of 8 GRID s1 training clips (40 frames)."""
-    from facegraph.nodes.aam import build_aam
-    from facegraph.nodes.aam.corpus import labelled_frames
-    corpus = grid_corpus()
-    train, _ = split_clips(corpus.names())
-    L, F, _ = labelled_frames(corpus, train[:8])
-    return build_aam(L, F, scales=(1.0,), max_app=12, max_app_fit=5)
-
-
-@functools.lru_cache(maxsize=None)
 def train_shapes():
     """Sparse labels (N, 68, 2) of the training clips."""
     from facegraph.nodes.aam.nodes_3d import shapes_from_corpus
@@ -49,12 +38,18 @@ def small_basis():
     return NRSfM(n_modes=3, prior="regularise").fit(X)
 
 
-@functools.lru_cache(maxsize=None)
-def small_dense():
+_DENSE = {}
+
+
+def dense_for(aam):
+    """The dense 2D+3D model of ``aam`` (the session's ``grid_aam``) from :func:`small_basis`,
+    built once per AAM."""
     from facegraph.nodes.aam.dense import DenseAAM
-    aam, basis = small_aam(), small_basis()
-    p = aam.params_from_landmarks(basis.x2d_)[:, 4:4 + aam.n_shape]
-    return DenseAAM.build(aam, basis, shape_params=p, coefs=basis.coefs_)
+    if id(aam) not in _DENSE:
+        basis = small_basis()
+        p = aam.params_from_landmarks(basis.x2d_)[:, 4:4 + aam.n_shape]
+        _DENSE[id(aam)] = (aam, DenseAAM.build(aam, basis, shape_params=p, coefs=basis.coefs_))
+    return _DENSE[id(aam)][1]
 
 
 def mean_params(aam):
