@@ -123,6 +123,19 @@ def _dask_task(doc, path, sets, data, env_spec, use_cache, cache_dir, cwd, mode)
     return out
 
 
+def _check_reachable(address):
+    """Fail fast (InputError) when nothing listens at a ``tcp://host:port`` scheduler address."""
+    import socket
+    from urllib.parse import urlsplit
+    u = urlsplit(address if "://" in address else f"tcp://{address}")
+    if u.scheme != "tcp" or not u.hostname or not u.port:
+        return  # another protocol: let distributed decide
+    try:
+        socket.create_connection((u.hostname, u.port), timeout=3).close()
+    except OSError as exc:
+        raise InputError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
+
+
 def local_cluster(n_workers=2):
     """An embedded Dask cluster on the loopback interface only, dashboard off."""
     from distributed import LocalCluster
@@ -151,6 +164,7 @@ def run_mapped(gdoc, env, name, items, from_cli=False, executor="local", schedul
     cluster = None
     try:
         if scheduler:
+            _check_reachable(scheduler)
             try:
                 client = Client(scheduler, timeout="10s")
             except OSError as exc:

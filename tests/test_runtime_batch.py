@@ -242,3 +242,21 @@ def test_events_progress_and_terminal_display(env, tmp_path):
     assert {x["event"] for x in lines} >= {"node_start", "node_done", "progress", "warning"}
     shown = term.getvalue()
     assert "sum" in shown and "test.sum" in shown and "warning: o: not cached" in shown
+
+
+def test_cli_map_joins_a_running_scheduler(env, tmp_path, dask_cluster, monkeypatch, capsys):
+    from facegraph.runtime import plugins
+    from facegraph.runtime.cli import main
+    monkeypatch.setattr(plugins, "_default_env", env)
+    monkeypatch.chdir(tmp_path)
+    doc = map_doc(tmp_path)
+    doc["params"]["out"] = "out/${clip}.json"  # relative: the workers write under our cwd
+    (tmp_path / "m.json").write_text(json.dumps(doc))
+    rc = main(["run", "m.json", "--map", "clip=bbaf2n,bbaf5a", "--scheduler",
+               dask_cluster.scheduler_address, "--cache", str(tmp_path / "cache"), "--json"])
+    results = json.loads(capsys.readouterr().out)
+    assert rc == 0 and [r["item"] for r in results] == ["bbaf2n", "bbaf5a"]
+    assert (tmp_path / "out" / "bbaf5a.json").exists()
+    rc = main(["run", "m.json", "--scheduler", "tcp://127.0.0.1:9", "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cannot reach the Dask scheduler" in err
