@@ -149,3 +149,19 @@ def test_timeline_json_and_tsv_written_and_read_back(tmp_path):
     assert run_node(ExportTimeline, {"path": None}, {"phones": tr})["paths"] == []
     with pytest.raises(InputError, match="visemes"):
         X.timeline(tr, visemes="data")
+
+
+# --- graphs ----------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("graph", ["text_to_face.json", "lipsync.json"])
+def test_graphs_validate(graph):
+    import subprocess
+    import sys
+    from facegraph.runtime.paths import project_root
+    path = project_root() / "graphs" / graph
+    r = subprocess.run([sys.executable, "-m", "facegraph", "validate", str(path), "--json"],
+                       capture_output=True, text=True)
+    assert r.returncode == 0, r.stdout + r.stderr
+    bad = subprocess.run([sys.executable, "-m", "facegraph", "validate", str(path), "--set",
+                          "k=0"], capture_output=True, text=True)
+    assert bad.returncode == 1 and "k" in bad.stdout

@@ -142,7 +142,7 @@ def _events_to_track(text, events, n_samples, sr, unknown):
     for etype, ms, sample, tpos, length, name in events:
         t = sample / float(sr) if sample else ms / 1000.0
         if etype == EVENT_WORD:
-            words.append(text[max(tpos - 1, 0):max(tpos - 1, 0) + length])
+            words.append(text[max(tpos - 1, 0):max(tpos - 1, 0) + length].strip())
             word_pos.append(t)
         elif etype == EVENT_PHONEME:
             arpa, known = espeak_to_arpabet(name)
