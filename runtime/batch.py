@@ -21,7 +21,6 @@ import threading
 import time
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
-from pathlib import Path
 
 from .cache import Cache, signatures
 from .errors import FacegraphError, NodeError

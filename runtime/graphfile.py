@@ -287,10 +287,15 @@ class GraphDoc:
     path: Path | None = None
     sets: list = field(default_factory=list)
     data: str | None = None  # --data
+    cwd: str | None = None  # the working directory command-line values and outpaths use
+
+    @property
+    def work_dir(self) -> Path:
+        return Path(self.cwd) if self.cwd else Path.cwd()
 
     @property
     def base_dir(self) -> Path:
-        return self.path.parent.resolve() if self.path else Path.cwd()
+        return self.path.parent.resolve() if self.path else self.work_dir
 
     @property
     def name(self):

@@ -80,7 +80,7 @@ def item_doc(gdoc: GraphDoc, name, item, from_cli):
         sets.append((name, item))
     else:
         doc["params"] = {**(doc.get("params") or {}), name: item}
-    return GraphDoc(doc, gdoc.path, sets, gdoc.data)
+    return GraphDoc(doc, gdoc.path, sets, gdoc.data, gdoc.cwd)
 
 
 def run_item(gdoc, env, events, use_cache=True, cache_dir=None, workers=None, mode="batch"):
@@ -112,11 +112,10 @@ def _dask_task(doc, path, sets, data, env_spec, use_cache, cache_dir, cwd, mode)
     the item's events (the client re-emits them)."""
     from .events import NullEvents
     from .plugins import load_spec
-    if cwd and os.path.isdir(cwd):
-        os.chdir(cwd)  # outpaths are relative to the submitting process's working directory
     env = load_spec(env_spec)
     events = NullEvents()
-    gdoc = GraphDoc(JsonObject(doc.items()), Path(path) if path else None, list(sets), data)
+    # command-line values and outpaths are relative to the submitting process's directory
+    gdoc = GraphDoc(JsonObject(doc.items()), Path(path) if path else None, list(sets), data, cwd)
     out = run_item(gdoc, env, events, use_cache, cache_dir, workers=1, mode=mode)
     out["events"] = events.log
     out["worker_pid"] = os.getpid()

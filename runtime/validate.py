@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import difflib
 from dataclasses import asdict, dataclass
-from pathlib import Path
 
 import networkx as nx
 
@@ -279,7 +278,8 @@ def _check_params(nid, cls, pdoc, node_sets, lookup, gdoc, add):
         if spec.type in ("path", "outpath") and isinstance(value, str):
             from_cli = cli or r.from_cli
             if spec.type == "path":
-                p = resolve_input_path(value, None if from_cli else gdoc.base_dir, gdoc.data)
+                p = resolve_input_path(value, gdoc.work_dir if from_cli else gdoc.base_dir,
+                                       gdoc.data)
                 if not p.exists():
                     add("missing_file", nid, name, path, f"parameter {name!r}: input "
                         f"{value!r} does not exist (looked for {p})",
@@ -288,8 +288,7 @@ def _check_params(nid, cls, pdoc, node_sets, lookup, gdoc, add):
                     continue
                 input_paths[name] = str(p)
             else:
-                p = resolve_input_path(value, None, gdoc.data) if value.startswith("data:") \
-                    else Path(value).expanduser().absolute()
+                p = resolve_input_path(value, gdoc.work_dir, gdoc.data)
                 output_paths[name] = str(p)
             value = str(p)
         params[name] = value
