@@ -34,7 +34,8 @@ def lin(grid_aam, grid_tracks, data_root, tmp_path_factory):
     feats = corpus_features(corpus, "mfcc", clips=names,
                             n_frames={c: len(grid_tracks[c]["params"]) for c in names},
                             cache_dir=tmp_path_factory.mktemp("features"))
-    model = train_linear_map(feats, grid_tracks, train, context=2, aam=grid_aam)
+    # the node defaults (context 4, 5 canonical factors)
+    model = train_linear_map(feats, grid_tracks, train, context=4, n_components=5, aam=grid_aam)
     return {"aam": grid_aam, "tracks": grid_tracks, "feats": feats, "train": train,
             "held": held, "corpus": corpus, "model": model}
 
@@ -49,6 +50,7 @@ def test_linear_map_beats_the_mean_on_heldout_clips(lin):
     assert ev["rmse"] < ev["baseline_rmse"]
     assert ev["corr"] > 0.2
     assert 0.05 < ev["articulation"] < 1.0        # moves, but less than the real face
+    assert len(model.correlations_) == 5
     assert model.correlations_[0] > model.correlations_[-1]
     assert 0 < model.correlations_[0] < 1
 
@@ -68,7 +70,7 @@ def test_model_folder_round_trip_without_pickle(lin, tmp_path):
     model = lin["model"]
     folder = model.save(tmp_path / "linear")
     manifest = json.loads((folder / "manifest.json").read_text())
-    assert manifest["kind"] == "speech.linear" and manifest["params"]["context"] == [2, 2]
+    assert manifest["kind"] == "speech.linear" and manifest["params"]["context"] == [4, 4]
     with np.load(folder / "arrays.npz", allow_pickle=False) as z:
         assert all(z[k].dtype != object for k in z.files)
     back = LinearVoiceMap.load(folder)
