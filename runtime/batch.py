@@ -99,6 +99,33 @@ def source_values(node_cls, params, inputs, ctx):
             and node_cls.outputs[k].kind == "value"}
 
 
+def check_outputs(spec, out, stream_only=False, connected=None, emit=None):
+    """A node's returned outputs against its declaration. Raises NodeError naming the node for
+    a stream output that is not a Chunk, or a required value output left out that something
+    downstream takes (``connected``: the node's output ports that are wired, default all);
+    an undeclared output name is reported (``emit("warning", ...)``) and ignored."""
+    from .node import Chunk
+
+    def fail(what):
+        raise NodeError(f"node {spec.id!r} ({spec.type}): {what}", spec.id)
+    if not isinstance(out, dict):
+        fail(f"returned {type(out).__name__}, expected a dict of port -> output")
+    for p, v in out.items():
+        port = spec.cls.outputs.get(p)
+        if port is None:
+            if emit is not None:
+                emit("warning", node=spec.id, message=f"returned an output {p!r} it does not "
+                     f"declare (outputs: {', '.join(spec.cls.outputs) or 'none'}); ignored")
+            continue
+        if port.kind == "stream" and v is not None and not isinstance(v, Chunk):
+            fail(f"stream output {p!r} is a {type(v).__name__}, expected a Chunk")
+    if not stream_only:
+        for p, port in spec.cls.outputs.items():
+            if (port.kind == "value" and not port.optional and p not in out
+                    and (connected is None or p in connected)):
+                fail(f"did not return its value output {p!r} from finish()")
+
+
 def _wrap_error(spec, exc, t_us=None):
     """A :class:`NodeError` naming the node for any exception a node raised."""
     if isinstance(exc, NodeError) and exc.node_id == spec.id:
@@ -211,8 +238,10 @@ class BatchScheduler:
             except Exception as exc:
                 raise _wrap_error(spec, exc) from exc
             seconds = time.perf_counter() - t0
-            values = {p: out[p] for p, port in spec.cls.outputs.items()
-                      if port.kind == "value" and p in out}
+            check_outputs(spec, out, connected={sp for _, _, sp in graph.consumers(nid)},
+                          emit=self.events.emit)
+            values = {p: out.get(p) for p, port in spec.cls.outputs.items()
+                      if port.kind == "value" and (p in out or port.optional)}
             streams = {p: out[p] for p, port in spec.cls.outputs.items()
                        if port.kind == "stream" and p in out}
             # stream-only nodes that feed others have nothing worth storing

@@ -45,7 +45,7 @@ from collections import deque
 
 import numpy as np
 
-from .batch import BatchScheduler, RunResult, _wrap_error
+from .batch import BatchScheduler, RunResult, _wrap_error, check_outputs
 from .events import NullEvents
 from .node import Chunk, run_node
 
@@ -337,9 +337,11 @@ class StreamScheduler:
 
     def _finish(self, n, node, spec):
         out = node.finish() or {}
+        check_outputs(spec, out, connected={sp for _, _, sp in self._graph.consumers(n)},
+                      emit=self.events.emit)
         for p, port in spec.cls.outputs.items():
-            if port.kind == "value" and p in out:
-                self._result.values[(n, p)] = out[p]
+            if port.kind == "value" and (p in out or port.optional):
+                self._result.values[(n, p)] = out.get(p)
         for p in spec.cls.stream_outputs():
             for c, cport in self._fanout.get((n, p), ()):
                 self._put(c, (cport, _END), ())
@@ -429,6 +431,7 @@ class StreamScheduler:
                         self._skipped(n, st, exc, None)
                         break
                     raise _wrap_error(spec, exc) from exc
+                check_outputs(spec, out, stream_only=True)
                 # one packet per timestamp across the source's ports
                 by_t = {}
                 for port, chunk in out.items():
@@ -491,6 +494,7 @@ class StreamScheduler:
                     raise _wrap_error(spec, exc, t_us) from exc
                 self._skipped(n, st, exc, t_us)
                 out = {}
+            check_outputs(spec, out, stream_only=True)
             self._emit(n, out, born, origins)
 
         def feed(pkts):

@@ -272,7 +272,28 @@ class Opaque(Node):
         return {"obj": threading.Lock()}
 
 
-NODES = [Counter_, WithValue, Scale, Add, Smooth, Sum, Const, Offset, Collect, WriteJson, ReadText, Fail,
+class BadOutput(Node):
+    """Returns what it should not: ``mode`` list (a list for a stream), extra (an undeclared
+    output), missing (no value output)."""
+
+    type_name = "test.badout"
+    inputs = {"x": Port("Array")}
+    outputs = {"y": Port("Array"), "total": value("Number")}
+    params = {"mode": Param(str, "list", choices=["list", "extra", "missing"])}
+
+    def process(self, chunks):
+        x = chunks["x"]
+        if self.p["mode"] == "list":
+            return {"y": list(x.data)}
+        if self.p["mode"] == "extra":
+            return {"y": x, "z": x}
+        return {"y": x}
+
+    def finish(self):
+        return {} if self.p["mode"] == "missing" else {"total": 1.0}
+
+
+NODES = [BadOutput, Counter_, WithValue, Scale, Add, Smooth, Sum, Const, Offset, Collect, WriteJson, ReadText, Fail,
          Slow, Frames, Opaque]
 
 

@@ -259,3 +259,20 @@ def test_cli_map_joins_a_running_scheduler(env, tmp_path, dask_cluster, monkeypa
     rc = main(["run", "m.json", "--scheduler", "tcp://127.0.0.1:9", "--quiet"])
     err = capsys.readouterr().err
     assert rc == 2 and "cannot reach the Dask scheduler" in err
+
+
+def test_bad_node_outputs_are_named(env, tmp_path):
+    def doc(mode):
+        return {"facegraph": 1, "nodes": {
+            "src": {"type": "test.counter", "params": {"n": 3}},
+            "bad": {"type": "test.badout", "in": {"x": "src.x"}, "params": {"mode": mode}},
+            "sum": {"type": "test.sum", "in": {"x": "bad.y"}},
+            "w": {"type": "test.write", "in": {"value": "bad.total"},
+                  "params": {"path": str(tmp_path / "t.json")}}}}
+    with pytest.raises(NodeError, match="node 'bad' .*stream output 'y' is a list, expected a Chunk"):
+        run(env, doc("list"), tmp_path / "cache")
+    with pytest.raises(NodeError, match="did not return its value output 'total'"):
+        run(env, doc("missing"), tmp_path / "cache")
+    res, ev = run(env, doc("extra"), tmp_path / "cache")
+    assert res.values[("sum", "total")] == 3.0
+    assert any("does not declare" in r["message"] for r in ev.log if r["event"] == "warning")
