@@ -129,3 +129,26 @@ def test_nodes_build_select_and_track(text_corpus, tmp_path):
                                   "units": units})
     with pytest.raises(InputError, match="ARPAbet"):
         units.synthesize({"phone": ["XX"], "start_s": [0.0], "end_s": [0.1]})
+
+
+def test_lipsync_path_and_data_visemes(text_corpus, units, data_root, tmp_path):
+    """A user's recording (CMU ARCTIC, not GRID) + transcript -> phones -> trajectory as long
+    as the recording; its timeline with the learned visemes."""
+    import json
+
+    from facegraph.nodes.io.media import read_audio
+    from facegraph.nodes.text.nodes_text import Align, ExportTimeline
+    aam = text_corpus[0]
+    wav = read_audio(data_root / "speech" / "arctic_a0009.wav")
+    ph = run_node(Align, {"transcript": "He turned sharply, and faced Gregson across the "
+                                        "table."}, {"audio": wav})["phones"]
+    # the ARCTIC label file puts HH at 0.13 s
+    assert ph["phone"][1] == "HH" and abs(ph["start_s"][1] - 0.13) < 0.05
+    out = run_node(UnitSelect, {}, {"phones": ph, "units": units, "model": aam})
+    assert abs(len(out["params"]) / 25.0 - wav.duration_s) < 0.1
+    rep = units.similarity_report(n_visemes=6)
+    paths = run_node(ExportTimeline, {"path": str(tmp_path / "lip"), "visemes": "data"},
+                     {"phones": ph, "similarity": rep})["paths"]
+    cues = json.loads(open(paths[0]).read())["mouthCues"]
+    assert {c["value"] for c in cues} <= {f"V{i}" for i in range(1, 7)} | set(PHONES)
+    assert cues[-1]["end"] == pytest.approx(ph["end_s"][-1], abs=1e-3)
