@@ -169,3 +169,29 @@ def test_dense_model_for_another_aam_is_refused(grid):
     with pytest.raises(InputError, match="built for another AAM"):
         run_node(Mesh3D, {}, {"params": Chunk(np.zeros((1, aam.n_params)), [0]), "model": aam,
                               "dense": d})
+
+
+def test_head_pose_follows_the_landmarks(grid):
+    """Landmarks of the dense 3D face turned by a known yaw give that yaw back; the node's
+    ``pose: follow`` turns the rendered face."""
+    from facegraph.nodes.render.mesh3d import head_poses
+    from facegraph.nodes.render.nodes_3d import Mesh3D
+
+    aam, dense = grid
+    S = dense.vertices3d(np.zeros((1, aam.n_shape)))[0][dense.landmark_index]
+    params = []
+    for deg in (0.0, 20.0):
+        y = np.radians(deg)
+        R = np.array([[np.cos(y), 0, np.sin(y)], [0, 1, 0], [-np.sin(y), 0, np.cos(y)]])
+        L = ((S - S.mean(0)) @ R.T)[:, :2] * 1.5 + [180, 140]
+        params.append(aam.params_from_landmarks(L[None])[0])
+    params = np.stack(params)
+    yaw = np.degrees(np.arcsin(head_poses(dense, aam, params)[:, 0, 2]))
+    assert abs(yaw[0]) < 2 and abs(yaw[1] - 20) < 3, yaw
+    chunk = Chunk(params, [0, 40000])
+    front = run_node(Mesh3D, {"width": 160, "height": 120},
+                     {"params": chunk, "model": aam, "dense": dense})["frames"].data
+    follow = run_node(Mesh3D, {"width": 160, "height": 120, "pose": "follow"},
+                      {"params": chunk, "model": aam, "dense": dense})["frames"].data
+    assert np.abs(front[0].astype(int) - follow[0]).mean() < 2      # frontal either way
+    assert np.abs(front[1].astype(int) - follow[1]).mean() > 3      # turned when following

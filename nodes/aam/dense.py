@@ -382,15 +382,20 @@ class DenseAAM:
         shape parameters to the 3D coefficients (fitted on the tracked training frames)
     uv : (n_vertices, 2) texture coordinates in the reference frame, 0..1 (u = col / (w-1),
         v = 1 - row / (h-1)), clamped
+    landmark_index : (n_points,) int, the mesh vertex of each sparse landmark
     ref_size : (h, w)
     info : dict, JSON-able facts (what built it, errors, fallbacks)
     """
 
-    ARRAYS = ("triangles", "mean2d", "modes2d", "mean3d", "modes3d", "p_to_c", "uv")
+    ARRAYS = ("triangles", "mean2d", "modes2d", "mean3d", "modes3d", "p_to_c", "uv",
+              "landmark_index")
 
     def __init__(self, triangles, mean2d, modes2d, mean3d, modes3d, p_to_c, uv, ref_size,
-                 info=None):
+                 info=None, landmark_index=None):
         self.triangles = np.asarray(triangles, np.int64)
+        self.landmark_index = np.asarray(
+            landmark_index if landmark_index is not None else load_face_mesh().landmark_index,
+            np.int64)
         self.mean2d = np.asarray(mean2d, float)
         self.modes2d = np.asarray(modes2d, float)
         self.mean3d = np.asarray(mean3d, float)
@@ -497,7 +502,7 @@ class DenseAAM:
                 "p_to_c": how, "n_points": n, "mesh": mesh.source,
                 "nrsfm": dict(getattr(basis, "info_", {}) or {})}
         return cls(mesh.triangles, mean2d, modes2d, dense3, modes3d, p_to_c, uv,
-                   (h, w), info)
+                   (h, w), info, landmark_index=mesh.landmark_index)
 
     # -- instances -----------------------------------------------------------------------
     def coefs3d(self, p):

@@ -303,6 +303,33 @@ class MeshRenderer:
 # --------------------------------------------------------------------------------------------
 # A dense 2D+3D AAM rendered from AAM parameters
 # --------------------------------------------------------------------------------------------
+def head_poses(dense, aam, params, vertices=None):
+    """Per-frame head rotations (T, 3, 3) from AAM parameters: the dense 3D shape's landmark
+    vertices posed on the frame's landmarks (``aam.landmarks(params)``) by scaled-orthographic
+    least squares, as NRSfM poses its shapes.
+
+    Parameters
+    ----------
+    vertices : (T, n_vertices, 3) or None
+        The dense 3D shapes (default: :func:`dense_vertices`).
+    """
+    from facegraph.nodes.aam.nrsfm import _poses
+
+    params = np.atleast_2d(np.asarray(params, float))
+    if vertices is None:
+        vertices = dense_vertices(dense, aam, params)
+    S = vertices[:, dense.landmark_index]
+    L = np.asarray(aam.landmarks(params), float)
+    rots, _ = _poses(S - S.mean(1, keepdims=True), L - L.mean(1, keepdims=True))
+    return rots
+
+
+def posed(vertices, rotation):
+    """Vertices (n, 3) rotated by ``rotation`` (3, 3) about their centroid."""
+    c = vertices.mean(0)
+    return (vertices - c) @ rotation.T + c
+
+
 def dense_vertices(dense, aam, params, *, use_3d=True):
     """Dense 3D vertices (T, n_vertices, 3) for AAM parameters (T, n_params).
 

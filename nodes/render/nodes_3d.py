@@ -14,7 +14,7 @@ import numpy as np
 
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 
-from .mesh3d import STYLES, AppearanceTexture, MeshRenderer, dense_vertices
+from .mesh3d import STYLES, AppearanceTexture, MeshRenderer, dense_vertices, head_poses, posed
 
 _VIEW = {
     "width": Param(int, 640, range=(16, 4096), doc="frame width, pixels"),
@@ -27,6 +27,9 @@ _VIEW = {
     "spin": Param(float, 0.0, range=(-720.0, 720.0), doc="turntable: extra yaw in degrees per "
                   "second of stream time"),
     "antialias": Param(bool, False, doc="FXAA edge smoothing"),
+    "pose": Param(str, "front", choices=("front", "follow"), doc="front: the face looks at "
+                  "the camera; follow: it turns as the tracked head does (pose from the "
+                  "landmarks)"),
 }
 
 
@@ -79,6 +82,9 @@ class _Mesh3DBase(Node):
             raise InputError(f"{self.ctx.node_id}: params must be (T, {self.aam.n_params}), got "
                              f"{params.shape}")
         verts = dense_vertices(self.dense, self.aam, params)
+        if self.p["pose"] == "follow":
+            verts = np.stack([posed(v, R) for v, R in
+                              zip(verts, head_poses(self.dense, self.aam, params, verts))])
         lam = params[:, 4 + self.aam.n_shape:]
         r = self._renderer()
         if self._t0 is None:
