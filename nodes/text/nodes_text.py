@@ -151,7 +151,7 @@ class BuildUnits(Node):
     trajectories), Table 1 and viseme clusters."""
 
     type_name = "text.build_units"
-    version = "2"
+    version = "3"
     inputs = {
         "model": value("AAMModel", "the AAM the tracks belong to"),
         "tracks": value("CorpusTracks", "{clip: {params, converged, ...}}"),
@@ -183,7 +183,10 @@ class BuildUnits(Node):
         aligned = self.alignment.get("clips", {}) if isinstance(self.alignment, dict) else {}
         names = sorted(set(self.tracks) & set(aligned))
         if self.p["split"] == "train":
-            names, _ = split_clips(names) if len(names) >= 10 else (names, [])
+            # the held-out clips of the whole tracked corpus (the one split every figure
+            # uses), not a re-split of whatever subset was aligned
+            _, held = split_clips(sorted(self.tracks))
+            names = [c for c in names if c not in set(held)]
         units = build_units(self.model, self.tracks, self.alignment, names,
                             max_context=self.p["max_context"],
                             n_app_features=self.p["n_app_features"],
