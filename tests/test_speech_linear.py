@@ -176,3 +176,21 @@ def test_figure6_trajectory_plot(lin, tmp_path):
     pred = lin["model"].predict_clip(lin["feats"][clip])
     path = plot_trajectories(real, pred, tmp_path / "fig6.png", index=0, title=clip)
     assert path.read_bytes()[:4] == b"\x89PNG" and path.stat().st_size > 5000
+
+
+@pytest.mark.parametrize("name", ["cca_analysis", "voice_to_face_linear"])
+def test_graphs_validate(name, tmp_path):
+    """The shipped graphs load and validate against the installed node types (running them
+    needs the full GRID s1 sample model: see benchmarks/bench_audio.py and the README)."""
+    from pathlib import Path
+
+    from facegraph.runtime import default_environment
+    from facegraph.runtime.graphfile import load_graph_doc
+    from facegraph.runtime.validate import build_graph
+    import soundfile
+    path = Path(__file__).resolve().parents[1] / "graphs" / f"{name}.json"
+    soundfile.write(str(tmp_path / "x.wav"), np.zeros(1600), 16000)
+    sets = ["audio=" + str(tmp_path / "x.wav"), "track=" + str(tmp_path / "t.npz")] \
+        if name == "voice_to_face_linear" else ["draws=3"]
+    graph = build_graph(load_graph_doc(path, sets=sets), default_environment())
+    assert graph is not None
