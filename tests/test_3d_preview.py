@@ -68,7 +68,8 @@ def test_preview_node_follows_a_stream(display, grid):
 
     aam, dense, params = grid
     t0 = time.perf_counter()
-    out = run_node(Preview, {"wait": False, "fps": 100.0, "width": 320, "height": 240},
+    out = run_node(Preview, {"wait": False, "fps": 100.0, "width": 320, "height": 240,
+                             "pose": "follow"},
                    {"params": Chunk(params, np.arange(len(params)) * 40000), "model": aam,
                     "dense": dense.to_dict()})
     assert out["path"] is None

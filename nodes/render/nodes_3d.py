@@ -163,7 +163,8 @@ class Preview(_Mesh3DBase):
             self.window = PreviewWindow(
                 self.dense, self.aam, size=(self.p["height"], self.p["width"]),
                 style=self.p["style"], fps=self.p["fps"] or 25.0,
-                n_shape_sliders=self.p["sliders"], n_app_sliders=self.p["sliders"]).start()
+                n_shape_sliders=self.p["sliders"], n_app_sliders=self.p["sliders"],
+                pose=self.p["pose"]).start()
 
     def process(self, chunks):
         c = chunks["params"]

@@ -23,7 +23,7 @@ import numpy as np
 
 from facegraph.runtime import InputError
 
-from .mesh3d import AppearanceTexture, MeshRenderer, dense_vertices
+from .mesh3d import AppearanceTexture, MeshRenderer, dense_vertices, head_poses, posed
 
 NO_DISPLAY = ("no display to open the preview window on ({why}); run it on a desktop "
               "session (or under xvfb-run), or render offscreen instead: "
@@ -52,11 +52,15 @@ class PreviewWindow:
         Sliders for the leading shape and appearance parameters (+-3 sd).
     loop : bool
         Start again at the first frame after the last (when not following a stream).
+    pose : {"front", "follow"}
+        Keep the face frontal, or turn it as the tracked head turns
+        (:func:`facegraph.nodes.render.mesh3d.head_poses`).
     title : str
     """
 
     def __init__(self, dense, aam, *, size=(480, 640), style="textured", fps=25.0,
-                 n_shape_sliders=3, n_app_sliders=2, loop=True, title="facegraph preview"):
+                 n_shape_sliders=3, n_app_sliders=2, loop=True, pose="front",
+                 title="facegraph preview"):
         self.dense, self.aam = dense, aam
         self.size = size
         self.style = style
@@ -64,6 +68,9 @@ class PreviewWindow:
         self.n_shape_sliders = int(min(n_shape_sliders, aam.n_shape))
         self.n_app_sliders = int(min(n_app_sliders, aam.n_app))
         self.loop = loop
+        if pose not in ("front", "follow"):
+            raise InputError(f"preview: pose must be 'front' or 'follow', got {pose!r}")
+        self.pose = pose
         self.title = title
         self._queue = queue.Queue()
         self.frames = np.zeros((0, int(aam.n_params)))
@@ -152,6 +159,8 @@ class PreviewWindow:
 
     def _geometry(self, row):
         verts = dense_vertices(self.dense, self.aam, row[None])[0]
+        if self.pose == "follow":
+            verts = posed(verts, head_poses(self.dense, self.aam, row[None], verts[None])[0])
         lam = row[4 + self.aam.n_shape:]
         return verts, self._texture(lam)
 
