@@ -296,3 +296,16 @@ def test_bad_samples_and_parameters_are_input_errors():
         F.lpc(np.zeros((2, 640)), order=1000)
     with pytest.raises(InputError, match="sr"):
         run_node(MFCC, {}, {"blocks": Chunk(np.zeros((2, 640), np.float32), [0, 40000])})
+
+
+@pytest.mark.parametrize("n_frames", [10, 75, 90])
+def test_audio_frames_n_frames_same_in_both_modes(grid_wave, n_frames):
+    batch = run_node(AudioFrames, {"n_frames": n_frames}, {"audio": grid_wave})["blocks"]
+    assert batch.data.shape == (n_frames, 640)
+    node = AudioFrames({"n_frames": n_frames}, RunContext(mode="stream"))
+    node.setup({"audio": grid_wave})
+    stream = np.concatenate([p["blocks"].data for p in node.generate()])
+    np.testing.assert_array_equal(stream, batch.data)
+    if n_frames > 75:   # past the end of the recording: zero windows, finite features
+        assert not batch.data[-1].any()
+        assert np.isfinite(run_node(LSF, {}, {"blocks": batch})["features"].data).all()
