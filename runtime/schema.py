@@ -78,6 +78,7 @@ def graph_schema(env):
         "type": "object",
         "required": ["facegraph", "nodes"],
         "properties": {
+            "$schema": {"type": "string", "description": "this schema, for editors"},
             "facegraph": {"const": FORMAT_VERSION, "description": "the format version"},
             "name": {"type": "string"},
             "doc": {"type": "string"},

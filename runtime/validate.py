@@ -24,7 +24,7 @@ from .graph import Graph, NodeSpec
 from .graphfile import GraphDoc, RefError, apply_sets, substitute
 from .paths import resolve_input_path
 
-TOP_KEYS = {"facegraph", "name", "doc", "mode", "params", "map", "nodes", "meta"}
+TOP_KEYS = {"facegraph", "name", "doc", "mode", "params", "map", "nodes", "meta", "$schema"}
 NODE_KEYS = {"type", "in", "params", "on_error", "doc"}
 ON_ERROR = ("fail", "skip")
 MODES = ("batch", "stream")

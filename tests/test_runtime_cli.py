@@ -214,11 +214,13 @@ def test_nodes_and_schema(cli, tmp_path):
     rc, out, _ = cli("schema")
     schema = json.loads(out)
     jsonschema = pytest.importorskip("jsonschema")
-    good = {"facegraph": 1, "params": {"k": 2},
+    good = {"$schema": "graph.schema.json", "facegraph": 1, "params": {"k": 2},
             "nodes": {"src": {"type": "test.counter", "params": {"n": 3}},
                       "sc": {"type": "test.scale", "in": {"x": "src.x"},
                              "params": {"factor": "$k"}}}}
     jsonschema.validate(good, schema)
+    (tmp_path / "good.json").write_text(json.dumps(good))
+    assert cli("validate", tmp_path / "good.json")[0] == 0  # "$schema" is allowed
     for bad in ({"facegraph": 1, "nodes": {"a": {"type": "test.nope"}}},
                 {"facegraph": 1, "nodes": {"a": {"type": "test.counter", "params": {"n": 0}}}},
                 {"facegraph": 1, "nodes": {"a": {"type": "test.scale"}}}):
