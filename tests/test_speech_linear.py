@@ -194,3 +194,22 @@ def test_graphs_validate(name, tmp_path):
         if name == "voice_to_face_linear" else ["draws=3"]
     graph = build_graph(load_graph_doc(path, sets=sets), default_environment())
     assert graph is not None
+
+
+def test_corpus_features_cache_is_keyed_by_options_and_source(data_root, tmp_path):
+    from facegraph.nodes.audio.features import clip_features
+    from facegraph.nodes.speech.common import corpus_features_many
+    corpus = read_grid_corpus(data_root / "grid_s1", count=2)
+    names = corpus.names()
+    first = corpus_features_many(corpus, {"lsf": {"order": 10}, "mfcc": {}}, cache_dir=tmp_path)
+    files = sorted((tmp_path / "audio_features").iterdir())
+    assert len(files) == 4
+    again = corpus_features(corpus, "lsf", cache_dir=tmp_path, options={"order": 10})
+    np.testing.assert_array_equal(again[names[0]], first["lsf"][names[0]])
+    assert len(list((tmp_path / "audio_features").iterdir())) == 4      # read, not recomputed
+    np.testing.assert_array_equal(
+        again[names[1]], clip_features(corpus.clips[1].video, "lsf", order=10))
+    other = corpus_features(corpus, "lsf", cache_dir=tmp_path, options={"order": 12})
+    assert other[names[0]].shape[1] == 12 and len(list((tmp_path / "audio_features").iterdir())) == 6
+    with pytest.raises(InputError, match="not in the corpus"):
+        corpus_features(corpus, "lsf", clips=["nosuchclip"])

@@ -187,8 +187,9 @@ def corpus_features_many(corpus, kinds, *, clips=None, n_frames=None, sr=16000, 
     for i, name in enumerate(names):
         T = None if n_frames is None else n_frames.get(name)
         todo = []
+        src = _source_stamp(by_name[name].video)
         for k in kinds:
-            path = folder / f"{name}_{keys[k]}.npz" if folder else None
+            path = folder / f"{name}_{keys[k]}_{src}.npz" if folder else None
             f = None
             if path is not None and path.exists():
                 with np.load(path, allow_pickle=False) as z:
@@ -207,10 +208,21 @@ def corpus_features_many(corpus, kinds, *, clips=None, n_frames=None, sr=16000, 
                 out[k][name] = got[k]
                 if folder is not None:
                     folder.mkdir(parents=True, exist_ok=True)
-                    _atomic_savez(folder / f"{name}_{keys[k]}.npz", features=got[k])
+                    _atomic_savez(folder / f"{name}_{keys[k]}_{src}.npz", features=got[k])
         if progress is not None:
             progress(i + 1, len(names))
     return out
+
+
+def _source_stamp(path):
+    """A short digest of a media file's path, size and modification time: cached features of
+    another file (another corpus with the same clip names, a re-encoded clip) never match."""
+    try:
+        st = os.stat(path)
+        blob = f"{os.path.abspath(path)}|{st.st_size}|{st.st_mtime_ns}"
+    except OSError:
+        blob = str(path)
+    return hashlib.sha1(blob.encode()).hexdigest()[:8]
 
 
 def _atomic_savez(path, **arrays):
