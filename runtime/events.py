@@ -37,7 +37,11 @@ class Events:
     def __init__(self, path=None, stream=None, tty=None, keep=True, listeners=()):
         self.stream = stream if stream is not None else sys.stderr
         self.tty = self.stream.isatty() if tty is None and hasattr(self.stream, "isatty") else bool(tty)
-        self._file = open(path, "a", encoding="utf-8") if path else None
+        try:
+            self._file = open(path, "a", encoding="utf-8") if path else None
+        except OSError as exc:
+            from .errors import InputError
+            raise InputError(f"cannot write the events file {path}: {exc.strerror}") from None
         self._lock = threading.Lock()
         self.keep = keep
         self.log = []

@@ -162,6 +162,8 @@ def test_cli_bad_input_exit_codes_and_no_tracebacks(cli, tmp_path):
     assert rc == 2 and "bad.json:2:8: malformed JSON" in err and "Traceback" not in err
     rc, out, _ = cli("validate", bad, "--json")
     assert rc == 1 and json.loads(out)[0]["code"] == "bad_file"
+    rc, _, err = cli("run", bad, "--events", tmp_path / "no" / "dir" / "ev.jsonl")
+    assert rc == 2 and "cannot write the events file" in err
     rc, _, err = cli("run", tmp_path / "missing.json")
     assert rc == 2 and "graph file not found" in err
     newer = tmp_path / "newer.json"
