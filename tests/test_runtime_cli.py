@@ -162,7 +162,9 @@ def test_cli_bad_input_exit_codes_and_no_tracebacks(cli, tmp_path):
     assert rc == 2 and "bad.json:2:8: malformed JSON" in err and "Traceback" not in err
     rc, out, _ = cli("validate", bad, "--json")
     assert rc == 1 and json.loads(out)[0]["code"] == "bad_file"
-    rc, _, err = cli("run", bad, "--events", tmp_path / "no" / "dir" / "ev.jsonl")
+    ok = tmp_path / "ok.json"
+    ok.write_text(json.dumps({"facegraph": 1, "nodes": {"c": {"type": "test.const"}}}))
+    rc, _, err = cli("run", ok, "--events", tmp_path / "no" / "dir" / "ev.jsonl")
     assert rc == 2 and "cannot write the events file" in err
     rc, _, err = cli("run", tmp_path / "missing.json")
     assert rc == 2 and "graph file not found" in err
