@@ -397,7 +397,9 @@ def run_node(node_cls, params=None, inputs=None, ctx=None):
                 for k, c in out.items():
                     parts.setdefault(k, []).append(c)
             outputs.update({k: Chunk.concat(v) for k, v in parts.items()})
-        elif node_cls.stream_inputs():
+        elif any(inputs.get(k) is not None for k in node_cls.stream_inputs()):
+            # a node whose stream inputs are all optional and unconnected gets no process()
+            # call, as in streaming mode: it works from its values alone
             b, a = node.context  # an instance may set its own (from its parameters)
             chunks = {k: (pad_edges(inputs[k], b, a) if inputs.get(k) is not None else None)
                       for k in node_cls.stream_inputs()}
