@@ -155,22 +155,22 @@ def run(quick=False):
                                               f" from {len(boot_clips)} clips"}
 
     # the variants table (error and speed against modes, scales and iterations)
-    variants = [
-        ("shape 10", {"max_shape": 10}, {}),
+    variants = [  # each row changes one thing from the defaults (DEFAULTS, Fitter())
+        ("shape 20", {"max_shape": 20}, {}),
         ("shape 30", {"max_shape": 30, "shape_variance": 0.995}, {}),
-        ("app_fit 10", {"max_app_fit": 10}, {}),
-        ("app_fit 60", {"max_app_fit": 60}, {}),
-        ("scales 0.5,1", {"scales": (0.5, 1.0)}, {}),
+        ("app_fit 5", {"max_app_fit": 5}, {}),
+        ("app_fit 30", {"max_app_fit": 30}, {}),
+        ("scales 0.25,0.5,1", {"scales": (0.25, 0.5, 1.0)}, {}),
+        ("scales 0.5,0.75", {"scales": (0.5, 0.75)}, {}),
         ("scales 0.25,0.5", {"scales": (0.25, 0.5)}, {}),
-        ("scales 0.25,0.5, shape 10", {"scales": (0.25, 0.5), "max_shape": 10}, {}),
-        ("scales 0.25,0.5,0.75", {"scales": (0.25, 0.5, 0.75)}, {}),
-        ("default, 2 iters", None, {"warm_iters": 2}),
-        ("default, 6 iters", None, {"warm_iters": 6}),
-        ("default, 2 warm levels", None, {"warm_levels": 2, "warm_iters": (3, 3)}),
-        ("default, no appearance", None, {"appearance": False}),
+        ("2 iters", None, {"warm_iters": 2}),
+        ("6 iters", None, {"warm_iters": 6}),
+        ("2 warm levels", None, {"warm_levels": 2, "warm_iters": (3, 3)}),
+        ("no shape prior", None, {"prior": 0.0}),
+        ("no appearance solve", None, {"appearance": False}),
     ]
     if quick:
-        variants = [variants[2], variants[5], variants[6]]
+        variants = [variants[2], variants[6], variants[7]]
     else:
         variants.append((f"{n_build} labelled clips", "aam100", {}))
     rows = [(f"default ({n_train} clips)", aam.n_shape, aam.levels[-1].app_modes.shape[0],

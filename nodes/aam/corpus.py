@@ -30,11 +30,11 @@ __all__ = ["labelled_frames", "build_from_corpus", "track_clip", "track_corpus",
 
 TRACKS_FORMAT = "facegraph.corpus_tracks"
 TRACKS_VERSION = 1
-SAMPLE_VERSION = 2  # bump when the sample model's recipe changes (invalidates caches)
+SAMPLE_VERSION = 3  # bump when the sample model's recipe changes (invalidates caches)
 # The sample model is built from the labels of the first 40 training clips: measured on the 30
 # held-out clips (benchmarks/bench_aam.py), models from more labelled clips tracked *worse*
-# (40 clips: 0.0108 IOD, 100: 0.0121, all 270: 0.0153), their larger appearance subspaces
-# projecting out more of the alignment signal.
+# (40 clips: 0.0108 IOD, 100: 0.0121, all 270: 0.0153, with 20 shape modes and scales
+# 0.25/0.5/1), their larger appearance subspaces projecting out more of the alignment signal.
 SAMPLE_TRAIN_CLIPS = 40
 
 

@@ -37,11 +37,11 @@ FORMAT_NAME = "facegraph.aam"
 # Build options and their defaults (chosen from benchmarks/bench_aam.py's table; see README).
 DEFAULTS = {
     "shape_variance": 0.98,   # fraction of the (similarity-free) shape variance kept
-    "max_shape": 20,          # cap on shape modes
+    "max_shape": 10,          # cap on shape modes
     "app_variance": 0.98,     # fraction of the colour appearance variance kept
     "max_app": 30,            # cap on colour appearance modes (rendering model)
     "max_app_fit": 15,        # cap on grey appearance modes per fitting level (project-out)
-    "scales": (0.25, 0.5, 1.0),  # fitting levels, relative to the reference frame (coarse first)
+    "scales": (0.25, 0.5, 0.75),  # fitting levels, relative to the reference frame (coarse first)
     "margin": 5,              # pixels around the mean shape in the reference frame
     "fit_margin": 0,          # fitting levels also sample this far outside the shape (pixels)
     "max_app_frames": 2000,   # appearance PCA uses at most this many frames (evenly spread)

@@ -78,6 +78,8 @@ class Build(Node):
 
     def process(self, chunks):
         lm, fr = chunks.get("landmarks"), chunks.get("frames")
+        if lm is None and fr is None:  # building from the corpus value alone
+            return {}
         if lm is None or fr is None:
             raise InputError(f"{self.ctx.node_id}: building from streams needs both "
                              "'landmarks' and 'frames'")
