@@ -153,25 +153,32 @@ def pca(X, *, variance=0.98, max_modes=None, dtype=np.float32):
         raise InputError(f"PCA needs at least 2 samples, got {N}")
     mean = X.mean(0)
     Xc = X - mean
+
+    def n_keep(ev):
+        ev = ev / (N - 1)
+        k = int(np.searchsorted(np.cumsum(ev) / ev.sum(), min(variance, 1.0) - 1e-12) + 1)
+        return min(k, len(ev)) if max_modes is None else min(k, len(ev), int(max_modes))
+
     if N <= D:
         G = (Xc @ Xc.T).astype(np.float64)
         ev, U = np.linalg.eigh(G)
         ev, U = ev[::-1], U[:, ::-1]
         keep = ev > ev[0] * 1e-10
         ev, U = ev[keep], U[:, keep]
-        modes = (U.T.astype(dtype) @ Xc) / np.sqrt(ev)[:, None].astype(dtype)
+        k = n_keep(ev)
+        # map back only the kept eigenvectors: (k, D), never (N, D)
+        modes = (U[:, :k].T.astype(dtype) @ Xc) / np.sqrt(ev[:k])[:, None].astype(dtype)
     else:
         C = (Xc.T @ Xc).astype(np.float64)
         ev, V = np.linalg.eigh(C)
         ev, V = ev[::-1], V[:, ::-1]
         keep = ev > ev[0] * 1e-10
         ev, V = ev[keep], V[:, keep]
-        modes = V.T.astype(dtype)
+        k = n_keep(ev)
+        modes = V[:, :k].T.astype(dtype)
+    del Xc
     ev = ev / (N - 1)
     total = float(ev.sum())
-    k = int(np.searchsorted(np.cumsum(ev) / total, min(variance, 1.0) - 1e-12) + 1)
-    k = min(k, len(ev)) if max_modes is None else min(k, len(ev), int(max_modes))
-    modes = modes[:k]
     # re-orthonormalise (float32 round-off of the Gram route)
     q, r = np.linalg.qr(modes.T.astype(np.float64))
     modes = (q * np.sign(np.diag(r))).T.astype(dtype)
