@@ -293,7 +293,25 @@ class BadOutput(Node):
         return {} if self.p["mode"] == "missing" else {"total": 1.0}
 
 
-NODES = [BadOutput, Counter_, WithValue, Scale, Add, Smooth, Sum, Const, Offset, Collect, WriteJson, ReadText, Fail,
+class Optional_(Node):
+    """An optional stream input; outputs how many chunks it processed (a value)."""
+
+    type_name = "test.optional"
+    inputs = {"x": Port("Array", optional=True)}
+    outputs = {"calls": value("Json")}
+
+    def setup(self, values):
+        self.calls = 0
+
+    def process(self, chunks):
+        self.calls += 1
+        return {}
+
+    def finish(self):
+        return {"calls": self.calls}
+
+
+NODES = [Optional_, BadOutput, Counter_, WithValue, Scale, Add, Smooth, Sum, Const, Offset, Collect, WriteJson, ReadText, Fail,
          Slow, Frames, Opaque]
 
 

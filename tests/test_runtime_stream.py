@@ -230,3 +230,16 @@ def test_flow_limiter_counts_fan_out_and_joins(env, tmp_path):
     assert sched._in_flight == {"src": 0} and sched._refs == {}  # every packet accounted for
     x = res.values[("col", "data")]["x"].ravel()
     np.testing.assert_array_equal(x, 3 * res.values[("col", "data")]["t_us"] / 40000)
+
+
+@pytest.mark.parametrize("mode", ["batch", "stream"])
+def test_unconnected_optional_stream_input_means_no_process_call(env, tmp_path, mode):
+    nodes = {"o": {"type": "test.optional"}, "src": {"type": "test.counter", "params": {"n": 3}},
+             "o2": {"type": "test.optional", "in": {"x": "src.x"}}}
+    g = graph(env, nodes)
+    if mode == "batch":
+        res = BatchScheduler(env, use_cache=False).run(g)
+    else:
+        res, _ = stream(env, g, tmp_path, use_cache=False)
+    assert res.values[("o", "calls")] == 0
+    assert res.values[("o2", "calls")] == (1 if mode == "batch" else 3)
