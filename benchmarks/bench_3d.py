@@ -113,7 +113,8 @@ def _render(quick):
     texture = AppearanceTexture(aam)
     tex = appearance_textures(aam, params, texture)
     with MeshRenderer(dense.triangles, dense.uv, size=(480, 640)) as r:
-        r.render(verts[0], tex[0])
+        for i in range(min(10, n)):  # warm up (shader compilation, texture upload paths)
+            r.render(verts[i], tex[i])
         t0 = time.perf_counter()
         for i in range(n):
             r.render(verts[i], tex[i])
