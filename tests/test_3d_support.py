@@ -13,7 +13,6 @@ import time
 
 import numpy as np
 
-from facegraph.nodes.common import split_clips
 from facegraph.runtime.paths import data_root
 
 

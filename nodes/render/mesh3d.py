@@ -177,7 +177,8 @@ class MeshRenderer:
             sil = pl.add_silhouette(mesh, color="black", line_width=self.outline_width)
             # the open mesh's rim is a border, not a silhouette edge: draw it too
             sil.GetMapper().GetInputAlgorithm().BorderEdgesOn()
-        pl.enable_parallel_projection() if self.parallel else None
+        if self.parallel:
+            pl.enable_parallel_projection()
         pl.camera_position = "xy"
         pl.reset_camera()
         cam = pl.camera

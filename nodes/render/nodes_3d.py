@@ -60,12 +60,11 @@ def _spun(vertices, degrees):
 class _Mesh3DBase(Node):
     stateful = True
 
-    def _start(self, values, off_screen=True):
+    def _start(self, values):
         self.aam, self.dense = _inputs(self, values)
         self.texture = AppearanceTexture(self.aam)
         self.renderer = None
         self._t0 = None
-        self._off_screen = off_screen
 
     def _renderer(self):
         if self.renderer is None:
@@ -153,7 +152,7 @@ class Preview(_Mesh3DBase):
     }
 
     def setup(self, values):
-        self._start(values, off_screen=self.p["offscreen"])
+        self._start(values)
         self.window = None
         self.writer = None
         if not self.p["offscreen"]:
