@@ -13,9 +13,13 @@ cca_speedup_vs_sklearn    time of sklearn's NIPALS CCA over this closed-form CCA
 linear_corr               held-out clips (the 30 of split_clips): mean Pearson correlation between
                           the linear map's predicted and the tracked trajectories of the first 3
                           shape parameters (map trained on the 270 training clips)
-linear_corr_mean_baseline the same correlation for the training-mean prediction (0 by definition:
-                          constant), with its RMSE ratio as the note
 linear_articulation       predicted / real standard deviation of those trajectories (mean)
+linear_rmse_vs_mean       RMSE of the map over RMSE of predicting the training mean (same columns)
+linear_corr_<kind>        linear_corr with LSF, LPC or formant features instead of MFCC
+
+Side outputs (not committed, ``out/``): ``cca_figure5.csv``/``.png`` (the full Figure 5, 25 to
+3000 frames, 100 draws) and ``figure6_linear_<clip>_p<i>.png`` (Figure 6 style trajectories of
+the first 3 shape parameters on the first held-out clip).
 """
 
 from __future__ import annotations
@@ -27,7 +31,8 @@ import numpy as np
 
 FIGURES = ["audio_features_rtf", "audio_features_rtf_cpu", "cca_first_corr_mfcc", "cca_first_corr_lsf",
            "cca_first_corr_lpc", "cca_first_corr_formants", "cca_speedup_vs_sklearn",
-           "linear_corr", "linear_articulation", "linear_rmse_vs_mean"]
+           "linear_corr", "linear_articulation", "linear_rmse_vs_mean", "linear_corr_lsf",
+           "linear_corr_lpc", "linear_corr_formants"]
 
 OUT = Path(__file__).resolve().parent.parent / "out"
 
@@ -130,6 +135,17 @@ def run(quick=False):
         "value": round(ev["rmse"] / ev["baseline_rmse"], 3), "unit": "ratio",
         "note": f"RMSE {ev['rmse']:.3f} vs {ev['baseline_rmse']:.3f} predicting the training "
                 f"mean (under 1 beats the mean)"}
+    # the same map on the other feature sets (same clips, same settings)
+    for kind in ("lsf", "lpc", "formants"):
+        fk = corpus_features(corpus, kind, clips=names, n_frames=n_frames, cache_dir=cache)
+        mk = train_linear_map(fk, tracks, train, feature=kind, context=4, n_components=5,
+                              aam=aam)
+        evk = evaluate_clips({c: mk.predict_clip(fk[c]) for c in held}, tracks, held,
+                             columns=(0, 1, 2), baseline_mean=train_mean)
+        out[f"linear_corr_{kind}"] = {
+            "value": round(evk["corr"], 4), "unit": "pearson",
+            "note": f"as linear_corr with {kind} features (articulation "
+                    f"{evk['articulation']:.2f})"}
     # Figure 6: real against synthesised trajectory of shape parameter 1 on a held-out clip
     clip = held[0]
     real = np.asarray(tracks[clip]["params"])[:, 4:]
