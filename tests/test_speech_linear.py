@@ -213,3 +213,37 @@ def test_corpus_features_cache_is_keyed_by_options_and_source(data_root, tmp_pat
     assert other[names[0]].shape[1] == 12 and len(list((tmp_path / "audio_features").iterdir())) == 6
     with pytest.raises(InputError, match="not in the corpus"):
         corpus_features(corpus, "lsf", clips=["nosuchclip"])
+
+
+def test_graph_batch_and_stream_give_the_same_track(lin, tmp_path, monkeypatch, data_root):
+    """audio -> frames -> MFCC -> map_linear -> write_track through the CLI, batch and
+    streaming schedulers: the same parameters, frame for frame."""
+    from facegraph.runtime.cli import main
+    from facegraph.nodes.io.writers import read_track
+    model_dir = lin["model"].save(tmp_path / "linear")
+    clip = lin["held"][0]
+    graph = {
+        "facegraph": 1, "name": "lin_test",
+        "params": {"audio": str(data_root / "grid_s1" / "video" / f"{clip}.mpg"),
+                   "model": str(model_dir), "track": "t.npz"},
+        "nodes": {
+            "sound": {"type": "io.read_audio", "params": {"path": "$audio"}},
+            "frames": {"type": "audio.frames", "in": {"audio": "sound.audio"}},
+            "mfcc": {"type": "audio.mfcc", "in": {"blocks": "frames.blocks"}},
+            "linear": {"type": "speech.load_linear", "params": {"path": "$model"}},
+            "map": {"type": "speech.map_linear", "params": {"context": 4},
+                    "in": {"features": "mfcc.features", "linear": "linear.linear"}},
+            "track": {"type": "io.write_track", "in": {"params": "map.params"},
+                      "params": {"path": "$track"}}}}
+    path = tmp_path / "g.json"
+    path.write_text(json.dumps(graph))
+    monkeypatch.setenv("FACEGRAPH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.chdir(tmp_path)
+    assert main(["run", str(path), "--set", "track=b.npz", "--quiet"]) == 0
+    assert main(["run", str(path), "--mode", "stream", "--set", "track=s.npz", "--quiet"]) == 0
+    b, s = read_track(tmp_path / "b.npz"), read_track(tmp_path / "s.npz")
+    assert b["params"].shape == (75, lin["aam"].n_params)
+    np.testing.assert_array_equal(b["timestamps_us"], s["timestamps_us"])
+    np.testing.assert_allclose(s["params"], b["params"], rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(b["params"], lin["model"].predict_params(lin["feats"][clip]),
+                               rtol=1e-6, atol=1e-6)

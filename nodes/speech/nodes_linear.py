@@ -181,3 +181,19 @@ class MapLinear(Node):
             out["landmarks"] = Chunk(self.aam.landmarks(params), core.t_us,
                                      dict(meta, frame_size=size))
         return out
+
+
+class LoadLinear(Node):
+    """Load a fitted linear voice map from its model folder (written by speech.train_linear's
+    ``out`` or ``LinearVoiceMap.save``)."""
+
+    type_name = "speech.load_linear"
+    version = "1"
+    outputs = {"linear": value("LinearVoiceMap", "the map")}
+    params = {"path": Param("path", doc="the model folder (manifest.json + arrays.npz)")}
+
+    def finish(self):
+        try:
+            return {"linear": LinearVoiceMap.load(self.p["path"])}
+        except InputError as exc:
+            raise InputError(f"{self.ctx.node_id}: {exc}") from None
