@@ -29,10 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
-FIGURES = ["audio_features_rtf", "audio_features_rtf_cpu", "cca_first_corr_mfcc", "cca_first_corr_lsf",
-           "cca_first_corr_lpc", "cca_first_corr_formants", "cca_speedup_vs_sklearn",
-           "linear_corr", "linear_articulation", "linear_rmse_vs_mean", "linear_corr_lsf",
-           "linear_corr_lpc", "linear_corr_formants"]
+FIGURES = ["audio_features_rtf", "audio_features_rtf_cpu", "cca_first_corr_mfcc",
+           "cca_first_corr_lsf", "cca_first_corr_lpc", "cca_first_corr_formants",
+           "cca_speedup_vs_sklearn", "linear_corr", "linear_articulation", "linear_rmse_vs_mean",
+           "linear_corr_lsf", "linear_corr_lpc", "linear_corr_formants"]
 
 OUT = Path(__file__).resolve().parent.parent / "out"
 
@@ -92,8 +92,9 @@ def run(quick=False):
         v = res["kinds"][k]
         out[f"cca_first_corr_{k}"] = {
             "value": round(float(v["mean"][0]), 4), "unit": "corr",
-            "note": f"1000 frames x {draws} draws (sd {float(v['sd'][0]):.3f}), D={feats[k].shape[1]}"
-                    f" vs {Y.shape[1]} AAM params, {len(Y)} converged frames of {len(names)} clips"}
+            "note": f"1000 frames x {draws} draws (sd {float(v['sd'][0]):.3f}), "
+                    f"D={feats[k].shape[1]} vs {Y.shape[1]} AAM params, {len(Y)} converged "
+                    f"frames of {len(names)} clips"}
     # Figure 5 in full (CSV + PNG) when not quick
     if not quick:
         full = correlation_vs_frames(feats, Y, n_draws=100, seed=0)
@@ -112,8 +113,9 @@ def run(quick=False):
     t0 = time.perf_counter()
     SkCCA(n_components=1, max_iter=500).fit(X1, Y1)
     theirs = time.perf_counter() - t0
-    out["cca_speedup_vs_sklearn"] = {"value": round(theirs / ours, 1), "unit": "x",
-                                     "note": f"ours {ours * 1e3:.2f} ms, sklearn {theirs * 1e3:.1f} ms"}
+    out["cca_speedup_vs_sklearn"] = {
+        "value": round(theirs / ours, 1), "unit": "x",
+        "note": f"ours {ours * 1e3:.2f} ms, sklearn {theirs * 1e3:.1f} ms"}
 
     # the linear map: train on the training clips, measure on the 30 held-out ones
     train, held = split_clips(names)
@@ -127,7 +129,8 @@ def run(quick=False):
     ev = evaluate_clips(pred, tracks, held, columns=(0, 1, 2), baseline_mean=train_mean)
     out["linear_corr"] = {"value": round(ev["corr"], 4), "unit": "pearson",
                           "note": f"first 3 shape params, {len(held)} held-out clips, "
-                                  f"MFCC +-4 frames, 5 canonical factors, trained on {len(train)} clips"}
+                                  f"MFCC +-4 frames, 5 canonical factors, trained on "
+                                  f"{len(train)} clips"}
     out["linear_articulation"] = {"value": round(ev["articulation"], 3), "unit": "std ratio",
                                   "note": "predicted / tracked std, first 3 shape params "
                                           "(1 = full; under 1 = under-articulated)"}

@@ -210,7 +210,8 @@ def test_corpus_features_cache_is_keyed_by_options_and_source(data_root, tmp_pat
     np.testing.assert_array_equal(
         again[names[1]], clip_features(corpus.clips[1].video, "lsf", order=10))
     other = corpus_features(corpus, "lsf", cache_dir=tmp_path, options={"order": 12})
-    assert other[names[0]].shape[1] == 12 and len(list((tmp_path / "audio_features").iterdir())) == 6
+    assert other[names[0]].shape[1] == 12
+    assert len(list((tmp_path / "audio_features").iterdir())) == 6
     with pytest.raises(InputError, match="not in the corpus"):
         corpus_features(corpus, "lsf", clips=["nosuchclip"])
 
