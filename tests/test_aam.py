@@ -206,6 +206,8 @@ def test_bad_landmarks_are_clear_errors(grid_aam, labelled, tmp_path):
         grid_aam.params_from_landmarks(L[:, :60])
     with pytest.raises(InputError, match="4 landmark sets"):
         build_aam(L, frames[:3])
+    with pytest.raises(InputError, match=r"landmarks\[2\]: points lie outside"):
+        build_aam(np.concatenate([L[:2], L[2:] + 500]), frames)
     pts = tmp_path / "0000.pts"
     pts.write_text("version: 1\nn_points: 3\n{\n1 2\n3 4\n5 6\n}\n")
     with pytest.raises(InputError, match="0000.pts"):

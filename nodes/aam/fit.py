@@ -6,8 +6,13 @@ images of the mean appearance, projected out of the appearance subspace, and the
 are computed once (:class:`Fitter`). Each iteration is then: one warp of the frame into the
 level's reference frame (one ``cv2.remap``), one (m, n_pixels) product for the update, and the
 inverse-compositional update of the landmarks through the current piecewise-affine warp's
-vertex Jacobians (M&B section 4.1.1), followed by a projection onto the shape model. The
-appearance parameters are solved after the shape (in colour, at the model's reference frame).
+vertex Jacobians (M&B section 4.1.1), followed by a projection onto the shape model and a
+backtracking check of the project-out cost. A Gaussian prior on the shape parameters enters the
+Gauss-Newton step (MAP). The appearance parameters are solved after the shape (in colour, at
+the model's reference frame).
+
+Tracking (warm start from the previous frame) fits only the finest level, on a crop around the
+face; a cold start (detection, or ``warm=False``) runs every level coarse to fine.
 
 A fit is flagged not converged ("lost") when the project-out residual's RMS exceeds
 ``lost_factor`` times the largest residual of the training frames, when the shape is far from

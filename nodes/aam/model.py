@@ -405,8 +405,9 @@ def build_aam(landmarks, frames, *, progress=None, **options):
     landmarks : np.ndarray [shape=(N, n_points, 2)]
         0-based frame pixels.
     frames : np.ndarray [shape=(N, H, W, 3), dtype=uint8] or sequence of (H, W, 3)
-        RGB frames, or a callable ``frames(i) -> (H, W, 3)`` with ``len``-less use (pass a
-        sequence-like object with ``__getitem__`` and ``__len__`` to avoid holding every frame).
+        RGB frames: an array, or any object with ``__len__`` and ``__getitem__`` (frames are
+        read in increasing index order, and only the appearance subset of them), so a caller
+        can decode them lazily instead of holding every frame.
     progress : callable or None
         ``progress(done, total, what)``.
     **options
@@ -433,6 +434,12 @@ def build_aam(landmarks, frames, *, progress=None, **options):
         raise InputError(f"build_aam: need at least 3 labelled frames, got {N}")
     frames = _check_frames(frames, N)
     H, W = np.asarray(frames[0]).shape[:2]
+    slack = 0.1 * max(H, W)
+    outside = ((L[..., 0] < -slack) | (L[..., 0] > W + slack) | (L[..., 1] < -slack)
+               | (L[..., 1] > H + slack)).any(1)
+    if outside.any():
+        raise InputError(f"landmarks[{int(np.flatnonzero(outside)[0])}]: points lie outside the "
+                         f"{W}x{H} frame")
     margin = int(opt["margin"])
     report = progress or (lambda *a: None)
 

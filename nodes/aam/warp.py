@@ -196,12 +196,18 @@ def render_into(canvas, ref_image, ref_points, shape, triangles, alpha=1.0, feat
     coef = np.empty((n_tri + 1, 6), np.float32)
     coef[0] = (0, 0, -1e4, 0, 0, -1e4)  # outside every triangle: sample nothing
     coef[1:] = inv.reshape(n_tri, 6)
-    A = coef[index]  # (h, w, 6): the affine of each pixel's triangle
+    coef = np.ascontiguousarray(coef.T)  # (6, n_tri + 1): contiguous gathers below
     h, w = index.shape
     xs = np.arange(w, dtype=np.float32)[None, :]
     ys = np.arange(h, dtype=np.float32)[:, None]
-    mapx = A[..., 0] * xs + A[..., 1] * ys + A[..., 2]
-    mapy = A[..., 3] * xs + A[..., 4] * ys + A[..., 5]
+    flat = index.ravel()
+    c = [np.take(coef[k], flat).reshape(h, w) for k in range(6)]  # each pixel's affine
+    mapx = c[0] * xs
+    mapx += c[1] * ys
+    mapx += c[2]
+    mapy = c[3] * xs
+    mapy += c[4] * ys
+    mapy += c[5]
     patch = cv2.remap(ref_image, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     region = canvas[y0:y1, x0:x1]
     if feather <= 0 and alpha >= 1.0:
