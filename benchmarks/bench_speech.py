@@ -107,9 +107,9 @@ def train_linear(feats, tracks, clips, aam):
     """The linear map as its own benchmark trains it (``linear_corr``: MFCC, its default
     context)."""
     from facegraph.nodes.speech.linear import train_linear_map
-    from facegraph.nodes.speech.nodes_linear import DEFAULT_CONTEXT as LINEAR_CONTEXT
+    from facegraph.nodes.speech.nodes_linear import DEFAULT_COMPONENTS, DEFAULT_CONTEXT
     return train_linear_map(feats, tracks, clips, feature="mfcc", feature_options={"n_mfcc": 13},
-                            context=LINEAR_CONTEXT, aam=aam)
+                            context=DEFAULT_CONTEXT, n_components=DEFAULT_COMPONENTS, aam=aam)
 
 
 # ------------------------------------------------------------------------------------------
@@ -210,30 +210,46 @@ def run(quick=False):
 # ------------------------------------------------------------------------------------------
 DATA_CLIPS = (10, 20, 40, 80, 160, 270)
 HIDDEN = (5, 10, 20, 50)
+ALPHAS = (10.0, 30.0, 100.0, 300.0)
 CONTEXTS = tuple(range(8))
 
 
 def study(quick=False, sample=None):
     """Train networks over the three axes of the paper's study and measure each on the
     held-out clips. Returns a list of row dicts (one per configuration, averaged over seeds)."""
-    from facegraph.nodes.speech.nodes_network import DEFAULT_CONTEXT, DEFAULT_HIDDEN
+    from facegraph.nodes.speech.nodes_network import DEFAULT_ALPHA, DEFAULT_CONTEXT, DEFAULT_HIDDEN
     from facegraph.runtime import InputError
     aam, tracks, feats, train, held, _ = sample or load_sample()
     seeds = (0,) if quick else (0, 1)
     rows = []
 
-    def net_row(axis, n_clips, hidden, context):
+    cache_path = _study_cache_path()
+    cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
+
+    def net_row(axis, n_clips, hidden, context, alpha=None):
+        alpha = DEFAULT_ALPHA if alpha is None else alpha
+        key = json.dumps([n_clips, hidden, context, alpha, list(seeds)])
+        if key in cache:
+            return dict(cache[key], axis=axis)
+        row = _net_row(axis, n_clips, hidden, context, alpha)
+        cache[key] = row
+        tmp = cache_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(cache))
+        os.replace(tmp, cache_path)
+        return row
+
+    def _net_row(axis, n_clips, hidden, context, alpha):
         clips = train[:n_clips]
         got = []
         for seed in seeds:
             try:
                 net = train_net(feats, tracks, clips, aam, hidden=hidden, context=context,
-                                random_state=seed)
+                                alpha=alpha, random_state=seed)
             except InputError as exc:
                 msg = str(exc)
                 need = msg.split("about ")[1].split(" clips")[0] if "about " in msg else "?"
                 return {"axis": axis, "model": "network", "clips": len(clips), "hidden": hidden,
-                        "context": context, "corr": None, "corr_sd": None,
+                        "context": context, "alpha": alpha, "corr": None, "corr_sd": None,
                         "articulation": None, "articulation_raw": None, "train_s": None,
                         "mouth_r": None, "note": f"too little data (needs about {need} clips)"}
             r = evaluate(net, feats, tracks, held)
@@ -244,10 +260,10 @@ def study(quick=False, sample=None):
             got.append((r["corr"], r["articulation"], raw["articulation"], net.train_s_, m))
         g = np.array(got)
         row = {"axis": axis, "model": "network", "clips": len(clips), "hidden": hidden,
-               "context": context, "corr": g[:, 0].mean(), "corr_sd": g[:, 0].std(),
+               "context": context, "alpha": alpha, "corr": g[:, 0].mean(), "corr_sd": g[:, 0].std(),
                "articulation": g[:, 1].mean(), "articulation_raw": g[:, 2].mean(),
                "train_s": g[:, 3].mean(), "mouth_r": g[:, 4].mean(), "note": ""}
-        print(f"  {axis:8s} clips={len(clips):3d} H={hidden:2d} C={context} "
+        print(f"  {axis:8s} clips={len(clips):3d} H={hidden:2d} C={context} alpha={alpha:g} "
               f"r={row['corr']:.3f}+-{row['corr_sd']:.3f} art={row['articulation']:.2f} "
               f"(raw {row['articulation_raw']:.2f}) {row['train_s']:.1f}s", flush=True)
         return row
@@ -260,16 +276,18 @@ def study(quick=False, sample=None):
         linear = train_linear(feats, tracks, train[:n], aam)
         lin = evaluate(linear, feats, tracks, held)
         rows.append({"axis": "data", "model": "linear", "clips": n, "hidden": None,
-                     "context": 2, "corr": lin["corr"], "corr_sd": 0.0,
+                     "context": linear.context_[0], "alpha": None, "corr": lin["corr"], "corr_sd": 0.0,
                      "articulation": lin["articulation"], "articulation_raw": lin["articulation"],
                      "train_s": None, "mouth_r": mouth_corr(linear, feats, tracks, held, aam)[0],
-                     "note": "CCA + least squares"})
-        print(f"  data     clips={n:3d} linear r={lin['corr']:.3f} "
+                     "note": f"CCA ({linear.n_components} factors) + least squares"})
+        print(f"  data     clips={n:3d} linear r={lin['corr']:.3f} C={linear.context_[0]} "
               f"art={lin['articulation']:.2f}", flush=True)
     for h in HIDDEN:
         rows.append(net_row("hidden", len(train), h, DEFAULT_CONTEXT))
     for c in (CONTEXTS[::2] if quick else CONTEXTS):
         rows.append(net_row("context", len(train), DEFAULT_HIDDEN, c))
+    for a in (ALPHAS[::2] if quick else ALPHAS):
+        rows.append(net_row("alpha", len(train), DEFAULT_HIDDEN, DEFAULT_CONTEXT, a))
     rows.extend(sklearn_rows(feats, tracks, train, held, aam, DEFAULT_HIDDEN, DEFAULT_CONTEXT))
     return rows
 
@@ -296,7 +314,8 @@ def sklearn_rows(feats, tracks, train, held, aam, hidden, context):
                           ("adam", {"max_iter": 200, "early_stopping": True,
                                     "validation_fraction": 0.15, "n_iter_no_change": 10})):
         t0 = time.perf_counter()
-        m = MLPRegressor((hidden,), activation="tanh", solver=solver, alpha=alpha,
+        m = MLPRegressor(hidden_layer_sizes=(hidden,), activation="tanh", solver=solver,
+                         alpha=alpha,
                          random_state=0, **extra).fit(X, Y)
         secs = time.perf_counter() - t0
 
@@ -307,7 +326,7 @@ def sklearn_rows(feats, tracks, train, held, aam, hidden, context):
 
         r = evaluate(Wrapped(), feats, tracks, held)
         row = {"axis": "sklearn", "model": f"MLPRegressor {solver}", "clips": len(train),
-               "hidden": hidden, "context": context, "corr": r["corr"], "corr_sd": 0.0,
+               "hidden": hidden, "context": context, "alpha": alpha, "corr": r["corr"], "corr_sd": 0.0,
                "articulation": r["articulation"], "articulation_raw": r["articulation"],
                "train_s": secs, "mouth_r": mouth_corr(Wrapped(), feats, tracks, held, aam)[0],
                "note": f"{m.n_iter_} iterations, no articulation gain"}
@@ -315,6 +334,21 @@ def sklearn_rows(feats, tracks, train, held, aam, hidden, context):
               f"{secs:.1f}s", flush=True)
         rows.append(row)
     return rows
+
+
+def _study_cache_path():
+    """Results of finished configurations, keyed by configuration, valid for one version of
+    the network code and of the sample model (a rerun only trains what is new)."""
+    import hashlib
+
+    from facegraph.nodes.aam.corpus import SAMPLE_VERSION, SAMPLE_TRAIN_CLIPS
+    from facegraph.nodes.speech import network
+    from facegraph.runtime.paths import cache_root
+    h = hashlib.sha1(Path(network.__file__).read_bytes()
+                     + f"{SAMPLE_VERSION}/{SAMPLE_TRAIN_CLIPS}".encode()).hexdigest()[:12]
+    folder = cache_root() / "speech"
+    folder.mkdir(parents=True, exist_ok=True)
+    return folder / f"study_{h}.json"
 
 
 def _fmt(v, spec=".3f"):
@@ -327,8 +361,9 @@ def write_study(rows, held, n_train):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from facegraph.nodes.speech.nodes_network import DEFAULT_HIDDEN
     RESULTS.mkdir(parents=True, exist_ok=True)
-    cols = ["axis", "model", "clips", "hidden", "context", "corr", "corr_sd", "articulation",
+    cols = ["axis", "model", "clips", "hidden", "context", "alpha", "corr", "corr_sd", "articulation",
             "articulation_raw", "mouth_r", "train_s", "note"]
     tmp = RESULTS / ".speech_study.csv.tmp"
     with open(tmp, "w", newline="") as f:
@@ -338,7 +373,7 @@ def write_study(rows, held, n_train):
             w.writerow({k: ("" if r[k] is None else r[k]) for k in cols})
     os.replace(tmp, RESULTS / "speech_study.csv")
 
-    fig, axes = plt.subplots(1, 3, figsize=(12, 3.6), dpi=110)
+    fig, axes = plt.subplots(1, 4, figsize=(15, 3.6), dpi=110)
     d = [r for r in rows if r["axis"] == "data"]
     for model, color in (("network", "C3"), ("linear", "C0")):
         for key, style, what in (("corr", "o-", "p1-p3"), ("mouth_r", "s--", "mouth")):
@@ -349,21 +384,26 @@ def write_study(rows, held, n_train):
     axes[0].set_xlabel("training clips (75 frames each)")
     axes[0].set_title("training data")
     axes[0].legend(fontsize=8)
-    for ax, axis, key, label in ((axes[1], "hidden", "hidden", "hidden units"),
-                                 (axes[2], "context", "context", "context frames each side")):
+    series = [(axes[1], "hidden", "hidden", "hidden units", "C3", "")]
+    series.append((axes[2], "context", "context", "context frames each side", "C3",
+                   f" (H={DEFAULT_HIDDEN})"))
+    series.append((axes[3], "alpha", "alpha", "L2 penalty alpha", "C3", ""))
+    for ax, axis, key, label, color, tag in series:
         pts = [(r[key], r["corr"], r["corr_sd"], r["mouth_r"]) for r in rows
                if r["axis"] == axis and r["corr"] is not None]
         if pts:
             x, y, e, m = zip(*pts)
-            ax.errorbar(x, y, yerr=e, fmt="o-", color="C3", capsize=3, label="p1-p3")
-            ax.plot(x, m, "s--", color="C3", label="mouth opening")
-            ax.legend(fontsize=8)
+            ax.errorbar(x, y, yerr=e, fmt="o-", color=color, capsize=3, label="p1-p3" + tag)
+            ax.plot(x, m, "s--", color=color, label="mouth opening" + tag)
+            ax.legend(fontsize=7)
         ax.set_xlabel(label)
-        ax.set_title(label)
-    if rows[0]:
-        axes[1].set_xscale("log")
-        axes[1].set_xticks(HIDDEN)
-        axes[1].set_xticklabels([str(h) for h in HIDDEN])
+        ax.set_title(label + ("" if axis in ("hidden", "alpha") else tag), fontsize=10)
+    from matplotlib.ticker import NullFormatter
+    axes[1].set_xscale("log")
+    axes[1].set_xticks(HIDDEN)
+    axes[1].set_xticklabels([str(h) for h in HIDDEN])
+    axes[1].xaxis.set_minor_formatter(NullFormatter())
+    axes[3].set_xscale("log")
     for ax in axes:
         ax.set_ylabel("held-out r")
         ax.grid(True, alpha=0.3)
@@ -374,13 +414,14 @@ def write_study(rows, held, n_train):
     plt.close(fig)
     os.replace(tmp, RESULTS / "speech_study.png")
 
-    lines = ["| axis | model | clips | hidden | context | r (p1-p3) | sd over seeds | "
+    lines = ["| axis | model | clips | hidden | context | alpha | r (p1-p3) | sd over seeds | "
              "mouth r | articulation | articulation (no gain) | train s | note |",
-             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+             "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         lines.append("| " + " | ".join([
             r["axis"], r["model"], str(r["clips"]), "" if r["hidden"] is None else str(r["hidden"]),
-            str(r["context"]), _fmt(r["corr"]), _fmt(r["corr_sd"]), _fmt(r["mouth_r"]),
+            str(r["context"]), _fmt(r["alpha"], "g"), _fmt(r["corr"]), _fmt(r["corr_sd"]),
+            _fmt(r["mouth_r"]),
             _fmt(r["articulation"], ".2f"), _fmt(r["articulation_raw"], ".2f"),
             _fmt(r["train_s"], ".1f"), r["note"]]) + " |")
     return "\n".join(lines)
@@ -396,21 +437,34 @@ def figure7(sample=None, clip=None, index=0):
     aam, tracks, feats, train, held, _ = sample or load_sample()
     net = train_net(feats, tracks, train, aam, hidden=DEFAULT_HIDDEN, context=DEFAULT_CONTEXT)
     lin = train_linear(feats, tracks, train, aam)
+    from facegraph.nodes.speech.common import full_params
+
+    def opening(lm):
+        return np.linalg.norm(lm[:, LOWER_LIP] - lm[:, UPPER_LIP], axis=1)
+
     clips = [clip] if clip else held[:3]
-    fig, axes = plt.subplots(len(clips), 1, figsize=(7, 2.4 * len(clips)), dpi=110,
+    fig, axes = plt.subplots(len(clips), 2, figsize=(11, 2.4 * len(clips)), dpi=110,
                              squeeze=False)
-    for ax, c in zip(axes[:, 0], clips):
+    for row, c in zip(axes, clips):
+        pn, pl = net.predict(feats[c]), lin.predict_clip(feats[c])
         real = tracks[c]["params"][:, 4 + index]
         t = np.arange(len(real)) / FPS
-        ax.plot(t, real, "k-", lw=1.6, label="tracked (real)")
-        ax.plot(t, net.predict(feats[c])[:, index], "r-", lw=1.3, label="network")
-        ax.plot(t, lin.predict_clip(feats[c])[:, index], "b--", lw=1.1, label="linear map")
-        r = np.corrcoef(real, net.predict(feats[c])[:, index])[0, 1]
-        ax.set_title(f"{c}: shape parameter {index + 1} (network r = {r:.2f})", fontsize=9)
-        ax.set_ylabel("p" + str(index + 1))
-        ax.grid(True, alpha=0.3)
+        series = [
+            (row[0], real, pn[:, index], pl[:, index], f"shape parameter {index + 1}"),
+            (row[1], opening(np.asarray(tracks[c]["landmarks"])),
+             opening(aam.landmarks(full_params(pn, aam.default_similarity))),
+             opening(aam.landmarks(full_params(pl, aam.default_similarity))),
+             "mouth opening (px)")]
+        for ax, y, yn, yl, what in series:
+            ax.plot(t, y, "k-", lw=1.6, label="tracked (real)")
+            ax.plot(t, yn, "r-", lw=1.3, label="network")
+            ax.plot(t, yl, "b--", lw=1.1, label="linear map")
+            rn, rl = np.corrcoef(y, yn)[0, 1], np.corrcoef(y, yl)[0, 1]
+            ax.set_title(f"{c}: {what}; r network {rn:.2f}, linear {rl:.2f}", fontsize=9)
+            ax.grid(True, alpha=0.3)
     axes[0, 0].legend(fontsize=8, loc="upper right")
     axes[-1, 0].set_xlabel("time (s)")
+    axes[-1, 1].set_xlabel("time (s)")
     fig.tight_layout()
     RESULTS.mkdir(parents=True, exist_ok=True)
     tmp = RESULTS / ".speech_fig7.tmp.png"

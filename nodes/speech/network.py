@@ -9,17 +9,16 @@ parameters of video frame ``t``::
     h_t = g(W1 x_t + b1)                            H hidden units, g = tanh by default
     y_t = W2 h_t + b2                               K outputs (n_shape + n_app)
 
-Why a hand-written numpy network and not scikit-learn's ``MLPRegressor``: measured on the GRID s1
-sample (see ``benchmarks/bench_speech.py`` and the study in ``docs/speech_network.md``), both
-reach the same held-out quality for the same size, but MLPRegressor offers early stopping only
-for its stochastic solvers and only on a random split of *frames*: neighbouring frames of one clip
-then land on both sides, the validation loss is optimistic and training does not stop in time.
-Here the network is small (a few thousand weights) and the data a few tens of thousands of frames,
-so one full-batch L-BFGS step costs a millisecond or two; we train with ``scipy.optimize``'s
-L-BFGS on the exact gradient, measure the loss on held-out *whole clips* after every iteration,
-and keep the weights with the best validation loss (early stopping with patience). Full-batch
-L-BFGS with a fixed seed is also exactly reproducible, which stochastic minibatches are not
-without care.
+Why a hand-written numpy network and not scikit-learn's ``MLPRegressor`` (both measured in the
+study, ``docs/speech_network.md``): MLPRegressor offers early stopping only for its stochastic
+solvers and only on a random split of *frames*, so neighbouring, nearly identical frames of one
+clip land on both sides and the validation loss is optimistic; with L-BFGS it has no early
+stopping at all. Here the network is small (a few thousand weights) and the data a few tens of
+thousands of frames, so one full-batch evaluation costs a few milliseconds on one core: we train
+with ``scipy.optimize``'s L-BFGS on the exact gradient, measure the loss on held-back *whole
+clips* after every iteration, and keep the best weights (early stopping with patience).
+Full-batch L-BFGS with a fixed seed is exactly reproducible, which minibatch Adam is not without
+care, and it needs no learning-rate tuning.
 """
 
 from __future__ import annotations
@@ -121,8 +120,8 @@ class VoiceNetwork:
         with the model.
     """
 
-    def __init__(self, hidden=10, context=4, *, activation="tanh", alpha=30.0, max_iter=400,
-                 validation_fraction=0.15, patience=50, articulation="match", max_gain=2.0,
+    def __init__(self, hidden=10, context=6, *, activation="tanh", alpha=100.0, max_iter=400,
+                 validation_fraction=0.15, patience=50, articulation="match", max_gain=3.0,
                  output_scaling="each", n_shape=None, skip=False, random_state=0):
         self.hidden = hidden
         self.context = context

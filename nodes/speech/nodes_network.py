@@ -19,8 +19,9 @@ from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 from .common import corpus_features, select_training_clips
 from .network import ACTIVATIONS, VoiceNetwork, predict_params, train_voice_network
 
-DEFAULT_CONTEXT = 4   # frames each side, chosen from the study (docs/speech_network.md)
+DEFAULT_CONTEXT = 6   # frames each side, chosen from the study (docs/speech_network.md)
 DEFAULT_HIDDEN = 10
+DEFAULT_ALPHA = 100.0
 MAX_CONTEXT = 12
 
 
@@ -56,7 +57,7 @@ class TrainNetwork(Node):
         "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
                          doc="frames of audio context on each side"),
         "activation": Param(str, "tanh", choices=tuple(ACTIVATIONS), doc="hidden activation"),
-        "alpha": Param(float, 30.0, range=(0, None), doc="L2 weight penalty"),
+        "alpha": Param(float, DEFAULT_ALPHA, range=(0, None), doc="L2 weight penalty"),
         "max_iter": Param(int, 400, range=(1, 100000), doc="maximum L-BFGS iterations"),
         "validation_fraction": Param(float, 0.15, range=(0, 0.9),
                                      doc="fraction of clips held back for early stopping"),
