@@ -73,8 +73,9 @@ class CCAAnalysis(Node):
             raise InputError(f"{self.ctx.node_id}: parameter 'kinds': {bad or 'empty'}; "
                              f"expected some of {list(KINDS)}")
         names = sorted(set(tracks) & set(corpus.names()))
-        if self.p["clips"] == "train":
-            names = split_clips(names)[0]
+        if self.p["clips"] == "train":  # the split of the whole corpus, not of the tracked part
+            train = set(split_clips(corpus.names())[0])
+            names = [n for n in names if n in train]
         feats, Y = pooled_frames(corpus, tracks, self.p["kinds"], clips=names,
                                  cache_dir=self.ctx.cache_dir or None,
                                  progress=lambda d, t: self.ctx.progress(d, t, "features"))
