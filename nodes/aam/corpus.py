@@ -271,9 +271,7 @@ def sample_model(data_root=None, cache_dir=None, n_train=None, *, bootstrap_mode
     -------
     (AAM, dict {clip name: ClipTrack})
     """
-    from facegraph.nodes.io.corpus import read_grid_corpus
-    from facegraph.runtime.paths import cache_root, data_root as _data_root
-    root = _data_root(data_root) / "grid_s1"
+    from facegraph.runtime.paths import cache_root
     base = Path(cache_dir) if cache_dir is not None else cache_root() / "sample_model"
     recipe = {"version": SAMPLE_VERSION, "n_train": n_train, "bootstrap": bool(bootstrap_model),
               "options": {k: (list(v) if isinstance(v, tuple) else v)
@@ -283,6 +281,25 @@ def sample_model(data_root=None, cache_dir=None, n_train=None, *, bootstrap_mode
     default = n_train == SAMPLE_TRAIN_CLIPS and not bootstrap_model and not options
     folder = base if default else base / "variants" / hashlib.sha1(
         json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
+    cached = _load_sample(folder, recipe)
+    if cached is not None:
+        return cached
+    # One builder at a time: a second process waits for the first, then loads its result.
+    import fcntl
+    base.mkdir(parents=True, exist_ok=True)
+    with open(base.parent / f".{base.name}.lock", "w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            cached = _load_sample(folder, recipe)
+            if cached is not None:
+                return cached
+            return _build_sample(folder, recipe, default, data_root, n_train, bootstrap_model,
+                                 progress, options)
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
+def _load_sample(folder, recipe):
     info_path = folder / "recipe.json"
     if info_path.is_file():
         try:
@@ -290,6 +307,14 @@ def sample_model(data_root=None, cache_dir=None, n_train=None, *, bootstrap_mode
                 return AAM.load(folder / "model"), load_tracks(folder / "tracks")
         except (InputError, ValueError):
             pass  # a damaged cache is rebuilt
+    return None
+
+
+def _build_sample(folder, recipe, default, data_root, n_train, bootstrap_model, progress,
+                  options):
+    from facegraph.nodes.io.corpus import read_grid_corpus
+    from facegraph.runtime.paths import data_root as _data_root
+    root = _data_root(data_root) / "grid_s1"
     report = progress or (lambda *a: None)
     corpus = read_grid_corpus(root)
     train, _ = split_clips(corpus.names())
