@@ -105,12 +105,8 @@ class TrainNetwork(Node):
             self.net.save(Path(p["out"]))
 
     def _feature_options(self):
-        kind = self.p["feature"]
-        if kind == "mfcc":
-            return {"n_mfcc": self.p["n_mfcc"]}
-        if kind in ("lpc", "lsf", "formants"):
-            return {"order": self.p["order"]}
-        return {}
+        from .nodes_linear import feature_options
+        return feature_options(self.p["feature"], n_mfcc=self.p["n_mfcc"], order=self.p["order"])
 
     def finish(self):
         return {"network": self.net}
