@@ -268,3 +268,22 @@ def test_silence_rests_near_neutral(voice, net):
     dist_speech = np.abs(speech - rest).mean(0) / sd
     print("silence distance from rest (sd units):", dist_rest[:3], "speech:", dist_speech[:3])
     assert dist_rest[:3].mean() < dist_speech[:3].mean()
+
+
+@pytest.mark.parametrize("sets", [
+    [], ["map=linear"], ["track=out/t.npz", "audio=data:speech/bobby.wav"],
+    ["face=data:grid_s1", "context=4", "map=network"]])
+def test_graphs_validate(sets):
+    """The shipped graphs load and validate with the documented --set overrides (running them
+    needs the full sample model: see docs/speech_network.md)."""
+    from pathlib import Path
+
+    from facegraph.runtime.graphfile import load_graph_doc
+    from facegraph.runtime.validate import build_graph
+    env = default_environment()
+    graphs = Path(__file__).resolve().parents[1] / "graphs"
+    g = build_graph(load_graph_doc(graphs / "voice_to_face.json", sets=sets), env)
+    assert g.nodes["map"].cls is not None and g.nodes["map"].params["context"] >= 4
+    build_graph(load_graph_doc(graphs / "train_voice_net.json", sets=["hidden=5"]), env)
+    with pytest.raises(Exception, match="map"):
+        build_graph(load_graph_doc(graphs / "voice_to_face.json", sets=["map=cubic"]), env)
