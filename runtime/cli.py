@@ -107,7 +107,7 @@ def cmd_run(args):
             from .stream import StreamScheduler
             result = StreamScheduler(env, events=events, use_cache=not args.no_cache,
                                      cache_dir=args.cache,
-                                     max_in_flight=args.max_in_flight).run(graph)
+                                     max_in_flight=_max_in_flight(args, gdoc)).run(graph)
         else:
             from .batch import BatchScheduler
             result = BatchScheduler(env, events=events, use_cache=not args.no_cache,
@@ -249,10 +249,10 @@ def build_parser():
     p.add_argument("--scheduler", metavar="ADDR", help="join this Dask scheduler (tcp://...)")
     p.add_argument("--map", metavar="NAME=ITEMS",
                    help="run once per item: name=a,b,c | name=@file | name=stem:PATTERN")
-    p.add_argument("--max-in-flight", type=int, default=1, metavar="N",
+    p.add_argument("--max-in-flight", type=int, default=None, metavar="N",
                    help="streaming: packets of a paced source inside the graph at once before "
-                        "new ones are dropped (default 1; more lets a chain of nodes pipeline, "
-                        "at the cost of latency)")
+                        "new ones are dropped (default: the graph's meta.max_in_flight, else 1; "
+                        "more lets a chain of nodes pipeline, at the cost of latency)")
     p.add_argument("--events", metavar="FILE", help="append JSON-lines events to FILE")
     p.add_argument("--no-cache", action="store_true", help="run every node, store nothing")
     p.add_argument("--cache", metavar="DIR", help="cache folder (default $FACEGRAPH_CACHE or "
@@ -288,6 +288,18 @@ def build_parser():
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_plugins)
     return ap
+
+
+def _max_in_flight(args, gdoc):
+    """``--max-in-flight``, else the graph's ``meta.max_in_flight``, else 1."""
+    if args.max_in_flight is not None:
+        return max(1, args.max_in_flight)
+    meta = gdoc.doc.get("meta") or {}
+    value = meta.get("max_in_flight", 1) if isinstance(meta, dict) else 1
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise GraphError(f"{gdoc.path}: meta.max_in_flight must be a whole number >= 1, "
+                         f"got {value!r}")
+    return value
 
 
 def main(argv=None):

@@ -181,7 +181,7 @@ def test_live_graph_streams_paced_without_drops(source, woman, tmp_path, grid_s1
     res = StreamScheduler(env, cache_dir=tmp_path / "cache", max_in_flight=mif).run(
         build_graph(gdoc, env))
     drops = {k: v["drops"] for k, v in res.stats.items() if v["drops"]}
-    assert not drops, f"frames dropped at 25 fps: {drops}"
+    assert not drops, f"frames dropped at 25 fps: {drops}; {res.stats}"
     track = read_track(tmp_path / "live.npz")
     assert track["landmarks"].shape == (25, 68, 2)
     frames, _, _ = read_video(tmp_path / "live.mp4")

@@ -536,15 +536,23 @@ def build_aam(landmarks, frames, *, progress=None, **options):
 _CASCADE = None
 
 
-def detect_faces(frame):
-    """Face boxes (k, 4) ``x, y, w, h`` in an RGB frame (H, W, 3), OpenCV's frontal Haar
-    cascade, largest first."""
+def load_detector():
+    """OpenCV's frontal Haar cascade, loaded once per process (about 15 ms: trackers load it
+    in their setup, so a live stream's first frame does not pay for it)."""
     global _CASCADE
     if _CASCADE is None:
         path = cv2.data.haarcascades + "haarcascade_frontalface_default.xml"
-        _CASCADE = cv2.CascadeClassifier(path)
-        if _CASCADE.empty():
+        cascade = cv2.CascadeClassifier(path)
+        if cascade.empty():
             raise InputError(f"{path}: cannot load OpenCV's Haar cascade")
+        _CASCADE = cascade
+    return _CASCADE
+
+
+def detect_faces(frame):
+    """Face boxes (k, 4) ``x, y, w, h`` in an RGB frame (H, W, 3), OpenCV's frontal Haar
+    cascade, largest first."""
+    load_detector()
     g = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
     boxes = _CASCADE.detectMultiScale(g, scaleFactor=1.1, minNeighbors=4, minSize=(40, 40))
     boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)

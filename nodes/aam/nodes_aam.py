@@ -17,7 +17,7 @@ from facegraph.runtime.paths import resolve_input_path
 
 from .corpus import bootstrap, build_from_corpus, sample_model, track_corpus
 from .fit import Fitter, Tracker
-from .model import AAM, DEFAULTS, build_aam
+from .model import AAM, DEFAULTS, build_aam, load_detector
 
 _BUILD_PARAMS = {
     "shape_variance": Param(float, DEFAULTS["shape_variance"], range=(0.01, 1.0),
@@ -194,6 +194,7 @@ class Fit(Node):
         self.fitter = Fitter(self.aam, warm_iters=self.p["warm_iters"],
                              lost_factor=self.p["lost_factor"], appearance=self.p["appearance"])
         self.tracker = Tracker(self.fitter)
+        load_detector()  # here, not on a live stream's first frame
 
     def process(self, chunks):
         fr = chunks["frames"].core
@@ -236,10 +237,21 @@ class Render(Node):
         "alpha": Param(float, 1.0, range=(0.0, 1.0), doc="opacity of the face"),
         "feather": Param(int, 0, range=(0, 50), doc="soft edge width, pixels"),
         "fps": Param(float, 25.0, range=(0.1, 1000.0), doc="frame rate written into meta"),
+        "background_image": Param("path", None, doc="a still background for every frame: an "
+                                  "image file, or a video whose first frame is used (used when "
+                                  "no background stream is connected)"),
     }
 
     def setup(self, values):
         self.aam = _model(self, values)
+        self.still = None
+        if self.p["background_image"]:
+            self.still = _read_still(self.p["background_image"])
+        # The first render builds lookup tables (about 10 ms): pay for it here, not on a live
+        # stream's first frame.
+        rest = np.concatenate([self.aam.default_similarity, np.zeros(self.aam.n_params - 4)])
+        self.aam.render(rest[None])
+
 
     def process(self, chunks):
         pc = chunks["params"].core
@@ -251,6 +263,8 @@ class Render(Node):
             closer = np.abs(bg.t_us[prev] - pc.t_us) < np.abs(bg.t_us[idx] - pc.t_us)
             idx = np.where(closer, prev, idx)
             background = np.asarray(bg.data)[idx]
+        elif self.still is not None:
+            background = self.still  # AAM.render takes one (H, W, 3) still for every frame
         size = None
         if self.p["height"] or self.p["width"]:
             H0, W0 = self.aam.frame_size
@@ -263,6 +277,21 @@ class Render(Node):
         meta = {"fps": pc.meta.get("fps", self.p["fps"]), "frame_size": frames.shape[1:3],
                 "period_us": pc.meta.get("period_us", int(round(1e6 / self.p["fps"])))}
         return {"frames": Chunk(frames, pc.t_us, meta)}
+
+
+def _read_still(path):
+    """uint8 (H, W, 3) RGB: an image file, or the first frame of a video."""
+    import cv2
+
+    from facegraph.nodes.io.media import read_video
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: no such background image")
+    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if image is not None:
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    frames, _, _ = read_video(path, stop=1)
+    return frames[0]
 
 
 class TrackCorpus(Node):

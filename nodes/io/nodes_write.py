@@ -35,6 +35,8 @@ class WriteVideo(Node):
         "preset": Param(str, "veryfast", choices=("ultrafast", "superfast", "veryfast", "faster",
                                                   "fast", "medium", "slow"),
                         doc="x264 speed preset"),
+        "tune": Param(str, None, choices=("zerolatency", "film", "animation"),
+                      doc="x264 tuning: zerolatency for live streams (even per-frame cost)"),
     }
     stateful = True
 
@@ -52,7 +54,8 @@ class WriteVideo(Node):
             # a live stream leave a gap instead of pulling the picture ahead of the sound
             self.writer = W.Mp4Writer(out_path(self, "path"), float(fps), self.audio,
                                       t0_us=0 if self.audio is not None else None,
-                                      crf=self.p["crf"], preset=self.p["preset"])
+                                      crf=self.p["crf"], preset=self.p["preset"],
+                                      tune=self.p["tune"])
         self.writer.write(c.data, c.t_us)
         return {}
 

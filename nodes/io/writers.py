@@ -80,6 +80,9 @@ class Mp4Writer:
         x264 quality (lower is better; 18 is visually lossless for most content).
     preset : str
         x264 speed preset.
+    tune : str or None
+        x264 tuning; ``"zerolatency"`` (no lookahead, no B-frames) keeps the per-frame cost
+        even for live streams, where lookahead bursts would push frames past the flow limit.
 
     Odd frame sizes are padded by one edge-replicated row or column (yuv420p needs even sizes).
     Frames are placed by their timestamps when given (``pts = round(t * fps)``), so dropped
@@ -93,7 +96,7 @@ class Mp4Writer:
     """
 
     def __init__(self, path, fps=25.0, audio=None, *, audio_sr=None, audio_channels=None,
-                 t0_us=None, crf=18, preset="veryfast"):
+                 t0_us=None, crf=18, preset="veryfast", tune=None):
         given = fps
         try:
             fps = float(fps)
@@ -103,7 +106,7 @@ class Mp4Writer:
             raise InputError(f"{path}: fps must be a positive number, got {given!r}")
         self.path = Path(path)
         self.fps = float(fps)
-        self.crf, self.preset = int(crf), str(preset)
+        self.crf, self.preset, self.tune = int(crf), str(preset), tune
         self._pending = np.zeros((0, 1), np.float32)
         self.audio_sr = None
         self.audio_channels = None
@@ -136,6 +139,8 @@ class Mp4Writer:
             vs.width, vs.height = w + (w % 2), h + (h % 2)
             vs.pix_fmt = "yuv420p"
             vs.options = {"crf": str(self.crf), "preset": self.preset}
+            if self.tune:
+                vs.options["tune"] = str(self.tune)
             self._vs, self._as = vs, None
             if self.audio_sr is not None:
                 rate = self.audio_sr if self.audio_sr in AAC_RATES else 48000
