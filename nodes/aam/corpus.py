@@ -12,8 +12,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 import time
 from pathlib import Path
 
@@ -21,6 +19,7 @@ import numpy as np
 
 from facegraph.nodes.common import Corpus, split_clips
 from facegraph.runtime import InputError
+from facegraph.runtime.files import atomic_folder
 
 from .fit import track
 from .model import AAM, DEFAULTS, build_aam
@@ -196,9 +195,7 @@ def save_tracks(tracks, folder):
     if not isinstance(tracks, dict):
         raise InputError(f"tracks: expected a dict of clip tracks, got {type(tracks).__name__}")
     folder = Path(folder)
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
-    try:
+    with atomic_folder(folder) as tmp:
         index = {"format": TRACKS_FORMAT, "format_version": TRACKS_VERSION, "clips": {}}
         for name, tr in tracks.items():
             if not isinstance(tr, dict) or "landmarks" not in tr:
@@ -212,16 +209,6 @@ def save_tracks(tracks, folder):
             index["clips"][name] = {"file": path.name, "frames": int(len(arrays["landmarks"])),
                                     "sha256": _sha256(path)}
         (tmp / "index.json").write_text(json.dumps(index, indent=1))
-        old = None
-        if folder.exists():
-            old = folder.with_name(f".{folder.name}.old.{os.getpid()}")
-            os.replace(folder, old)
-        os.replace(tmp, folder)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return folder
 
 
@@ -327,9 +314,7 @@ def _build_sample(folder, recipe, default, data_root, n_train, bootstrap_model, 
         aam = bootstrap(aam, corpus, tr, train)
     tracks = track_corpus(aam, corpus, progress=lambda i, n, c: report(i, n, "tracking"))
     # write everything aside, then swap the folder in
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
-    try:
+    with atomic_folder(folder) as tmp:
         aam.save(tmp / "model")
         save_tracks(tracks, tmp / "tracks")
         conv = np.concatenate([t["converged"] for t in tracks.values()])
@@ -338,15 +323,7 @@ def _build_sample(folder, recipe, default, data_root, n_train, bootstrap_model, 
             "build_s": round(t_build, 2), "total_s": round(time.perf_counter() - t0, 2),
             "converged_fraction": float(conv.mean())}, indent=1))
         keep = {"variants"} if default else set()
-        if folder.exists():  # keep other variants living under the default folder
-            for child in keep:
-                if (folder / child).exists():
-                    os.replace(folder / child, tmp / child)
-            old = folder.with_name(f".{folder.name}.old.{os.getpid()}")
-            os.replace(folder, old)
-            shutil.rmtree(old, ignore_errors=True)
-        os.replace(tmp, folder)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+        for child in keep:  # keep other variants living under the default folder
+            if (folder / child).exists():
+                os.replace(folder / child, tmp / child)
     return AAM.load(folder / "model"), load_tracks(folder / "tracks")

@@ -28,9 +28,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -39,6 +36,7 @@ import scipy.linalg
 import scipy.spatial
 
 from facegraph.runtime import InputError
+from facegraph.runtime.files import atomic_folder
 from facegraph.runtime.paths import data_root as _data_root
 
 MESH_OBJ = "mesh/canonical_face_model.obj"
@@ -547,9 +545,7 @@ class DenseAAM:
         """Write ``folder`` (manifest.json + arrays.npz) atomically (a sibling temp folder is
         renamed into place)."""
         folder = Path(folder)
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
-        try:
+        with atomic_folder(folder) as tmp:
             arrays = {k: getattr(self, k) for k in self.ARRAYS}
             np.savez(tmp / "arrays.npz", **arrays)
             digest = hashlib.sha256((tmp / "arrays.npz").read_bytes()).hexdigest()
@@ -558,16 +554,6 @@ class DenseAAM:
                         "n_shape": self.n_shape, "n_modes3d": self.n_modes3d,
                         "arrays_sha256": digest, "info": self.info}
             (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-            if folder.exists():
-                old = folder.with_name(f".{folder.name}.old")
-                shutil.rmtree(old, ignore_errors=True)
-                os.replace(folder, old)
-                os.replace(tmp, folder)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(tmp, folder)
-        finally:
-            shutil.rmtree(tmp, ignore_errors=True)
         return folder
 
     @classmethod

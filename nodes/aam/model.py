@@ -15,15 +15,13 @@ from __future__ import annotations
 import datetime
 import hashlib
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from facegraph.runtime import InputError
+from facegraph.runtime.files import atomic_folder
 
 from .shape import (apply_similarity, check_shapes, delaunay, fit_similarity,
                     generalized_procrustes, invert_similarity, pca, similarity_basis)
@@ -318,24 +316,12 @@ class AAM:
         """Write the model folder (manifest.json + arrays.npz) atomically: into a temporary
         sibling folder, then renamed over ``folder``."""
         folder = Path(folder)
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
-        try:
+        with atomic_folder(folder) as tmp:
             arrays_path = tmp / "arrays.npz"
             np.savez(arrays_path, **self._arrays)
             manifest = dict(self.manifest)
             manifest["arrays"] = {"file": "arrays.npz", "sha256": _sha256(arrays_path)}
             (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-            old = None
-            if folder.exists():
-                old = folder.with_name(f".{folder.name}.old.{os.getpid()}")
-                os.replace(folder, old)
-            os.replace(tmp, folder)
-            if old is not None:
-                shutil.rmtree(old, ignore_errors=True)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         return folder
 
     @classmethod

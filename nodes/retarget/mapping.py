@@ -46,9 +46,6 @@ from __future__ import annotations
 
 import copy
 import json
-import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import cv2
@@ -57,6 +54,7 @@ import scipy.sparse
 from scipy.ndimage import distance_transform_edt
 
 from facegraph.runtime import InputError
+from facegraph.runtime.files import atomic_folder
 
 __all__ = ["Retargeting", "similarity_align", "shape_params_from_landmarks",
            "reference_warp_matrix", "warp_appearance_basis", "FORMAT_VERSION"]
@@ -652,25 +650,13 @@ class Retargeting:
         built aside and renamed into place)."""
         self._check_fitted()
         folder = Path(folder)
-        folder.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
-        try:
+        with atomic_folder(folder) as tmp:
             np.savez(tmp / "arrays.npz", **{k: getattr(self, k) for k in self._ARRAYS})
             manifest = {"format": "facegraph.retargeting", "version": FORMAT_VERSION,
                         "params": {k: getattr(self, k) for k in self._PARAMS},
                         "counts": {k: int(getattr(self, k)) for k in self._INTS},
                         "alignment": self.alignment_, "report": self.report_}
             (tmp / "retargeting.json").write_text(json.dumps(manifest, indent=1))
-            if folder.exists():
-                old = folder.with_name(f".{folder.name}.old.{os.getpid()}")
-                os.replace(folder, old)
-                os.replace(tmp, folder)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(tmp, folder)
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
         return folder
 
     @classmethod

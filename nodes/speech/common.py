@@ -22,7 +22,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
 import tempfile
 import zipfile
 from pathlib import Path
@@ -30,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from facegraph.runtime import InputError
+from facegraph.runtime.files import atomic_folder
 
 MODEL_FORMAT = 1
 
@@ -383,22 +383,9 @@ def save_model_folder(folder, manifest, arrays):
     manifest = dict(manifest, format=MODEL_FORMAT,
                     checksums={k: hashlib.sha1(np.ascontiguousarray(v).tobytes()).hexdigest()
                                for k, v in arrays.items()})
-    tmp = Path(tempfile.mkdtemp(dir=folder.parent, prefix="." + folder.name + "."))
-    try:
+    with atomic_folder(folder) as tmp:
         np.savez(tmp / "arrays.npz", **arrays)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True))
-        old = None
-        if folder.exists():
-            old = folder.with_name("." + folder.name + ".old")
-            if old.exists():
-                shutil.rmtree(old)
-            os.replace(folder, old)
-        os.replace(tmp, folder)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return folder
 
 
