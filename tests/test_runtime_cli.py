@@ -78,7 +78,8 @@ GAIN_GRAPH = {"facegraph": 1, "name": "gain", "params": {"out": "out/gain.json"}
                               "params": {"path": "$out"}}}}
 
 
-def test_installed_example_plugin_runs_in_a_graph(plugin_site, tmp_path):
+def test_installed_example_plugin_runs_in_a_graph(plugin_site, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # the graph's relative out path lands here, not in the checkout
     sys.path.insert(0, str(plugin_site))
     try:
         env = load_environment(extra_plugins=[("testnodes", runtime_testnodes)])
