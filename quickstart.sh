@@ -4,5 +4,10 @@
 # Extra arguments go to `facegraph run`, e.g.  bash quickstart.sh --set text="place red at c four please"
 set -euo pipefail
 cd "$(dirname "$0")"
-python3 -m pip install -q -e . 2>&1 | grep -v "Running pip as the 'root' user" || true
+log=$(mktemp)
+if ! python3 -m pip install -q -e . >"$log" 2>&1; then
+  cat "$log"; echo "quickstart: installing facegraph failed (the pip output is above)" >&2; exit 1
+fi
+rm -f "$log"
+echo "facegraph installed; running graphs/text_to_face.json (the first run builds and caches the sample model: a few minutes)" >&2
 python3 -m facegraph run graphs/text_to_face.json "$@"
