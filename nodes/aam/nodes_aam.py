@@ -228,6 +228,8 @@ class Render(Node):
         "params": Port("AAMParams", doc="float64 (T, n_params)"),
         "model": value("AAMModel", "the model"),
         "background": Port("Frames", doc="frames to draw over, matched by time", optional=True),
+        "still": value("Array", "uint8 (H, W, 3) RGB still to draw every frame over (when no "
+                       "background stream is connected)", optional=True),
     }
     outputs = {"frames": Port("Frames", doc="uint8 (T, H, W, 3) RGB")}
     params = {
@@ -244,8 +246,13 @@ class Render(Node):
 
     def setup(self, values):
         self.aam = _model(self, values)
-        self.still = None
-        if self.p["background_image"]:
+        self.still = values.get("still")
+        if self.still is not None:
+            self.still = np.asarray(self.still)
+            if self.still.ndim != 3 or self.still.shape[2] != 3 or self.still.dtype != np.uint8:
+                raise InputError(f"{self.ctx.node_id}: input 'still' must be a uint8 (H, W, 3) "
+                                 f"RGB image, got {self.still.dtype} {self.still.shape}")
+        elif self.p["background_image"]:
             self.still = _read_still(self.p["background_image"])
         # The first render builds lookup tables (about 10 ms): pay for it here, not on a live
         # stream's first frame.

@@ -9,6 +9,8 @@
 
 from __future__ import annotations
 
+from pathlib import Path
+
 from facegraph.runtime import InputError, Node, Param, Port, value
 
 from .targets import TARGETS, build_target
@@ -20,10 +22,13 @@ class RetargetTarget(Node):
     tracking, helped by the source model when connected) and cached; or any AAM folder."""
 
     type_name = "retarget.target"
-    version = "1"
+    version = "2"
     inputs = {"source": value("AAMModel", "the source model, whose directions help track a "
                                           "short target clip (optional)", optional=True)}
-    outputs = {"model": value("AAMModel", "the target AAM")}
+    outputs = {"model": value("AAMModel", "the target AAM"),
+               "still": value("Array", "uint8 (H, W, 3) RGB: the first frame of the target's "
+                                       "own video, a background for aam.render (None for a "
+                                       "model folder)", optional=True)}
     params = {
         "name": Param(str, "woman", choices=tuple(sorted(TARGETS)), doc="a shipped target"),
         "path": Param("path", None, doc="an AAM model folder instead of a shipped target"),
@@ -33,12 +38,21 @@ class RetargetTarget(Node):
     def finish(self):
         from facegraph.nodes.aam import AAM
         if self.p["path"]:
-            return {"model": AAM.load(self.p["path"])}
+            return {"model": AAM.load(self.p["path"]), "still": None}
         source = (self.values or {}).get("source")
         model = build_target(self.p["name"], source=source, augment=self.p["augment"],
                              data_root=self.ctx.data_root or None,
                              progress=lambda d, n, w: self.ctx.progress(d, n, w))
-        return {"model": model}
+        return {"model": model, "still": _first_frame(self.p["name"], self.ctx.data_root)}
+
+
+def _first_frame(name, data_root):
+    """The first frame of a shipped target's video."""
+    from facegraph.nodes.io.media import read_video
+    from facegraph.runtime.paths import data_root as default_root
+    root = Path(data_root) if data_root else default_root()
+    frames, _, _ = read_video(root / TARGETS[name]["video"], stop=1)
+    return frames[0]
 
 
 class RetargetPerformer(Node):
