@@ -25,6 +25,7 @@ import os
 import sys
 import time
 import traceback
+import warnings
 
 from .errors import FacegraphError, GraphError, InputError, NodeError
 
@@ -302,8 +303,16 @@ def _max_in_flight(args, gdoc):
     return value
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    """Warnings from nodes (a damaged frame, a fallback) as one plain line, not Python's
+    two-line form with a source line."""
+    print(f"facegraph: warning: {message}", file=file or sys.stderr)
+
+
 def main(argv=None):
     args = build_parser().parse_args(argv)
+    if not os.environ.get("FACEGRAPH_DEBUG"):
+        warnings.showwarning = _show_warning
     try:
         return args.fn(args)
     except GraphError as exc:
