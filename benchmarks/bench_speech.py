@@ -43,6 +43,7 @@ FIGURES = ["net_corr", "net_articulation", "net_articulation_raw", "net_linear_c
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
+FIGURES_DIR = ROOT / "docs" / "figures"  # plots the docs show (tracked); tables stay in RESULTS
 DOC = ROOT / "docs" / "speech_network.md"
 FPS = 25.0
 
@@ -409,10 +410,11 @@ def write_study(rows, held, n_train):
         ax.grid(True, alpha=0.3)
     fig.suptitle(f"Voice network on GRID s1: {len(held)} held-out clips", fontsize=10)
     fig.tight_layout()
-    tmp = RESULTS / ".speech_study.tmp.png"
+    FIGURES_DIR.mkdir(parents=True, exist_ok=True)
+    tmp = FIGURES_DIR / ".speech_study.tmp.png"
     fig.savefig(tmp)
     plt.close(fig)
-    os.replace(tmp, RESULTS / "speech_study.png")
+    os.replace(tmp, FIGURES_DIR / "speech_study.png")
 
     lines = ["| axis | model | clips | hidden | context | alpha | r (p1-p3) | sd over seeds | "
              "mouth r | articulation | articulation (no gain) | train s | note |",
@@ -466,12 +468,12 @@ def figure7(sample=None, clip=None, index=0):
     axes[-1, 0].set_xlabel("time (s)")
     axes[-1, 1].set_xlabel("time (s)")
     fig.tight_layout()
-    RESULTS.mkdir(parents=True, exist_ok=True)
-    tmp = RESULTS / ".speech_fig7.tmp.png"
+    FIGURES_DIR.mkdir(parents=True, exist_ok=True)
+    tmp = FIGURES_DIR / ".speech_fig7.tmp.png"
     fig.savefig(tmp)
     plt.close(fig)
-    os.replace(tmp, RESULTS / "speech_fig7.png")
-    return RESULTS / "speech_fig7.png"
+    os.replace(tmp, FIGURES_DIR / "speech_fig7.png")
+    return FIGURES_DIR / "speech_fig7.png"
 
 
 def study_main(quick=False):
@@ -486,7 +488,7 @@ def study_main(quick=False):
     tmp = RESULTS / "speech_study.md"
     tmp.write_text(table + "\n")
     print(f"study took {time.perf_counter() - t0:.0f} s; wrote {RESULTS}/speech_study.csv, "
-          f"speech_study.png, speech_study.md, speech_fig7.png", flush=True)
+          f"speech_study.md (plots in {FIGURES_DIR}: speech_study.png, speech_fig7.png)", flush=True)
     return rows
 
 
