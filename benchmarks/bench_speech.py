@@ -30,7 +30,6 @@ import argparse
 import csv
 import json
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -120,7 +119,7 @@ def stream_latency(net_folder, audio_path, context, seconds=None):
     """Run the live graph (paced audio file -> audio.frames -> audio.mfcc -> speech.map_network)
     in the streaming scheduler; return per-frame delays in ms from each frame's instant on the
     playback clock to its face parameters leaving the network, and the run's drops."""
-    from facegraph.runtime import Chunk, Node, Port, default_environment
+    from facegraph.runtime import Node, Port, default_environment
     from facegraph.runtime.graphfile import load_graph_doc
     from facegraph.runtime.stream import StreamScheduler
     from facegraph.runtime.validate import build_graph
