@@ -19,7 +19,7 @@ import numpy as np
 
 from facegraph.nodes.common import Corpus, split_clips
 from facegraph.runtime import InputError
-from facegraph.runtime.files import atomic_folder
+from facegraph.runtime.files import atomic_folder, sha256_file
 
 from .fit import track
 from .model import AAM, DEFAULTS, build_aam
@@ -181,14 +181,6 @@ def bootstrap(aam, corpus, tracks, clips=None, *, progress=None, **options):
 
 
 # --- CorpusTracks codec ----------------------------------------------------------------------
-def _sha256(path):
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
-
-
 def save_tracks(tracks, folder):
     """Write CorpusTracks: one ``<clip>.npz`` per clip and ``index.json`` (format, version,
     per-clip file, frame count, sha256), atomically (temporary sibling folder, then rename)."""
@@ -207,7 +199,7 @@ def save_tracks(tracks, folder):
             path = tmp / f"{name}.npz"
             np.savez(path, **arrays)
             index["clips"][name] = {"file": path.name, "frames": int(len(arrays["landmarks"])),
-                                    "sha256": _sha256(path)}
+                                    "sha256": sha256_file(path)}
         (tmp / "index.json").write_text(json.dumps(index, indent=1))
     return folder
 
@@ -234,7 +226,7 @@ def load_tracks(folder, clips=None):
         path = folder / info["file"]
         if not path.is_file():
             raise InputError(f"{path}: track file missing")
-        if _sha256(path) != info["sha256"]:
+        if sha256_file(path) != info["sha256"]:
             raise InputError(f"{path}: checksum mismatch (corrupt or changed)")
         with np.load(path, allow_pickle=False) as z:
             out[name] = {k: z[k] for k in z.files}

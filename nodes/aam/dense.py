@@ -26,7 +26,6 @@ dense vertex in the AAM's reference (appearance) frame.
 
 from __future__ import annotations
 
-import hashlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,7 +35,7 @@ import scipy.linalg
 import scipy.spatial
 
 from facegraph.runtime import InputError
-from facegraph.runtime.files import atomic_folder
+from facegraph.runtime.files import atomic_folder, sha256_file
 from facegraph.runtime.paths import data_root as _data_root
 
 MESH_OBJ = "mesh/canonical_face_model.obj"
@@ -548,7 +547,7 @@ class DenseAAM:
         with atomic_folder(folder) as tmp:
             arrays = {k: getattr(self, k) for k in self.ARRAYS}
             np.savez(tmp / "arrays.npz", **arrays)
-            digest = hashlib.sha256((tmp / "arrays.npz").read_bytes()).hexdigest()
+            digest = sha256_file(tmp / "arrays.npz")
             manifest = {"format": FORMAT, "format_version": FORMAT_VERSION,
                         "ref_size": list(self.ref_size), "n_vertices": self.n_vertices,
                         "n_shape": self.n_shape, "n_modes3d": self.n_modes3d,
@@ -566,7 +565,7 @@ class DenseAAM:
         if manifest.get("format") != FORMAT or manifest.get("format_version", 0) > FORMAT_VERSION:
             raise InputError(f"{folder}/manifest.json: not a {FORMAT} v{FORMAT_VERSION} model")
         npz = folder / "arrays.npz"
-        if hashlib.sha256(npz.read_bytes()).hexdigest() != manifest.get("arrays_sha256"):
+        if sha256_file(npz) != manifest.get("arrays_sha256"):
             raise InputError(f"{npz}: checksum does not match the manifest")
         with np.load(npz, allow_pickle=False) as z:
             arrays = {k: z[k] for k in cls.ARRAYS}

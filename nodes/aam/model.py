@@ -13,7 +13,6 @@ standard deviations).
 from __future__ import annotations
 
 import datetime
-import hashlib
 import json
 from pathlib import Path
 
@@ -21,7 +20,7 @@ import cv2
 import numpy as np
 
 from facegraph.runtime import InputError
-from facegraph.runtime.files import atomic_folder
+from facegraph.runtime.files import atomic_folder, sha256_file
 
 from .shape import (apply_similarity, check_shapes, delaunay, fit_similarity,
                     generalized_procrustes, invert_similarity, pca, similarity_basis)
@@ -320,7 +319,7 @@ class AAM:
             arrays_path = tmp / "arrays.npz"
             np.savez(arrays_path, **self._arrays)
             manifest = dict(self.manifest)
-            manifest["arrays"] = {"file": "arrays.npz", "sha256": _sha256(arrays_path)}
+            manifest["arrays"] = {"file": "arrays.npz", "sha256": sha256_file(arrays_path)}
             (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
         return folder
 
@@ -349,7 +348,7 @@ class AAM:
         apath = folder / str(info.get("file", "arrays.npz"))
         if not apath.is_file():
             raise InputError(f"{apath}: model arrays file missing")
-        if _sha256(apath) != info.get("sha256"):
+        if sha256_file(apath) != info.get("sha256"):
             raise InputError(f"{apath}: checksum mismatch (the file is corrupt or was changed "
                              "after the model was saved)")
         try:
@@ -365,14 +364,6 @@ class AAM:
     def __repr__(self):
         return (f"AAM(n_points={self.n_points}, n_shape={self.n_shape}, n_app={self.n_app}, "
                 f"ref_size={self.ref_size}, levels={[lv.scale for lv in self.levels]})")
-
-
-def _sha256(path):
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for block in iter(lambda: f.read(1 << 20), b""):
-            h.update(block)
-    return h.hexdigest()
 
 
 # --- building -------------------------------------------------------------------------------
