@@ -56,3 +56,24 @@ def grid_tracks(grid_aam, grid_corpus, tmp_path_factory):
     folder = tmp_path_factory.mktemp("grid_tracks") / "tracks"
     save_tracks(track_corpus(grid_aam, grid_corpus, clips), folder)
     return load_tracks(folder)
+
+
+@pytest.fixture(scope="session")
+def grid_aam_folder(grid_aam, tmp_path_factory):
+    """``grid_aam`` saved as a model folder, for graphs that take ``--set model=...``."""
+    folder = tmp_path_factory.mktemp("grid_aam_folder") / "aam"
+    grid_aam.save(folder)
+    return folder
+
+
+@pytest.fixture
+def cli(monkeypatch, tmp_path):
+    """``facegraph`` in-process: ``cli("run", graph, "--set", ...)`` returns the exit code; the
+    working directory and the cache are the test's tmp folder."""
+    from facegraph.runtime.cli import main
+    monkeypatch.setenv("FACEGRAPH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.chdir(tmp_path)
+
+    def call(*args):
+        return main([str(a) for a in args] + ["--quiet"])
+    return call

@@ -6,34 +6,15 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from facegraph.nodes.aam.dense import DenseAAM
 from facegraph.nodes.io.media import read_video
-from facegraph.runtime.cli import main
 
 GRAPHS = Path(__file__).resolve().parents[1] / "graphs"
 
 
-@pytest.fixture
-def cli(monkeypatch, tmp_path):
-    monkeypatch.setenv("FACEGRAPH_CACHE", str(tmp_path / "cache"))
-    monkeypatch.chdir(tmp_path)
-
-    def call(*args):
-        return main([str(a) for a in args] + ["--quiet"])
-    return call
-
-
-@pytest.fixture(scope="module")
-def model_folder(grid_aam, tmp_path_factory):
-    folder = tmp_path_factory.mktemp("graph3d_model") / "aam"
-    grid_aam.save(folder)
-    return folder
-
-
-def test_build_3d_graph(cli, tmp_path, model_folder, grid_aam):
-    assert cli("run", GRAPHS / "build_3d.json", "--set", f"model={model_folder}",
+def test_build_3d_graph(cli, tmp_path, grid_aam_folder, grid_aam):
+    assert cli("run", GRAPHS / "build_3d.json", "--set", f"model={grid_aam_folder}",
                "--set", "n_modes=3", "--set", "max_frames=120", "--set", "out=out/dense") == 0
     dense = DenseAAM.load(tmp_path / "out" / "dense")
     assert dense.n_shape == grid_aam.n_shape and dense.modes3d.shape == (3, 468, 3)
@@ -41,10 +22,10 @@ def test_build_3d_graph(cli, tmp_path, model_folder, grid_aam):
     assert dense.info["p_to_c"] == "least squares over 120 training frames"
 
 
-def test_preview_graph_offscreen_streaming(cli, tmp_path, model_folder, grid_s1):
+def test_preview_graph_offscreen_streaming(cli, tmp_path, grid_aam_folder, grid_s1):
     video = grid_s1 / "video" / "bgah2p.mpg"  # a held-out clip
     assert cli("run", GRAPHS / "preview.json", "--mode", "stream", "--set", f"video={video}",
-               "--set", f"model={model_folder}", "--set", "offscreen=true",
+               "--set", f"model={grid_aam_folder}", "--set", "offscreen=true",
                "--set", "out=out/p.mp4", "--set", "preview.width=320",
                "--set", "preview.height=240") == 0
     frames, _, _ = read_video(tmp_path / "out" / "p.mp4")
@@ -55,10 +36,10 @@ def test_preview_graph_offscreen_streaming(cli, tmp_path, model_folder, grid_s1)
     assert np.abs(np.diff(centre, axis=0)).mean() > 0.2
 
 
-def test_preview_graph_window(cli, model_folder, grid_s1):
+def test_preview_graph_window(cli, grid_aam_folder, grid_s1):
     from test_3d_support import Xvfb
 
     video = grid_s1 / "video" / "bgah2p.mpg"
     with Xvfb():
         assert cli("run", GRAPHS / "preview.json", "--set", f"video={video}",
-                   "--set", f"model={model_folder}", "--set", "wait=false") == 0
+                   "--set", f"model={grid_aam_folder}", "--set", "wait=false") == 0

@@ -6,31 +6,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from facegraph.nodes.aam import AAM
 from facegraph.nodes.io.media import read_video
 from facegraph.nodes.io.writers import read_track
-from facegraph.runtime.cli import main
 
 GRAPHS = Path(__file__).resolve().parents[1] / "graphs"
-
-
-@pytest.fixture
-def cli(monkeypatch, tmp_path):
-    monkeypatch.setenv("FACEGRAPH_CACHE", str(tmp_path / "cache"))
-    monkeypatch.chdir(tmp_path)
-
-    def call(*args):
-        return main([str(a) for a in args] + ["--quiet"])
-    return call
-
-
-@pytest.fixture(scope="module")
-def model_folder(grid_aam, tmp_path_factory):
-    folder = tmp_path_factory.mktemp("graph_model") / "aam"
-    grid_aam.save(folder)
-    return folder
 
 
 def test_build_aam_graph(cli, tmp_path):
@@ -40,10 +21,10 @@ def test_build_aam_graph(cli, tmp_path):
     assert aam.manifest["n_training_frames"] == 20 and len(aam.manifest["training_clips"]) == 4
 
 
-def test_track_video_graph(cli, tmp_path, model_folder, grid_s1):
+def test_track_video_graph(cli, tmp_path, grid_aam_folder, grid_s1):
     video = grid_s1 / "video" / "bgah2p.mpg"  # a held-out clip
     assert cli("run", GRAPHS / "track_video.json", "--set", f"video={video}",
-               "--set", f"model={model_folder}", "--set", "out=out/t") == 0
+               "--set", f"model={grid_aam_folder}", "--set", "out=out/t") == 0
     track = read_track(tmp_path / "out" / "t.npz")
     assert track["landmarks"].shape == (75, 68, 2) and track["converged"].all()
     assert (tmp_path / "out" / "t.csv").stat().st_size > 0
@@ -51,10 +32,10 @@ def test_track_video_graph(cli, tmp_path, model_folder, grid_s1):
     assert frames.shape == (75, 288, 360, 3)
 
 
-def test_resynthesize_graph(cli, tmp_path, model_folder, grid_s1):
+def test_resynthesize_graph(cli, tmp_path, grid_aam_folder, grid_s1):
     video = grid_s1 / "video" / "bgah2p.mpg"
     assert cli("run", GRAPHS / "resynthesize.json", "--set", f"video={video}",
-               "--set", f"model={model_folder}", "--set", "out=out/r.mp4") == 0
+               "--set", f"model={grid_aam_folder}", "--set", "out=out/r.mp4") == 0
     frames, _, _ = read_video(tmp_path / "out" / "r.mp4")
     assert frames.shape == (75, 288, 720, 3)
     original, rendered = frames[:, :, :360].astype(float), frames[:, :, 360:].astype(float)
