@@ -14,8 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from facegraph.nodes.audio.features import KINDS
-from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
+from facegraph.runtime import InputError, Node, Param, Port, value
 
+from ._mapnode import VoiceMapNode
 from .common import (corpus_features, full_params, select_training_clips,
                      stack_context_valid)
 from .linear import MAX_CONTEXT, LinearVoiceMap, train_linear_map
@@ -111,7 +112,7 @@ class TrainLinear(Node):
         return {"linear": self.model}
 
 
-class MapLinear(Node):
+class MapLinear(VoiceMapNode):
     """Map audio features to AAM parameters with the CCA-linear map, frame by frame (output:
     the model's default similarity, then the predicted shape and appearance parameters)."""
 
@@ -130,12 +131,7 @@ class MapLinear(Node):
         "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
                          doc="frames of context on each side: at least the model's"),
     }
-    context = (DEFAULT_CONTEXT, DEFAULT_CONTEXT)
-
-    def __init__(self, params=None, ctx=None):
-        super().__init__(params, ctx)
-        c = int(self.p["context"])
-        self.context = (c, c)  # per instance: the scheduler pads and delays by exactly this
+    context = (DEFAULT_CONTEXT, DEFAULT_CONTEXT)  # per instance: from the parameter
 
     def setup(self, values):
         model = values.get("linear")
@@ -174,13 +170,7 @@ class MapLinear(Node):
         meta = {"n_shape": m.get("n_shape"), "n_app": m.get("n_app"),
                 "frame_size": m.get("frame_size"), "fps": c.meta.get("fps"),
                 "period_us": c.meta.get("period_us"), "source": c.meta.get("source", "")}
-        params = full_params(Y, self.similarity)
-        out = {"params": Chunk(params, core.t_us, meta)}
-        if self.aam is not None:
-            size = [int(v) for v in self.aam.frame_size]
-            out["landmarks"] = Chunk(self.aam.landmarks(params), core.t_us,
-                                     dict(meta, frame_size=size))
-        return out
+        return self._outputs(full_params(Y, self.similarity), core.t_us, meta)
 
 
 class LoadLinear(Node):

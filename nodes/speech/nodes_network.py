@@ -14,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 
-from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
+from facegraph.runtime import InputError, Node, Param, Port, value
 
+from ._mapnode import VoiceMapNode
 from .common import corpus_features, select_training_clips
 from .network import ACTIVATIONS, VoiceNetwork, predict_params, train_voice_network
 
@@ -112,7 +113,7 @@ class TrainNetwork(Node):
         return {"network": self.net}
 
 
-class MapNetwork(Node):
+class MapNetwork(VoiceMapNode):
     """Map audio features to AAM parameters with the voice network, frame by frame; declares
     ``(context, context)`` frames of context, so streaming delays it by ``context`` frames."""
 
@@ -131,12 +132,7 @@ class MapNetwork(Node):
         "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
                          doc="frames of context on each side: the network's context (at least)"),
     }
-    context = (DEFAULT_CONTEXT, DEFAULT_CONTEXT)
-
-    def __init__(self, params=None, ctx=None):
-        super().__init__(params, ctx)
-        c = int(self.p["context"])
-        self.context = (c, c)   # per instance: the scheduler pads and delays by exactly this
+    context = (DEFAULT_CONTEXT, DEFAULT_CONTEXT)  # per instance: from the parameter
 
     def setup(self, values):
         net = values.get("network")
@@ -180,12 +176,7 @@ class MapNetwork(Node):
         params = predict_params(self.net, X[t:len(X) - t], padded=True)
         core = c.core
         meta = dict(self.meta, period_us=c.meta.get("period_us"))
-        out = {"params": Chunk(params, core.t_us, meta)}
-        if self.aam is not None:
-            size = [int(v) for v in self.aam.frame_size]
-            out["landmarks"] = Chunk(self.aam.landmarks(params), core.t_us,
-                                     dict(meta, frame_size=size))
-        return out
+        return self._outputs(params, core.t_us, meta)
 
 
 class LoadNetwork(Node):
@@ -204,7 +195,7 @@ class LoadNetwork(Node):
             raise InputError(f"{self.ctx.node_id}: {exc}") from None
 
 
-class MapVoice(Node):
+class MapVoice(VoiceMapNode):
     """Audio features -> AAM parameters with the map chosen by ``map``: the voice network or
     the CCA-linear map (so one graph serves both, ``--set map=linear|network``)."""
 
@@ -226,8 +217,7 @@ class MapVoice(Node):
 
     def __init__(self, params=None, ctx=None):
         super().__init__(params, ctx)
-        c = int(self.p["context"])
-        self.context = (c, c)
+        c = self.context[0]
         from .nodes_linear import MapLinear
         cls = MapNetwork if self.p["map"] == "network" else MapLinear
         self.inner = cls({"context": c}, self.ctx)
