@@ -163,7 +163,8 @@ class BatchScheduler:
     def context(self, spec, graph, mode="batch"):
         work = self.cache.root / "work" / spec.type
         return RunContext(node_id=spec.id, mode=mode, data_root=str(data_root(graph.data)),
-                          cache_dir=str(work), emit=self.events.emit)
+                          cache_dir=str(work), cache_root=str(self.cache.root),
+                          emit=self.events.emit)
 
     def plan(self, graph, sigs, targets):
         """``{node id: "run" | "cached" | "skip"}`` and the ports each node must provide."""

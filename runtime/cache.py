@@ -10,9 +10,9 @@ An entry is a folder ``<cache root>/<sig[:2]>/<sig>/`` holding ``manifest.json``
 sub-folder per value output, written by the port type's codec (``types.add(..., save=, load=)``,
 looked up along the type's ancestors) or by the built-in codec: numpy arrays and JSON-able data
 (dicts, lists, numbers, strings, with numpy arrays anywhere inside) as ``value.json`` plus
-``arrays.npz`` (loaded with ``allow_pickle=False``). Entries are written into a temporary folder
-and renamed into place, so a crash never leaves a half-written entry and two processes computing
-the same node do not clash. Stream outputs are not cached: a node whose stream output is needed
+``arrays.npz`` (loaded with ``allow_pickle=False``). Entries are written with
+:func:`facegraph.runtime.files.atomic_folder`, so a crash never leaves a half-written entry and
+two processes computing the same node do not clash. Stream outputs are not cached: a node whose stream output is needed
 runs again. Nodes that write files (``Param("outpath")``) count as cached only while those files
 still exist.
 """
@@ -23,13 +23,14 @@ import hashlib
 import json
 import os
 import shutil
-import tempfile
 import threading
 import time
-import uuid
 from pathlib import Path
 
 import numpy as np
+
+from .files import atomic_folder
+from .paths import cache_root
 
 CACHE_FORMAT = 1
 _digest_memo = {}
@@ -100,6 +101,10 @@ def signatures(graph, salt=""):
 
 class NotCacheable(Exception):
     """A value that neither its type's codec nor the built-in codec can store."""
+
+
+class _Skip(Exception):
+    """Why a cache entry is not written (the node then runs again next time)."""
 
 
 def _encode(v, arrays):
@@ -208,37 +213,97 @@ class Cache:
         final = self.entry(sig)
         if final.exists():
             return None
-        final.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f".{sig[:8]}-{uuid.uuid4().hex[:6]}-",
-                                    dir=final.parent))
         try:
-            outputs = {}
-            for port, p in spec.cls.outputs.items():
-                if p.kind != "value":
-                    continue
-                if port not in values:
-                    return f"output {port!r} was not produced"
-                codec, save, _ = codec_for(self.types, p.type)
-                try:
-                    save(values[port], tmp / port)
-                except NotCacheable as exc:
-                    return f"output {port!r} holds {exc}"
-                except Exception as exc:  # a broken codec must not fail the run
-                    return f"output {port!r}: codec {codec!r} failed: {type(exc).__name__}: {exc}"
-                outputs[port] = {"codec": codec, "type": p.type}
-            manifest = {"format": CACHE_FORMAT, "node": spec.id, "type": spec.type,
-                        "version": str(spec.cls.version), "outputs": outputs,
-                        "output_paths": spec.output_paths, "seconds": seconds,
-                        "created": time.time(), "complete": True}
-            (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, default=str))
-            try:
-                os.rename(tmp, final)
-            except OSError:  # someone else stored the same signature first: theirs is as good
-                pass
-            return None
-        finally:
-            if tmp.exists():
-                shutil.rmtree(tmp, ignore_errors=True)
+            with atomic_folder(final) as tmp:
+                outputs = {}
+                for port, p in spec.cls.outputs.items():
+                    if p.kind != "value":
+                        continue
+                    if port not in values:
+                        raise _Skip(f"output {port!r} was not produced")
+                    codec, save, _ = codec_for(self.types, p.type)
+                    try:
+                        save(values[port], tmp / port)
+                    except NotCacheable as exc:
+                        raise _Skip(f"output {port!r} holds {exc}") from None
+                    except Exception as exc:  # a broken codec must not fail the run
+                        raise _Skip(f"output {port!r}: codec {codec!r} failed: "
+                                    f"{type(exc).__name__}: {exc}") from None
+                    outputs[port] = {"codec": codec, "type": p.type}
+                manifest = {"format": CACHE_FORMAT, "node": spec.id, "type": spec.type,
+                            "version": str(spec.cls.version), "outputs": outputs,
+                            "output_paths": spec.output_paths, "seconds": seconds,
+                            "created": time.time(), "complete": True}
+                (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, default=str))
+        except _Skip as why:  # the entry is not written at all
+            return str(why)
+        return None
 
     def clear(self):
         shutil.rmtree(self.root, ignore_errors=True)
+
+
+# --- memo: values computed inside nodes ----------------------------------------------------
+
+MEMO_FORMAT = 1
+
+
+def memo_key(key) -> str:
+    """Hex SHA-256 of a memo key (JSON-able: dicts, lists, strings, numbers; paths as strings)."""
+    try:
+        text = json.dumps({"memo": MEMO_FORMAT, "key": key}, sort_keys=True,
+                          separators=(",", ":"), default=_key_default)
+    except (TypeError, ValueError) as exc:
+        raise TypeError(f"memo key {key!r} is not JSON-able ({exc})") from None
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _key_default(v):
+    if isinstance(v, Path):
+        return str(v)
+    if isinstance(v, np.generic):
+        return v.item()
+    raise TypeError(f"{type(v).__name__} in a memo key")
+
+
+def memo(key, fn, *, root=None, save=None, load=None, refresh=False):
+    """``fn()``, computed once and kept in the cache: the one cache for values a node (or a
+    library function, a benchmark) computes for itself, e.g. a sample model or per-clip features.
+
+    Parameters
+    ----------
+    key : JSON-able
+        Everything the value depends on, including a version to bump when ``fn`` changes
+        (``{"what": "audio_features", "v": 2, "clip": name, "file": path_digest(p), ...}``).
+    fn : callable
+        ``fn()`` -> the value.
+    root : path, optional
+        The cache root (``--cache``); default :func:`facegraph.runtime.paths.cache_root`.
+    save, load : callable, optional
+        ``save(value, folder)`` and ``load(folder)``; default the built-in codec (numpy arrays
+        and JSON-able data). A model kind passes ``lambda m, f: m.save(f)`` and ``cls.load``.
+    refresh : bool
+        Compute again and replace the stored value.
+
+    An entry is ``<root>/memo/<h[:2]>/<h>/`` (``key.json`` + ``value/``), written atomically;
+    an entry that cannot be read is computed again. Two processes may both compute a missing
+    value; both store it and either copy is kept.
+    """
+    h = memo_key(key)
+    entry = cache_root(root) / "memo" / h[:2] / h
+    save = save or save_builtin
+    load = load or load_builtin
+    if not refresh and (entry / "key.json").is_file():
+        try:
+            return load(entry / "value")
+        except Exception:  # a stale or damaged entry: compute it again
+            pass
+    value = fn()
+    try:
+        with atomic_folder(entry) as tmp:
+            save(value, tmp / "value")
+            (tmp / "key.json").write_text(json.dumps(key, indent=1, sort_keys=True,
+                                                     default=_key_default))
+    except (NotCacheable, OSError):
+        pass  # not storable here: the value is still returned
+    return value

@@ -256,8 +256,8 @@ def build_parser():
                         "more lets a chain of nodes pipeline, at the cost of latency)")
     p.add_argument("--events", metavar="FILE", help="append JSON-lines events to FILE")
     p.add_argument("--no-cache", action="store_true", help="run every node, store nothing")
-    p.add_argument("--cache", metavar="DIR", help="cache folder (default $FACEGRAPH_CACHE or "
-                                                  ".facegraph_cache)")
+    p.add_argument("--cache", metavar="DIR", help="cache folder (default $FACEGRAPH_CACHE, else "
+                                                  "$XDG_CACHE_HOME/facegraph or ~/.cache/facegraph)")
     p.add_argument("--json", action="store_true", help="print the run summary as JSON")
     p.add_argument("--quiet", action="store_true", help="no progress display")
     p.set_defaults(fn=cmd_run)
@@ -280,8 +280,8 @@ def build_parser():
     p.set_defaults(fn=cmd_dot)
 
     p = sub.add_parser("cache", help="show (or --clear) the on-disk cache")
-    p.add_argument("--cache", metavar="DIR", help="cache folder (default $FACEGRAPH_CACHE or "
-                                                  ".facegraph_cache)")
+    p.add_argument("--cache", metavar="DIR", help="cache folder (default $FACEGRAPH_CACHE, else "
+                                                  "$XDG_CACHE_HOME/facegraph or ~/.cache/facegraph)")
     p.add_argument("--clear", action="store_true", help="delete every cached value")
     p.set_defaults(fn=cmd_cache)
 

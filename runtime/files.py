@@ -1,41 +1,104 @@
-"""Atomic writes: a reader sees the old file or folder, or the new one, never half of either."""
+"""Atomic writes: a reader sees the old file or folder, or the new one, never half of either
+and never nothing; concurrent writers all succeed (the last one wins)."""
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
+import errno
 import hashlib
 import os
 import shutil
 import tempfile
-import uuid
+import threading
 from pathlib import Path
+
+
+# --- the atomic folder writer --------------------------------------------------------------
+# Written by hand: neither ``os`` nor a maintained library exposes renameat2(RENAME_EXCHANGE),
+# the only way to replace a non-empty folder without a moment where it is missing.
+
+_AT_FDCWD = -100
+_RENAME_EXCHANGE = 2
+_libc = None
+_exchange_broken = False
+_fallback_lock = threading.Lock()
+
+
+def _exchange(a, b):
+    """Swap two paths atomically (Linux ``renameat2(RENAME_EXCHANGE)``). False when the system
+    or the file system cannot; raises OSError for other failures (e.g. ``b`` missing)."""
+    global _libc, _exchange_broken
+    if _exchange_broken:
+        return False
+    if _libc is None:
+        try:
+            _libc = ctypes.CDLL(None, use_errno=True)
+            _libc.renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int,
+                                        ctypes.c_char_p, ctypes.c_uint]
+        except (OSError, AttributeError):
+            _exchange_broken = True
+            return False
+    if _libc.renameat2(_AT_FDCWD, os.fsencode(a), _AT_FDCWD, os.fsencode(b),
+                       _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.ENOSYS, errno.EINVAL, errno.ENOTSUP):
+        _exchange_broken = True
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _swap_in(tmp, folder):
+    """Put ``tmp`` at ``folder``; returns the path now holding the old folder (or None)."""
+    for _ in range(100):
+        try:
+            os.rename(tmp, folder)  # no folder yet (or an empty one): a plain rename
+            return None
+        except OSError as exc:
+            if exc.errno not in (errno.ENOTEMPTY, errno.EEXIST, errno.ENOTDIR, errno.EISDIR):
+                raise
+        try:
+            if _exchange(tmp, folder):
+                return tmp
+        except FileNotFoundError:
+            continue  # removed meanwhile: rename again
+        break
+    # No atomic exchange here (not Linux, or a file system without it): writers in this process
+    # and others take turns through a lock file; a reader may see the folder missing briefly.
+    import fcntl
+    with _fallback_lock, open(folder.parent / f".{folder.name}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        old = folder.with_name(f".{folder.name}.old.{os.getpid()}.{threading.get_ident()}")
+        if folder.exists():
+            os.replace(folder, old)
+        os.replace(tmp, folder)
+        return old if old.exists() else None
 
 
 @contextlib.contextmanager
 def atomic_folder(folder):
-    """Write a folder atomically: yields an empty temporary folder beside ``folder``; when the
-    block ends without an error it replaces ``folder`` (an existing one is moved aside first and
-    removed after the swap); on an error it is removed and ``folder`` is left as it was.
+    """Write a folder atomically and safely under concurrent writers.
+
+    Yields an empty temporary folder beside ``folder``; when the block ends without an error
+    it takes ``folder``'s place in one atomic step (the old folder is then removed); on an error
+    it is removed and ``folder`` is left as it was. Two processes writing the same folder both
+    succeed: the last swap wins and a reader sees one complete folder or the other.
 
     >>> with atomic_folder("models/x") as tmp:          # doctest: +SKIP
-    ...     np.savez(tmp / "arrays.npz", a=a)
-    ...     (tmp / "manifest.json").write_text(text)
+    ...     (tmp / "a.json").write_text(text)
     """
-    folder = Path(folder)
+    folder = Path(folder).absolute()
     folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=folder.parent))
+    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.new.", dir=folder.parent))
     try:
         yield tmp
-        old = None
-        if folder.exists():
-            old = folder.with_name(f".{folder.name}.old.{os.getpid()}.{uuid.uuid4().hex[:6]}")
-            os.replace(folder, old)
-        os.replace(tmp, folder)
+        old = _swap_in(tmp, folder)
         if old is not None:
             shutil.rmtree(old, ignore_errors=True)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
 
 
 def sha256_file(path):

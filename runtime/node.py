@@ -55,6 +55,8 @@ from typing import Any, ClassVar, Iterator, Optional, Sequence
 
 import numpy as np
 
+from .cache import memo
+
 REQUIRED = object()  # a Param default meaning "must be given"
 
 # Parameter types by name, as written in JSON Schema and in ``facegraph nodes``.
@@ -249,7 +251,10 @@ class RunContext:
     data_root : str
         The resolved data root (``--data``, ``FACEGRAPH_DATA``, or ``../shared/data``).
     cache_dir : str
-        A folder the node may use for its own files (models it builds, ...).
+        A folder the node may use for its own scratch files.
+    cache_root : str
+        The run's cache root (``--cache``, ``FACEGRAPH_CACHE``, else the user's cache folder);
+        :meth:`memo` stores there. Empty: :func:`facegraph.runtime.paths.cache_root`.
     emit : callable
         ``emit(event_name, **fields)`` reports progress and other events.
     """
@@ -259,6 +264,12 @@ class RunContext:
     data_root: str = ""
     cache_dir: str = ""
     emit: Any = None
+    cache_root: str = ""
+
+    def memo(self, key, fn, save=None, load=None):
+        """``fn()``, computed once per ``key`` and kept in the run's cache (across runs and
+        processes); see :func:`facegraph.runtime.cache.memo` for ``key``, ``save``, ``load``."""
+        return memo(key, fn, root=self.cache_root or None, save=save, load=load)
 
     def progress(self, done, total, what=""):
         """Report progress on long work (``done`` of ``total`` units)."""

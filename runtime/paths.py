@@ -29,14 +29,18 @@ def data_root(override=None) -> Path:
 
 
 def cache_root(override=None) -> Path:
-    """The on-disk cache: ``override``, else ``$FACEGRAPH_CACHE``, else ``.facegraph_cache`` in
-    the project root."""
+    """The one on-disk cache (node outputs and ``ctx.memo`` values): ``override`` (``--cache``),
+    else ``$FACEGRAPH_CACHE``, else the user's cache folder as pip and other tools use it:
+    ``$XDG_CACHE_HOME/facegraph`` (when that is an absolute path), else
+    ``~/.cache/facegraph``. Never inside the source checkout or an installed package."""
     if override:
         return Path(override).expanduser().resolve()
     env = os.environ.get("FACEGRAPH_CACHE")
     if env:
         return Path(env).expanduser().resolve()
-    return project_root() / ".facegraph_cache"
+    xdg = os.environ.get("XDG_CACHE_HOME", "")
+    base = Path(xdg) if xdg and Path(xdg).is_absolute() else Path.home() / ".cache"
+    return base / "facegraph"
 
 
 def resolve_input_path(value: str, base_dir=None, data=None) -> Path:
