@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from facegraph.nodes.aam.dense import (DenseAAM, FaceMesh, RBFMeshFitter, apply_similarity,
-                                       check_landmark_map, load_face_mesh, read_obj,
-                                       similarity_fit)
+from facegraph.nodes.aam.dense import (DenseAAM, FaceMesh, RBFMeshFitter, check_landmark_map,
+                                       load_face_mesh, read_obj)
+from facegraph.nodes.geometry import Similarity, apply_similarity
 from facegraph.runtime import InputError
 
 
@@ -51,7 +51,7 @@ def test_similar_shapes_move_the_whole_mesh_rigidly(mesh):
     f = RBFMeshFitter(mesh)
     a = np.radians(20)
     R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
-    moved = apply_similarity(mesh.vertices, 1.7, R, np.array([5.0, -3.0, 2.0]))
+    moved = apply_similarity(Similarity(1.7, R, np.array([5.0, -3.0, 2.0])), mesh.vertices)
     dense = f.fit(moved[mesh.landmark_index])
     assert np.abs(dense - moved).max() < 1e-6
 
@@ -113,15 +113,6 @@ def test_bad_obj(tmp_path):
         read_obj(p)
     with pytest.raises(InputError, match="cannot read mesh"):
         read_obj(tmp_path / "missing.obj")
-
-
-def test_similarity_fit_recovers_a_transform():
-    rng = np.random.default_rng(1)
-    X = rng.normal(size=(30, 2))
-    a = 0.7
-    R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
-    s, R2, t = similarity_fit(X, 2.5 * X @ R.T + [3, 4])
-    assert np.isclose(s, 2.5) and np.allclose(R2, R) and np.allclose(t, [3, 4])
 
 
 # --- the dense 2D+3D model of a real AAM --------------------------------------------------

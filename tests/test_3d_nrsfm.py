@@ -8,7 +8,7 @@ import warnings
 import numpy as np
 import pytest
 
-from facegraph.nodes.aam.dense import procrustes_error
+from facegraph.nodes.geometry import procrustes_error
 from facegraph.nodes.aam.nrsfm import NRSfM, NRSfMWarning, make_synthetic, nrsfm_error
 from facegraph.runtime import InputError
 

@@ -15,8 +15,8 @@ import pytest
 from scipy.spatial import Delaunay
 
 from facegraph.nodes.io.pts import read_pts
-from facegraph.nodes.retarget.mapping import (Retargeting, reference_warp_matrix,
-                                              shape_params_from_landmarks, similarity_align)
+from facegraph.nodes.geometry import reference_warp_matrix, umeyama
+from facegraph.nodes.retarget.mapping import Retargeting, shape_params_from_landmarks
 from facegraph.runtime import InputError
 
 
@@ -198,7 +198,7 @@ def test_reference_warp_moves_an_image_between_frames(mean_shape):
     np.testing.assert_allclose(np.asarray(w.sum(1)).ravel(), 1.0)
     ramp = src.ref_pixels[:, 1] * 0.5 + src.ref_pixels[:, 0] * 0.25       # 0.5 x + 0.25 y
     out = w @ ramp
-    a, rot, t = similarity_align(tgt.shape_mean, src.shape_mean)
+    a, rot, t = umeyama(tgt.shape_mean, src.shape_mean)
     back = a * tgt.ref_pixels[:, ::-1] @ rot.T + t                        # target px in src
     expect = back[:, 0] * 0.5 + back[:, 1] * 0.25
     inside = cv2.erode(tgt.ref_mask.astype(np.uint8), np.ones((5, 5)))[tuple(tgt.ref_pixels.T)] > 0

@@ -8,9 +8,9 @@ The library surface (docs/CONTRACTS.md, "aam")::
 
 from .fit import Fitter, Tracker, track
 from .model import AAM, DEFAULTS, build_aam, detect_faces
-from .shape import (apply_similarity, fit_similarity, generalized_procrustes, invert_similarity,
-                    pca, similarity_basis)
-from .warp import ReferenceFrame, render_into
+from ..geometry import (ReferenceFrame, apply_similarity, fit_similarity, generalized_procrustes,
+                        invert_similarity, render_into, similarity_basis)
+from .shape import pca
 
 __all__ = [
     "AAM", "DEFAULTS", "Fitter", "ReferenceFrame", "Tracker", "apply_similarity", "build_aam",

@@ -38,74 +38,12 @@ from facegraph.runtime import InputError
 from facegraph.runtime.files import atomic_folder, sha256_file
 from facegraph.runtime.paths import data_root as _data_root
 
+from ..geometry import apply_similarity, umeyama
+
 MESH_OBJ = "mesh/canonical_face_model.obj"
 MESH_MAP = "mesh/ibug68_to_mediapipe468.json"
 FORMAT = "facegraph.dense_aam"
 FORMAT_VERSION = 1
-
-
-# --------------------------------------------------------------------------------------------
-# Geometry helpers
-# --------------------------------------------------------------------------------------------
-def similarity_fit(src, dst, *, reflection=False):
-    """Least-squares similarity ``dst ~ s * src @ R.T + t`` (Umeyama 1991), any dimension d.
-
-    Parameters
-    ----------
-    src, dst : np.ndarray [shape=(n, d)]
-        Corresponding points.
-    reflection : bool
-        Allow ``det(R) = -1``.
-
-    Returns
-    -------
-    s : float
-    R : np.ndarray [shape=(d, d)]
-    t : np.ndarray [shape=(d,)]
-    """
-    src = np.asarray(src, float)
-    dst = np.asarray(dst, float)
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    var = (a * a).sum()
-    if var <= 0:
-        raise InputError("similarity_fit: the source points all coincide")
-    U, S, Vt = np.linalg.svd(b.T @ a)
-    D = np.ones(len(S))
-    if not reflection and np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[-1] = -1
-    R = (U * D) @ Vt
-    s = float((S * D).sum() / var)
-    return s, R, mu_d - s * mu_s @ R.T
-
-
-def apply_similarity(points, s, R, t):
-    """``s * points @ R.T + t`` for points (..., n, d)."""
-    return s * np.asarray(points) @ R.T + t
-
-
-def procrustes_error(estimate, truth):
-    """Relative shape error after similarity alignment.
-
-    Parameters
-    ----------
-    estimate, truth : np.ndarray [shape=(n, d) or (T, n, d)]
-
-    Returns
-    -------
-    float
-        ``||align(estimate) - truth|| / ||truth - centroid(truth)||`` (Frobenius norms), averaged
-        over the T shapes when given a stack.
-    """
-    est, tru = np.asarray(estimate, float), np.asarray(truth, float)
-    if est.ndim == 2:
-        est, tru = est[None], tru[None]
-    errs = []
-    for e, g in zip(est, tru):
-        s, R, t = similarity_fit(e, g)
-        errs.append(np.linalg.norm(apply_similarity(e, s, R, t) - g)
-                    / np.linalg.norm(g - g.mean(0)))
-    return float(np.mean(errs))
 
 
 # --------------------------------------------------------------------------------------------
@@ -316,13 +254,14 @@ class RBFMeshFitter:
             return self._fit2d(X)
         V = self.mesh.vertices
         C = V[idx]
-        s, R, t = similarity_fit(C, X)
+        sim = umeyama(C, X)
+        s, R, t = sim
         # Interpolate in the generic mesh's frame (where the kernel was factorised): map the
         # target into it, displace, map back.
         Xm = (X - t) @ R / s
         out = V.copy()
         out[:, :d] += self.interp_ @ (Xm - C)
-        out[:, :d] = apply_similarity(out[:, :d], s, R, t)
+        out[:, :d] = apply_similarity(sim, out[:, :d])
         if d == 2:
             out[:, 2] *= s
         return out
@@ -456,7 +395,7 @@ class DenseAAM:
         # image of every training shape s0 + S p is mean2d + sum p_i modes2d[i]: fitting every
         # training shape and running PCA would span the same space.
         dense0 = fitter.fit(s0)
-        sc, R, _ = similarity_fit(mesh.landmarks[:, :2], s0)
+        sc, R, _ = umeyama(mesh.landmarks[:, :2], s0)
         modes2d = np.stack([sc * fitter.displace(m @ R / sc) @ R.T for m in S]) if len(S) else \
             np.zeros((0, mesh.n_vertices, 2))
         mean2d = dense0[:, :2]
@@ -469,7 +408,7 @@ class DenseAAM:
 
         # Dense 3D: the NRSfM mean aligned to the AAM mean (x, y), fitted; modes mapped alike.
         m3 = basis.mean_
-        s3, R2, t2 = similarity_fit(m3[:, :2], s0)
+        s3, R2, t2 = umeyama(m3[:, :2], s0)
         R3 = np.eye(3)
         R3[:2, :2] = R2
         mean3 = s3 * m3 @ R3.T
@@ -477,7 +416,7 @@ class DenseAAM:
         mean3[:, 2] -= mean3[:, 2].mean()
         modes3 = s3 * np.asarray(basis.modes_, float) @ R3.T
         dense3 = fitter.fit(mean3)
-        sm, Rm, _ = similarity_fit(mesh.landmarks, mean3)
+        sm, Rm, _ = umeyama(mesh.landmarks, mean3)
         modes3d = np.stack([sm * fitter.displace(m @ Rm / sm) @ Rm.T for m in modes3]) \
             if len(modes3) else np.zeros((0, mesh.n_vertices, 3))
 

@@ -27,8 +27,8 @@ import numpy as np
 
 from facegraph.runtime import InputError
 
+from ..geometry import apply_similarity, check_shapes, similarity_basis
 from .model import detect_faces, grey_pyramid
-from .shape import apply_similarity, check_shapes, similarity_basis
 
 __all__ = ["Fitter", "track"]
 

@@ -3,7 +3,7 @@ instances, rendering.
 
 Parameter layout (``AAMParams``, one row per frame): ``(a, b, tx, ty, p_1..p_n_shape,
 lambda_1..lambda_n_app)``. The similarity ``(a, b, tx, ty)`` maps reference-frame pixels to
-frame pixels (:func:`facegraph.nodes.aam.shape.apply_similarity`); the shape in the reference
+frame pixels (:func:`facegraph.nodes.geometry.apply_similarity`); the shape in the reference
 frame is ``shape_mean + sum_i p_i shape_modes[i]``; the appearance (RGB, 0..255, at
 ``ref_pixels``) is ``app_mean + sum_i lambda_i app_modes[i]``. ``p`` and ``lambda`` are in pixels
 and grey levels along orthonormal modes (divide by ``shape_sd`` / ``app_sd`` for units of
@@ -22,9 +22,9 @@ import numpy as np
 from facegraph.runtime import InputError
 from facegraph.runtime.files import atomic_folder, sha256_file
 
-from .shape import (apply_similarity, check_shapes, delaunay, fit_similarity,
-                    generalized_procrustes, invert_similarity, pca, similarity_basis)
-from .warp import ReferenceFrame, render_into
+from ..geometry import (ReferenceFrame, apply_similarity, check_shapes, delaunay, fit_similarity,
+                        generalized_procrustes, invert_similarity, render_into, similarity_basis)
+from .shape import pca, project_shape
 
 __all__ = ["AAM", "build_aam", "FORMAT_VERSION", "DEFAULTS", "grey_pyramid"]
 
@@ -199,11 +199,7 @@ class AAM:
 
     def project_shape(self, landmarks):
         """``(similarity (T, 4), p (T, n_shape))`` of frame landmarks (T, n, 2)."""
-        L = check_shapes(landmarks, "landmarks", self.n_points)
-        sim = fit_similarity(self.shape_mean, L)
-        ref = apply_similarity(invert_similarity(sim), L)
-        p = (ref.reshape(len(L), -1) - self.shape_mean.ravel()) @ self.shape_modes.T
-        return sim, p
+        return project_shape(self.shape_mean, self.shape_modes, landmarks)
 
     def params_from_landmarks(self, landmarks, frames=None):
         """AAM parameters (T, n_params) of frame landmarks (T, n_points, 2).

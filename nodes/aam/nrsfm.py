@@ -45,7 +45,8 @@ import numpy as np
 
 from facegraph.runtime import InputError
 
-from .dense import apply_similarity, load_face_mesh, procrustes_error, similarity_fit
+from ..geometry import apply_similarity, procrustes_error, umeyama
+from .dense import load_face_mesh
 
 PRIORS = ("none", "regularise", "rigid")
 INITS = ("rigid", "dai")
@@ -355,16 +356,16 @@ class NRSfM:
         best = None
         for flip in (False, True):
             S = shape * [1, 1, -1] if flip else shape
-            s, R, t = similarity_fit(S, prior)
-            err = np.linalg.norm(apply_similarity(S, s, R, t) - prior)
+            sim = umeyama(S, prior)
+            err = np.linalg.norm(apply_similarity(sim, S) - prior)
             if best is None or err < best[0]:
-                best = (err, R, flip)
+                best = (err, sim.rotation, flip)
         return best[1], best[2]
 
     @staticmethod
     def _init_from_prior(W, prior):
         """Rotations, scales and a rigid shape from the generic face posed on each frame."""
-        s, R, _ = similarity_fit(prior[:, :2], W.mean(0))
+        s, R, _ = umeyama(prior[:, :2], W.mean(0))
         R3 = np.eye(3)
         R3[:2, :2] = R
         shape = s * (prior - prior.mean(0)) @ R3.T
@@ -424,8 +425,7 @@ class NRSfM:
             reg = np.full(3 * (K + 1), self.ridge * T)
             rhs = Amat.T @ B
             if w_prior > 0:
-                s, R, t = similarity_fit(prior, mean)
-                target = apply_similarity(prior, s, R, t)                        # (P, 3)
+                target = apply_similarity(umeyama(prior, mean), prior)              # (P, 3)
                 reg[:3] += w_prior
                 rhs[:3] += w_prior * target.T
             X = np.linalg.solve(Amat.T @ Amat + np.diag(reg), rhs)            # (3(K+1), P)
@@ -457,11 +457,11 @@ class NRSfM:
         T, P, _ = W.shape
         ref = W.mean(0)
         for _ in range(3):  # generalised Procrustes in 2D
-            sims = [similarity_fit(w, ref) for w in W]
-            aligned = np.stack([apply_similarity(w, *sim) for w, sim in zip(W, sims)])
+            sims = [umeyama(w, ref) for w in W]
+            aligned = np.stack([apply_similarity(sim, w) for w, sim in zip(W, sims)])
             ref = aligned.mean(0)
             ref -= ref.mean(0)
-        s, R, t = similarity_fit(prior[:, :2], ref)
+        s, R, t = umeyama(prior[:, :2], ref)
         mean = np.column_stack([ref, s * (prior[:, 2] - prior[:, 2].mean())])
         mean -= mean.mean(0)
         defo = aligned - ref
@@ -585,5 +585,5 @@ def make_synthetic(n_frames=200, n_modes=5, *, noise=0.02, max_rotation_deg=30.0
 
 def nrsfm_error(model, truth):
     """Mean relative 3D error of a fitted :class:`NRSfM` against :func:`make_synthetic` truth
-    (per-frame similarity alignment, :func:`facegraph.nodes.aam.dense.procrustes_error`)."""
+    (per-frame similarity alignment, :func:`facegraph.nodes.geometry.procrustes_error`)."""
     return procrustes_error(model.shapes_, truth["shapes"])

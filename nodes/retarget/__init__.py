@@ -5,6 +5,6 @@
     target_params = r.transform(source_params)
 """
 
-from .mapping import Retargeting, reference_warp_matrix, shape_params_from_landmarks
+from .mapping import Retargeting, shape_params_from_landmarks
 
-__all__ = ["Retargeting", "reference_warp_matrix", "shape_params_from_landmarks"]
+__all__ = ["Retargeting", "shape_params_from_landmarks"]

@@ -10,7 +10,8 @@ DESIGN.md "Expression cloning" (the paper's section 3.1). Both models are brough
   so the source's mean and modes are warped, as images, from the source reference frame to the
   target's with a piecewise-affine warp over the target's triangulation (the same landmark
   indices, so the same triangles exist in both means), and resampled bilinearly at the target's
-  reference pixels. The warp is one sparse matrix ``W`` built once (:func:`reference_warp_matrix`).
+  reference pixels. The warp is one sparse matrix ``W`` built once
+  (:func:`facegraph.nodes.geometry.reference_warp_matrix`).
 
 Then, per basis, ``R = [<t_i, s_j>]`` (target modes against the source modes brought into the
 target space) and the mapped target parameters are ``q = D R p`` with ``p`` the source's deviation
@@ -48,16 +49,16 @@ import copy
 import json
 from pathlib import Path
 
-import cv2
 import numpy as np
-import scipy.sparse
-from scipy.ndimage import distance_transform_edt
 
 from facegraph.runtime import InputError
 from facegraph.runtime.files import atomic_folder
 
-__all__ = ["Retargeting", "similarity_align", "shape_params_from_landmarks",
-           "reference_warp_matrix", "warp_appearance_basis", "FORMAT_VERSION"]
+from ..aam.shape import project_shape
+from ..geometry import reference_warp_matrix, signed_areas, similarity_matrix, umeyama
+
+__all__ = ["Retargeting", "shape_params_from_landmarks", "warp_appearance_basis",
+           "FORMAT_VERSION"]
 
 FORMAT_VERSION = 1
 SCALINGS = ("sd", "geometric")
@@ -67,34 +68,6 @@ POSES = ("fixed", "follow")
 # --------------------------------------------------------------------------------------------
 # plain functions
 # --------------------------------------------------------------------------------------------
-def similarity_align(src, dst):
-    """The similarity that best maps point set ``src`` onto ``dst`` (least squares).
-
-    Parameters
-    ----------
-    src, dst : np.ndarray [shape=(n, 2)]
-        Corresponding points (x, y).
-
-    Returns
-    -------
-    scale : float
-    rotation : np.ndarray [shape=(2, 2)]
-        A proper rotation (det +1): ``dst ~= scale * src @ rotation.T + shift``.
-    shift : np.ndarray [shape=(2,)]
-    """
-    src = np.asarray(src, float)
-    dst = np.asarray(dst, float)
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    a, b = src - mu_s, dst - mu_d
-    # Umeyama (1991) in closed form; scipy.linalg.orthogonal_procrustes gives the rotation but
-    # neither the scale nor a guard against reflections, which faces never need.
-    u, s, vt = np.linalg.svd(b.T @ a)
-    d = np.array([1.0, np.sign(np.linalg.det(u @ vt)) or 1.0])
-    rotation = (u * d) @ vt
-    scale = float((s * d).sum() / max((a ** 2).sum(), 1e-12))
-    return scale, rotation, mu_d - scale * mu_s @ rotation.T
-
-
 def shape_params_from_landmarks(model, landmarks):
     """Shape parameters of ``landmarks`` in ``model`` (pose removed by Procrustes to the mean).
 
@@ -109,119 +82,16 @@ def shape_params_from_landmarks(model, landmarks):
     p : np.ndarray [shape=(n_shape,) or (T, n_shape)]
     """
     lm = np.asarray(landmarks, float)
-    single = lm.ndim == 2
-    lm = lm[None] if single else lm
     s0 = np.asarray(model.shape_mean, float)
-    modes = np.asarray(model.shape_modes, float)
-    if lm.shape[1:] != s0.shape:
-        raise InputError(f"landmarks have shape {lm.shape[1:]}, the model needs {s0.shape}")
-    out = np.empty((len(lm), len(modes)))
-    for i, pts in enumerate(lm):
-        # Fit the similarity that places the mean on the points (a linear least-squares problem
-        # in (a cos, a sin, tx, ty)), then undo it: exact when the modes are orthogonal to the
-        # similarity directions of the mean, as an AAM's are.
-        a, rot, t = similarity_align(s0, pts)
-        out[i] = modes @ (((pts - t) @ rot) / a - s0).ravel()
-    return out[0] if single else out
-
-
-def _signed_areas(points, triangles):
-    p = points[triangles]
-    return ((p[:, 1, 0] - p[:, 0, 0]) * (p[:, 2, 1] - p[:, 0, 1])
-            - (p[:, 2, 0] - p[:, 0, 0]) * (p[:, 1, 1] - p[:, 0, 1]))
-
-
-def _piecewise_affine_positions(src_shape, dst_shape, dst_pixels, tri):
-    """Where each destination pixel (row, col) lies in ``src_shape``'s frame (x, y): (n, 2)."""
-    h_d = int(dst_pixels[:, 0].max()) + 2
-    w_d = int(dst_pixels[:, 1].max()) + 2
-    # Which triangle covers each destination pixel: rasterise the labels (OpenCV fills each
-    # triangle), then give uncovered edge pixels the label of the nearest covered pixel.
-    labels = np.zeros((h_d, w_d), np.int32)
-    for k, t in enumerate(tri):
-        cv2.fillConvexPoly(labels, np.round(dst_shape[t]).astype(np.int32), int(k + 1))
-    if (labels == 0).all():
-        raise InputError("the destination reference frame has no triangle inside it")
-    _, (ir, ic) = distance_transform_edt(labels == 0, return_indices=True)
-    lab = labels[ir, ic][dst_pixels[:, 0], dst_pixels[:, 1]] - 1
-    # Barycentric coordinates of each destination pixel in its triangle.
-    v = dst_shape[tri[lab]]                                           # (n, 3, 2)
-    xy = dst_pixels[:, ::-1].astype(float)                            # (x, y)
-    m = np.stack([v[:, 1] - v[:, 0], v[:, 2] - v[:, 0]], axis=2)      # (n, 2, 2)
-    uv = np.linalg.solve(m, (xy - v[:, 0])[..., None])[..., 0]
-    bary = np.column_stack([1 - uv.sum(1), uv])
-    return np.einsum("nk,nkd->nd", bary, src_shape[tri[lab]])
-
-
-def reference_warp_matrix(src_shape, src_pixels, src_size, dst_shape, dst_pixels, triangles,
-                          dst_reference=None):
-    """The sparse matrix that warps an image sampled at ``src_pixels`` onto ``dst_pixels``.
-
-    A piecewise-affine warp over ``triangles`` (the same vertex indices in both shapes): each
-    destination pixel finds its triangle and barycentric coordinates in ``dst_shape``, the same
-    barycentric point in ``src_shape`` is sampled bilinearly. Neighbours that fall outside the
-    source's sampled pixels are replaced by the nearest sampled pixel (edge extension), so the
-    weights of every row sum to 1.
-
-    Built once at fit time; applying it is one sparse product per image (``W @ values``).
-    cv2.warpAffine per triangle would do the same per image; a matrix does all modes at once.
-
-    Parameters
-    ----------
-    src_shape, dst_shape : np.ndarray [shape=(n_points, 2)]
-        x, y of the vertices in each reference frame (pixels).
-    src_pixels, dst_pixels : np.ndarray [shape=(n_src, 2), (n_dst, 2), dtype=int]
-        (row, col) of the sampled pixels, in vector order.
-    src_size : (h, w)
-        The source reference frame's size.
-    triangles : np.ndarray [shape=(n_tri, 3), dtype=int]
-    dst_reference : facegraph.nodes.aam.warp.ReferenceFrame, optional
-        The destination model's reference frame: when given, its precomputed triangles and
-        barycentric coordinates are used (the AAM's own warp); otherwise they are computed here.
-
-    Returns
-    -------
-    W : scipy.sparse.csr_matrix [shape=(n_dst, n_src)]
-    """
-    src_shape = np.asarray(src_shape, float)
-    dst_shape = np.asarray(dst_shape, float)
-    tri = np.asarray(triangles, int)
-    dst_pixels = np.asarray(dst_pixels, int)
-    src_pixels = np.asarray(src_pixels, int)
-    if dst_reference is not None:
-        # facegraph.nodes.aam.warp.ReferenceFrame: its per-pixel triangles and barycentric
-        # coordinates give where each destination pixel lies in a face of shape src_shape.
-        mx, my = dst_reference.maps(src_shape)
-        src_xy = np.column_stack([mx[dst_pixels[:, 0], dst_pixels[:, 1]],
-                                  my[dst_pixels[:, 0], dst_pixels[:, 1]]]).astype(float)
-    else:
-        src_xy = _piecewise_affine_positions(src_shape, dst_shape, dst_pixels, tri)
-    # Bilinear sampling with edge extension to the nearest sampled source pixel.
-    h_s, w_s = int(src_size[0]), int(src_size[1])
-    index = np.full((h_s, w_s), -1, np.int64)
-    index[src_pixels[:, 0], src_pixels[:, 1]] = np.arange(len(src_pixels))
-    _, (nr, nc) = distance_transform_edt(index < 0, return_indices=True)
-    nearest = index[nr, nc]
-    x = np.clip(src_xy[:, 0], 0, w_s - 1)
-    y = np.clip(src_xy[:, 1], 0, h_s - 1)
-    x0 = np.minimum(np.floor(x).astype(int), w_s - 2)
-    y0 = np.minimum(np.floor(y).astype(int), h_s - 2)
-    fx, fy = x - x0, y - y0
-    rows, cols, vals = [], [], []
-    for dy, dx, wgt in ((0, 0, (1 - fx) * (1 - fy)), (0, 1, fx * (1 - fy)),
-                        (1, 0, (1 - fx) * fy), (1, 1, fx * fy)):
-        rows.append(np.arange(len(x)))
-        cols.append(nearest[y0 + dy, x0 + dx])
-        vals.append(wgt)
-    w = scipy.sparse.csr_matrix((np.concatenate(vals), (np.concatenate(rows),
-                                                        np.concatenate(cols))),
-                                shape=(len(dst_pixels), len(src_pixels)))
-    w.sum_duplicates()
-    return w
+    if lm.shape[-2:] != s0.shape or lm.ndim not in (2, 3):
+        raise InputError(f"landmarks have shape {lm.shape[-2:]}, the model needs {s0.shape}")
+    _, p = project_shape(s0, model.shape_modes, lm)
+    return p[0] if lm.ndim == 2 else p
 
 
 def warp_appearance_basis(warp, mean, modes):
-    """Apply a :func:`reference_warp_matrix` to an appearance mean and its modes.
+    """Apply a warp matrix (:func:`facegraph.nodes.geometry.reference_warp_matrix`) to an
+    appearance mean and its modes.
 
     Parameters
     ----------
@@ -412,9 +282,10 @@ class Retargeting:
             raise InputError(f"Retargeting: model {tname!r} has no valid triangulation")
 
         # Shape: align the source mean to the target mean, rotate the source modes.
-        a, rot, shift = similarity_align(s0_s, s0_t)
+        alignment = umeyama(s0_s, s0_t)
+        a, rot, shift = alignment
         aligned = a * s0_s @ rot.T + shift
-        area_t, area_s = _signed_areas(s0_t, tri), _signed_areas(aligned, tri)
+        area_t, area_s = signed_areas(s0_t, tri), signed_areas(aligned, tri)
         flipped = np.flatnonzero(np.sign(area_t) != np.sign(area_s))
         # Delaunay of a face has slivers (along the brows, the jaw) that may fold on another
         # person's mean without harm to the warp; a fold over more than 5% of the face is no
@@ -474,8 +345,8 @@ class Retargeting:
             getattr(source, "default_similarity", np.zeros(4)), float).copy()
         self.target_similarity_ = np.asarray(
             getattr(target, "default_similarity", np.zeros(4)), float).copy()
-        self.alignment_ = {"scale": a, "rotation_deg": float(np.degrees(
-            np.arctan2(rot[1, 0], rot[0, 0]))), "shift": shift.tolist()}
+        self.alignment_ = {"scale": a, "rotation_deg": alignment.angle_deg,
+                           "shift": shift.tolist()}
 
         def weighted(cap, sd):
             cap, w = np.nan_to_num(cap), np.asarray(sd, float) ** 2
@@ -586,27 +457,18 @@ class Retargeting:
         """Apply the source's similarity relative to its neutral to the target's neutral.
 
         A similarity ``(a, b, tx, ty)`` maps reference-frame points to frame pixels:
-        ``x' = a x - b y + tx``, ``y' = b x + a y + ty`` (facegraph.nodes.aam.shape). The source's
+        ``x' = a x - b y + tx``, ``y' = b x + a y + ty`` (facegraph.nodes.geometry). The source's
         relative motion ``S0^-1 S`` (in its reference frame) is carried into the target's
         reference frame by the mean-shape alignment ``A`` and applied to the target's default:
         ``T = T0 A S0^-1 S A^-1``.
         """
-        def mat(q):
-            q = np.atleast_2d(q)
-            m = np.zeros((len(q), 3, 3))
-            m[:, 0, 0] = m[:, 1, 1] = q[:, 0]
-            m[:, 0, 1], m[:, 1, 0] = -q[:, 1], q[:, 1]
-            m[:, 0, 2], m[:, 1, 2], m[:, 2, 2] = q[:, 2], q[:, 3], 1
-            return m
-
         al = self.alignment_
         ang = np.radians(al["rotation_deg"])
-        A = np.eye(3)
-        A[:2, :2] = al["scale"] * np.array([[np.cos(ang), -np.sin(ang)],
-                                            [np.sin(ang), np.cos(ang)]])
-        A[:2, 2] = al["shift"]
-        rel = np.linalg.inv(mat(neutral_sim_s)[0]) @ mat(sim_s)
-        out = mat(self.target_neutral_[:4])[0] @ A @ rel @ np.linalg.inv(A)
+        A = similarity_matrix([al["scale"] * np.cos(ang), al["scale"] * np.sin(ang),
+                               *al["shift"]])
+        rel = np.linalg.inv(similarity_matrix(neutral_sim_s)) @ similarity_matrix(
+            np.atleast_2d(sim_s))
+        out = similarity_matrix(self.target_neutral_[:4]) @ A @ rel @ np.linalg.inv(A)
         return np.column_stack([out[:, 0, 0], out[:, 1, 0], out[:, 0, 2], out[:, 1, 2]])
 
     def augment_target(self, target):
