@@ -29,6 +29,8 @@ from pathlib import Path
 
 import numpy as np
 
+from facegraph.runtime import InputError
+
 STREAM_TYPES = {
     "Frames": "RGB images, uint8 (T, H, W, 3)",
     "Landmarks": "points in 0-based pixels, float64 (T, n_points, 2)",
@@ -148,3 +150,24 @@ def split_clips(names, every=HELDOUT_EVERY):
     heldout = [n for i, n in enumerate(names) if i % every == every - 1]
     held = set(heldout)
     return [n for n in names if n not in held], heldout
+
+
+# the AAMParams layout (module docstring): similarity, then the visual parameters p, lambda
+N_SIMILARITY = 4
+
+
+def visual_params(params):
+    """The visual parameters (shape p then appearance lambda) of AAMParams rows:
+    ``(T, 4 + n_shape + n_app)`` -> ``(T, n_shape + n_app)``."""
+    params = np.asarray(params, dtype=np.float64)
+    if params.ndim != 2 or params.shape[1] <= N_SIMILARITY:
+        raise InputError(f"expected AAMParams (T, 4 + n_shape + n_app), got shape {params.shape}")
+    return params[:, N_SIMILARITY:]
+
+
+def full_params(visual, similarity):
+    """AAMParams rows from visual parameters ``(T, n_shape + n_app)`` and one similarity (4,)
+    (or per-frame similarities (T, 4))."""
+    visual = np.asarray(visual, dtype=np.float64)
+    sim = np.broadcast_to(np.asarray(similarity, dtype=np.float64), (len(visual), N_SIMILARITY))
+    return np.concatenate([sim, visual], axis=1)

@@ -8,6 +8,7 @@ from facegraph.nodes.common import split_clips
 from facegraph.runtime import InputError, Node, Param, value
 
 from .cca import FIGURE5_SIZES, correlation_vs_frames, figure5_table, write_figure5
+from .corpus import corpus_features_many, training_pairs
 from .features import KINDS
 
 DEFAULT_KINDS = ["mfcc", "lsf", "lpc", "formants"]
@@ -22,7 +23,6 @@ def pooled_frames(corpus, tracks, kinds, *, clips=None, cache_dir=None, progress
     features : dict kind -> np.ndarray [shape=(N, D_kind)]
     Y : np.ndarray [shape=(N, n_shape + n_app)]
     """
-    from facegraph.nodes.speech.common import corpus_features_many, training_pairs
     names = sorted(set(tracks) & set(corpus.names())) if clips is None else list(clips)
     if not names:
         raise InputError("pooled_frames: the corpus and the tracks share no clip")

@@ -1,0 +1,198 @@
+"""Audio features of a whole corpus, aligned to its video frames, and the (audio, visual) rows
+that relate them to AAM tracks: what the CCA analysis (here) and the speech maps train on.
+
+- :func:`stack_context`, :func:`stack_context_valid`: ``+-k`` frames of context per row, with the
+  edge rows repeated past the ends (the padding the schedulers apply to a node with context), so
+  a map trained on stacked clips runs unchanged as a stream node.
+- :func:`corpus_features`, :func:`corpus_features_many`: per-clip audio features of a corpus,
+  aligned to its video frames, cached on disk.
+- :func:`training_pairs`: (audio rows, visual rows) over clips, converged frames only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from facegraph.nodes.common import visual_params
+from facegraph.nodes.io.media import read_audio
+from facegraph.runtime import InputError
+
+from .features import frame_audio, frame_features_many, to_mono
+
+__all__ = ["stack_context", "stack_context_valid", "corpus_features", "corpus_features_many",
+           "training_pairs"]
+
+
+def stack_context(X, before, after):
+    """Rows ``t - before .. t + after`` of ``X`` side by side, edges repeated.
+
+    Parameters
+    ----------
+    X : np.ndarray [shape=(T, D)]
+    before, after : int >= 0
+
+    Returns
+    -------
+    np.ndarray [shape=(T, (before + 1 + after) * D)]
+        Row t is ``[X[t-before], ..., X[t], ..., X[t+after]]`` (indices clamped to [0, T-1]).
+    """
+    X = np.asarray(X)
+    if X.ndim != 2 or len(X) == 0:
+        raise InputError(f"stack_context: expected (T, D) with T >= 1, got shape {X.shape}")
+    if before == 0 and after == 0:
+        return X
+    padded = np.concatenate([np.repeat(X[:1], before, 0), X, np.repeat(X[-1:], after, 0)])
+    return stack_context_valid(padded, before, after)
+
+
+def stack_context_valid(padded, before, after):
+    """:func:`stack_context` of an already padded array: ``(T + before + after, D)`` in,
+    ``(T, (before + 1 + after) * D)`` out (what a node with context receives)."""
+    padded = np.asarray(padded)
+    T = len(padded) - before - after
+    if T < 1:
+        raise InputError(f"stack_context: {len(padded)} rows cannot hold context "
+                         f"({before}, {after})")
+    return np.concatenate([padded[k:k + T] for k in range(before + 1 + after)], axis=1)
+
+
+def _features_key(kind, options, sr, fps, window_s):
+    blob = json.dumps({"kind": kind, "options": options, "sr": sr, "fps": fps,
+                       "window_s": window_s, "v": 1}, sort_keys=True, default=str)
+    return hashlib.sha1(blob.encode()).hexdigest()[:12]
+
+
+def corpus_features(corpus, kind, *, clips=None, n_frames=None, sr=16000, fps=25.0,
+                    window_s=0.040, cache_dir=None, options=None, progress=None):
+    """Audio features of a corpus's clips, one row per video frame.
+
+    Parameters
+    ----------
+    corpus : Corpus
+    kind : str  feature kind (``facegraph.nodes.audio.KINDS``)
+    clips : list of str or None  clip names (default: all)
+    n_frames : dict clip -> int or None  rows per clip (the tracks' lengths); default from the
+        audio duration
+    cache_dir : path or None  folder for one ``.npz`` per clip and option set (skipped if None)
+    options : dict  feature options (``n_mfcc``, ``order``, ...)
+    progress : callable(done, total) or None
+
+    Returns
+    -------
+    dict clip -> np.ndarray [shape=(T, D), dtype=float32]
+    """
+    return corpus_features_many(corpus, {kind: options or {}}, clips=clips, n_frames=n_frames,
+                                sr=sr, fps=fps, window_s=window_s, cache_dir=cache_dir,
+                                progress=progress)[kind]
+
+
+def corpus_features_many(corpus, kinds, *, clips=None, n_frames=None, sr=16000, fps=25.0,
+                         window_s=0.040, cache_dir=None, progress=None):
+    """Several feature sets of a corpus's clips at once (each clip's audio decoded once):
+    ``{kind: {clip: (T, D) float32}}``. ``kinds`` is a list of kinds or a dict kind -> options;
+    the rest as :func:`corpus_features`."""
+    kinds = {k: {} for k in kinds} if not isinstance(kinds, dict) else dict(kinds)
+    kinds = {k: dict(v or {}) for k, v in kinds.items()}
+    by_name = {c.name: c for c in corpus.clips}
+    names = list(clips) if clips is not None else [c.name for c in corpus.clips]
+    missing = [n for n in names if n not in by_name]
+    if missing:
+        raise InputError(f"corpus_features: clips not in the corpus: {missing[:5]}")
+    keys = {k: _features_key(k, o, sr, fps, window_s) for k, o in kinds.items()}
+    folder = Path(cache_dir) / "audio_features" if cache_dir else None
+    out = {k: {} for k in kinds}
+    for i, name in enumerate(names):
+        T = None if n_frames is None else n_frames.get(name)
+        todo = []
+        src = _source_stamp(by_name[name].video)
+        for k in kinds:
+            path = folder / f"{name}_{keys[k]}_{src}.npz" if folder else None
+            f = None
+            if path is not None and path.exists():
+                with np.load(path, allow_pickle=False) as z:
+                    f = z["features"]
+                if T is not None and len(f) != T:
+                    f = None
+            if f is None:
+                todo.append(k)
+            else:
+                out[k][name] = f
+        if todo:
+            y = to_mono(read_audio(by_name[name].video), sr)
+            frames = frame_audio(y, sr, fps=fps, n_frames=T, window_s=window_s)
+            got = frame_features_many(frames, todo, sr=sr, options=kinds)
+            for k in todo:
+                out[k][name] = got[k]
+                if folder is not None:
+                    folder.mkdir(parents=True, exist_ok=True)
+                    _atomic_savez(folder / f"{name}_{keys[k]}_{src}.npz", features=got[k])
+        if progress is not None:
+            progress(i + 1, len(names))
+    return out
+
+
+def _source_stamp(path):
+    """A short digest of a media file's path, size and modification time: cached features of
+    another file (another corpus with the same clip names, a re-encoded clip) never match."""
+    try:
+        st = os.stat(path)
+        blob = f"{os.path.abspath(path)}|{st.st_size}|{st.st_mtime_ns}"
+    except OSError:
+        blob = str(path)
+    return hashlib.sha1(blob.encode()).hexdigest()[:8]
+
+
+def _atomic_savez(path, **arrays):
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.stem, suffix=".npz")
+    os.close(fd)
+    try:
+        np.savez(tmp, **arrays)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def training_pairs(features, tracks, clips, *, context=(0, 0), converged_only=True):
+    """Stack per-clip audio rows and visual targets over clips.
+
+    Parameters
+    ----------
+    features : dict clip -> (T, D) audio features (rows aligned with the track's frames)
+    tracks : dict clip -> ClipTrack dict (``params`` (T, 4 + n_shape + n_app), ``converged``)
+    clips : list of str
+    context : (before, after)  frames of audio context stacked per row (within each clip)
+    converged_only : bool  drop frames where the AAM track did not converge
+
+    Returns
+    -------
+    X : np.ndarray [shape=(N, (before + 1 + after) * D)]
+    Y : np.ndarray [shape=(N, n_shape + n_app)]
+    """
+    Xs, Ys = [], []
+    for name in clips:
+        if name not in features or name not in tracks:
+            raise InputError(f"training_pairs: clip {name!r} lacks features or a track")
+        f, tr = np.asarray(features[name]), tracks[name]
+        v = visual_params(tr["params"])
+        if len(f) != len(v):
+            raise InputError(f"training_pairs: clip {name!r} has {len(f)} audio frames but "
+                             f"{len(v)} tracked frames")
+        x = stack_context(f, *context)
+        keep = np.ones(len(v), bool)
+        if converged_only and tr.get("converged") is not None:
+            keep = np.asarray(tr["converged"], bool)
+        keep &= np.isfinite(v).all(1) & np.isfinite(x).all(1)
+        Xs.append(x[keep])
+        Ys.append(v[keep])
+    if not Xs or sum(len(x) for x in Xs) == 0:
+        raise InputError("training_pairs: no usable frames (no clips, or none converged)")
+    return np.concatenate(Xs).astype(np.float64), np.concatenate(Ys)
