@@ -5,13 +5,11 @@ Small models (about 20 training clips each, built once per session) keep this un
 
 from __future__ import annotations
 
-import os
-import time
-
 import numpy as np
 import pytest
 
 from facegraph.nodes.io.corpus import read_clip_landmarks, read_grid_corpus, stack_landmarks
+from facegraph.nodes.io.media import read_video
 from facegraph.nodes.io.writers import read_track
 from facegraph.nodes.retarget.mapping import Retargeting
 from facegraph.nodes.retarget.measures import inter_ocular, mouth_opening, pearson
@@ -140,52 +138,54 @@ def test_neutral_frame_maps_deviations_from_that_frame(source, woman, heldout_la
     np.testing.assert_allclose(out[4], r.transform(params[4], source_neutral=params[2]))
 
 
-def test_live_graph_streams_paced_without_drops(source, woman, tmp_path, grid_s1):
-    """graphs/clone_live.json, streamed at 25 fps on 25 frames of a held-out clip."""
-    from facegraph.nodes.aam import Fitter, Tracker
-    from facegraph.nodes.io.media import read_video
+def test_live_graph_streams_the_same_track_as_batch(source, woman, tmp_path):
+    """graphs/clone_live.json on 25 frames of a held-out clip: streamed with the graph's flow
+    limit, free-running and paced at 25 fps, and run in batch. Correct at any speed: free-running
+    and batch give the same track frame for frame; paced, every frame is either written or
+    counted as a drop (a loaded machine drops, none is lost silently). Whether the pipeline keeps
+    up with real time is measured by benchmarks/bench_retarget.py (clone_stream_fps,
+    clone_latency_ms), not here."""
     from facegraph.runtime import default_environment
+    from facegraph.runtime.batch import BatchScheduler
     from facegraph.runtime.graphfile import load_graph_doc
     from facegraph.runtime.paths import project_root
     from facegraph.runtime.stream import StreamScheduler
     from facegraph.runtime.validate import build_graph
 
+    n = 25
     source.save(tmp_path / "source")
     woman.save(tmp_path / "woman")
-    sets = [("source_model", str(tmp_path / "source")), ("target.path", str(tmp_path / "woman")),
-            ("out", str(tmp_path / "live.mp4")), ("track", str(tmp_path / "live.npz")),
-            ("src.stop", 25)]
     env = default_environment()
     path = project_root() / "graphs" / "clone_live.json"
-    # The per-frame cost of the pipeline's two heavy stages (tracking, rendering) on this
-    # machine right now: real time needs them under the 40 ms frame period. On a machine too
-    # loaded for that (the shared development box at times) a paced run can only drop frames,
-    # which says nothing about the graph.
-    frames, _, _ = read_video(grid_s1 / "video" / "bbie8n.mpg", 0, 12)
-    r = Retargeting().fit(source, woman)
-    tracker = Tracker(Fitter(source))
-    tracker.step(frames[0])
-    t0 = time.perf_counter()
-    for f in frames[1:]:
-        woman.render(r.transform(tracker.step(f)["params"]))
-    per_frame = (time.perf_counter() - t0) / (len(frames) - 1)
-    if per_frame > 0.035:
-        pytest.skip(f"this machine needs {1e3 * per_frame:.0f} ms per frame to fit and render "
-                    f"(load average {os.getloadavg()[0]:.1f}); real time at 25 fps needs "
-                    f"< 40 ms for everything")
-    gdoc = load_graph_doc(path, sets)
+
+    def run(name, scheduler, paced):
+        sets = [("source_model", str(tmp_path / "source")), ("target.path", str(tmp_path / "woman")),
+                ("out", str(tmp_path / f"{name}.mp4")), ("track", str(tmp_path / f"{name}.npz")),
+                ("src.stop", n), ("paced", paced)]
+        gdoc = load_graph_doc(path, sets)
+        res = scheduler.run(build_graph(gdoc, env))
+        frames, _, _ = read_video(tmp_path / f"{name}.mp4")
+        return gdoc, res, frames, read_track(tmp_path / f"{name}.npz")
+
     # The flow limit the graph asks for (meta.max_in_flight = 2: a frame may be rendered while
     # the next one is fitted, latency within two frames).
+    gdoc = load_graph_doc(path, [])
     mif = gdoc.doc["meta"]["max_in_flight"]
     assert mif == 2
-    res = StreamScheduler(env, cache_dir=tmp_path / "cache", max_in_flight=mif).run(
-        build_graph(gdoc, env))
-    drops = {k: v["drops"] for k, v in res.stats.items() if v["drops"]}
-    assert not drops, f"frames dropped at 25 fps: {drops}; {res.stats}"
-    track = read_track(tmp_path / "live.npz")
-    assert track["landmarks"].shape == (25, 68, 2)
-    frames, _, _ = read_video(tmp_path / "live.mp4")
-    assert frames.shape[0] == 25 and frames.shape[2] == 2 * 360
+    stream = StreamScheduler(env, cache_dir=tmp_path / "cache", max_in_flight=mif)
+    _, res, frames, free = run("free", stream, False)
+    assert not any(v["drops"] or v["errors"] for v in res.stats.values()), res.stats
+    assert frames.shape == (n, 288, 2 * 360, 3) and free["landmarks"].shape == (n, 68, 2)
+    np.testing.assert_array_equal(free["timestamps_us"], np.arange(n) * 40000)
+    _, _, _, batch = run("batch", BatchScheduler(env, cache_dir=tmp_path / "cache"), False)
+    np.testing.assert_allclose(free["params"], batch["params"], atol=1e-6)
+    np.testing.assert_allclose(free["landmarks"], batch["landmarks"], atol=1e-6)
+    # paced: written + dropped = all frames, the track and the video agree
+    _, res, frames, paced = run("paced", stream, True)
+    kept = len(paced["landmarks"])
+    assert kept >= 1 and len(frames) == kept, res.stats
+    assert kept + sum(v["drops"] for v in res.stats.values()) == n, res.stats
+    assert np.isin(paced["timestamps_us"], free["timestamps_us"]).all()
 
 
 def test_cartoon_target_from_mapped_params(source, woman, heldout_labels):

@@ -193,7 +193,21 @@ def test_graphs_validate(name, tmp_path):
     sets = ["audio=" + str(tmp_path / "x.wav"), "track=" + str(tmp_path / "t.npz")] \
         if name == "voice_to_face_linear" else ["draws=3"]
     graph = build_graph(load_graph_doc(path, sets=sets), default_environment())
-    assert graph is not None
+    # every node of the file, of its type, wired as written, in an order that respects the wiring
+    doc = json.loads(path.read_text())
+    assert set(graph.nodes) == set(doc["nodes"])
+    order = graph.order()
+    for nid, spec in doc["nodes"].items():
+        assert graph.nodes[nid].type == spec["type"]
+        wired = {port: tuple(src.split(".")) for port, src in spec.get("in", {}).items()}
+        assert graph.nodes[nid].inputs == wired, nid
+        assert all(order.index(src) < order.index(nid) for src, _ in wired.values())
+    # the --set values reached the node parameters that refer to them
+    if name == "voice_to_face_linear":
+        assert graph.nodes["track"].params["path"] == str(tmp_path / "t.npz")
+        assert graph.nodes["map"].params["context"] == graph.nodes["train"].params["context"] == 4
+    else:
+        assert graph.nodes["cca"].params["draws"] == 3
 
 
 def test_corpus_features_cache_is_keyed_by_options_and_source(data_root, tmp_path):
