@@ -419,7 +419,8 @@ def triangle_affines(src, dst, triangles):
     return out
 
 
-def render_into(canvas, ref_image, ref_points, shape, triangles, alpha=1.0, feather=0):
+def render_into(canvas, ref_image, ref_points, shape, triangles, alpha=1.0, feather=0,
+                match_colour=False):
     """Draw ``ref_image`` (h, w, C), whose face has ``ref_points``, into ``canvas`` (H, W, C)
     so that the face has ``shape`` (both (n, 2)), in place.
 
@@ -429,6 +430,9 @@ def render_into(canvas, ref_image, ref_points, shape, triangles, alpha=1.0, feat
         Opacity of the drawn face over the canvas.
     feather : int
         Width in pixels of a soft edge (0: hard edge).
+    match_colour : bool
+        Shift the drawn face's colour by the median step between it and the canvas along its
+        edge (:func:`facegraph.nodes.aam.blend.colour_offset`), so no colour seam shows.
 
     Returns
     -------
@@ -467,6 +471,10 @@ def render_into(canvas, ref_image, ref_points, shape, triangles, alpha=1.0, feat
     mapy += c[5]
     patch = cv2.remap(ref_image, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     region = canvas[y0:y1, x0:x1]
+    if match_colour:
+        from .aam.blend import colour_offset
+        shift = colour_offset(patch, region, index > 0, band=max(int(feather), 2) + 2)
+        patch = np.clip(patch.astype(np.float32) + shift, 0, 255).astype(patch.dtype)
     if feather <= 0 and alpha >= 1.0:
         cv2.copyTo(patch, index, region)  # region[index > 0] = patch[index > 0]
         return canvas

@@ -225,7 +225,8 @@ class AAM:
         return (self.app_modes @ v - self._mean_proj).astype(np.float64)
 
     # --- rendering --------------------------------------------------------------------
-    def render(self, params, frame_size=None, background=None, alpha=1.0, feather=0):
+    def render(self, params, frame_size=None, background=None, alpha=1.0, feather=0,
+               match_colour=False):
         """Synthesise faces placed by their similarity, as RGB frames.
 
         Parameters
@@ -239,6 +240,8 @@ class AAM:
             Opacity of the face over the background.
         feather : int
             Soft edge width in pixels (0: hard edge).
+        match_colour : bool
+            Shift each face's colour to the background along its edge (no colour seam).
 
         Returns
         -------
@@ -273,7 +276,7 @@ class AAM:
             for j, ref_img in enumerate(apps):
                 t = s + j
                 render_into(out[t], ref_img, ref_pts[t], shapes[t], self.triangles, alpha,
-                            feather)
+                            feather, match_colour)
         return out
 
     def _rect_appearance(self):

@@ -223,7 +223,7 @@ class Render(Node):
     placed by the similarity, over a background stream (matched by time) or black."""
 
     type_name = "aam.render"
-    version = "1"
+    version = "2"
     inputs = {
         "params": Port("AAMParams", doc="float64 (T, n_params)"),
         "model": value("AAMModel", "the model"),
@@ -242,6 +242,9 @@ class Render(Node):
         "background_image": Param("path", None, doc="a still background for every frame: an "
                                   "image file, or a video whose first frame is used (used when "
                                   "no background stream is connected)"),
+        "follow": Param(bool, True, doc="over a still: fit the model to the still once, warp "
+                        "the still every frame so its head, hair and neck move with the face "
+                        "(frame edge fixed), and match the face's colour to it"),
     }
 
     def setup(self, values):
@@ -254,6 +257,9 @@ class Render(Node):
                                  f"RGB image, got {self.still.dtype} {self.still.shape}")
         elif self.p["background_image"]:
             self.still = _read_still(self.p["background_image"])
+        self.follower = None
+        if self.still is not None and self.p["follow"]:
+            self.follower = _still_follower(self, self.still)
         # The first render builds lookup tables (about 10 ms): pay for it here, not on a live
         # stream's first frame.
         rest = np.concatenate([self.aam.default_similarity, np.zeros(self.aam.n_params - 4)])
@@ -270,6 +276,8 @@ class Render(Node):
             closer = np.abs(bg.t_us[prev] - pc.t_us) < np.abs(bg.t_us[idx] - pc.t_us)
             idx = np.where(closer, prev, idx)
             background = np.asarray(bg.data)[idx]
+        elif self.follower is not None:  # the still's head moved to each frame's face
+            background = self.follower.warp_many(self.aam.landmarks(pc.data))
         elif self.still is not None:
             background = self.still  # AAM.render takes one (H, W, 3) still for every frame
         size = None
@@ -280,10 +288,23 @@ class Render(Node):
                 raise InputError(f"{self.ctx.node_id}: background frames are "
                                  f"{background.shape[1:3]}, not the requested {size}")
         frames = self.aam.render(pc.data, frame_size=size, background=background,
-                                 alpha=self.p["alpha"], feather=self.p["feather"])
+                                 alpha=self.p["alpha"], feather=self.p["feather"],
+                                 match_colour=self.follower is not None)
         meta = {"fps": pc.meta.get("fps", self.p["fps"]), "frame_size": frames.shape[1:3],
                 "period_us": pc.meta.get("period_us", int(round(1e6 / self.p["fps"])))}
         return {"frames": Chunk(frames, pc.t_us, meta)}
+
+
+def _still_follower(node, still):
+    """A :class:`~.blend.StillFollower` of the still, its face found by fitting the model
+    (from a face detection); ``None`` with a warning when the model does not fit it."""
+    from .blend import StillFollower
+    fit = node.aam.fit(still)
+    if not fit.get("converged") or fit.get("landmarks") is None:
+        node.ctx.warn(f"{node.ctx.node_id}: the model does not fit the still; the face is "
+                      "drawn over it without moving it (set follow=false to silence this)")
+        return None
+    return StillFollower(still, fit["landmarks"])
 
 
 def _read_still(path):

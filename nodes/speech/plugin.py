@@ -12,6 +12,8 @@ def facegraph_register_types(types):
     _network_types(types)
     from facegraph.nodes.speech.nodes_linear import register_types as _linear_types
     _linear_types(types)
+    from facegraph.nodes.speech.nodes_motion import register_types as _motion_types
+    _motion_types(types)
 
 
 @hookimpl

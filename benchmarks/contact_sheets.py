@@ -1,0 +1,78 @@
+#!/usr/bin/env python3
+"""Contact sheets of the face graphs' output, for looking at motion and seams frame by frame.
+
+    python benchmarks/contact_sheets.py [--tag after] [--out docs/figures]
+
+Runs ``text_to_face``, ``voice_to_face`` and ``clone_batch`` (one clip, onto the woman) into
+``out/sheets/`` and writes, per graph, ``<graph>_<tag>.png``: eight frames spread over the clip
+(top rows) and a map of where the picture changes (per-pixel standard deviation over time,
+brightened; a talking photograph shows only a small box around the mouth).
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RUNS = {
+    "text_to_face": ["graphs/text_to_face.json", "--set", "text=place green with q nine soon"],
+    "voice_to_face": ["graphs/voice_to_face.json", "--set", "audio=data:grid_s1/video/bgah2p.mpg"],
+    "clone": ["graphs/clone_batch.json", "--map", "clip=bbie8n"],
+}
+
+
+def sheet(frames, *, n=8, title=""):
+    """uint8 RGB image: ``n`` frames in two rows, then the change map beside a still."""
+    frames = np.asarray(frames)
+    T, H, W = frames.shape[:3]
+    pick = np.linspace(0, T - 1, n).round().astype(int)
+    tiles = [frames[i].copy() for i in pick]
+    for img, i in zip(tiles, pick):
+        cv2.putText(img, f"{i}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 0), 1)
+    rows = [np.concatenate(tiles[r * n // 2:(r + 1) * n // 2], axis=1) for r in range(2)]
+    sd = frames.astype(np.float32).std(axis=0).mean(axis=2)
+    change = np.clip(sd * 12, 0, 255).astype(np.uint8)
+    change = np.ascontiguousarray(cv2.applyColorMap(change, cv2.COLORMAP_INFERNO)[..., ::-1])
+    moved = float((sd > 2.0).mean())
+    cv2.putText(change, f"changing: {100 * moved:.0f}% of pixels", (4, 14),
+                cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1)
+    last = np.concatenate([frames[pick[0]], change] + [np.zeros_like(change)] * (n // 2 - 2), 1)
+    out = np.concatenate(rows + [last], axis=0)
+    band = np.zeros((22, out.shape[1], 3), np.uint8)
+    cv2.putText(band, title, (4, 16), cv2.FONT_HERSHEY_SIMPLEX, 0.5, (255, 255, 255), 1)
+    return np.concatenate([band, out], axis=0)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tag", default="after")
+    ap.add_argument("--out", default=str(ROOT / "docs" / "figures"))
+    ap.add_argument("names", nargs="*", default=list(RUNS))
+    args = ap.parse_args(argv)
+    from facegraph.nodes.io.media import read_video
+    work = ROOT / "out" / "sheets"
+    work.mkdir(parents=True, exist_ok=True)
+    for name in args.names:
+        video = work / f"{name}_{args.tag}.mp4"
+        graph, *sets = RUNS[name]
+        cmd = [sys.executable, "-m", "facegraph", "run", str(ROOT / graph), *sets,
+               "--set", f"out={video}", "--quiet"]
+        subprocess.run(cmd, check=True, cwd=ROOT)
+        frames, _, _ = read_video(video)
+        if name == "clone":  # side by side: keep the cloned (right) half
+            frames = frames[:, :, frames.shape[2] // 2:]
+        img = sheet(frames, title=f"{name} ({args.tag}): {' '.join(sets[1::2])}")
+        path = Path(args.out) / f"sheet_{name}_{args.tag}.png"
+        img = cv2.resize(img, None, fx=0.5, fy=0.5, interpolation=cv2.INTER_AREA)  # repo size
+        cv2.imwrite(str(path), img[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
+        print(path)
+
+
+if __name__ == "__main__":
+    main()

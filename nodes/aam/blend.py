@@ -1,0 +1,112 @@
+"""Drawing a moving face over a still without seams.
+
+A face rendered over a still photograph of the person shows two faces wherever they disagree:
+the still's brows above the rendered ones when the head moves, its chin under an opening jaw. A
+:class:`StillFollower` warps the still, every frame, so that its face lands where the rendered
+face is: piecewise-affine over a mesh of the still's own landmarks (fitted once by the model),
+a ring around the head that moves rigidly with the face (hair, ears, neck) and fixed points on
+the frame's edge, so the edge stays still and the background in between stretches smoothly.
+:func:`colour_offset` measures the colour step between a rendered face and the picture around
+it, so the face can be shifted to match.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from facegraph.runtime import InputError
+
+from ..geometry import apply_similarity, delaunay, fit_similarity, render_into
+
+__all__ = ["StillFollower", "colour_offset"]
+
+
+class StillFollower:
+    """Warps a still so its face follows a moving face.
+
+    Parameters
+    ----------
+    still : np.ndarray [shape=(H, W, 3), dtype=uint8]
+    landmarks : np.ndarray [shape=(n_points, 2)]   the still's face, 0-based pixels
+    ring : (float, float)
+        Semi-axes of the rigid ring around the face centre, in face half-widths and
+        half-heights (the hair reaches above the brows, the neck below the chin).
+    n_ring : int          points on the ring
+    edge : int            fixed points along each side of the frame
+
+    Attributes
+    ----------
+    points_ : np.ndarray [shape=(n_points + n_ring + n_edge, 2)]   the still's mesh points
+    triangles_ : np.ndarray [shape=(n_tri, 3)]
+    """
+
+    def __init__(self, still, landmarks, *, ring=(1.6, 1.9), n_ring=16, edge=5):
+        still = np.asarray(still)
+        if still.ndim != 3 or still.shape[2] != 3 or still.dtype != np.uint8:
+            raise InputError(f"still: expected a uint8 (H, W, 3) RGB image, got {still.dtype} "
+                             f"{still.shape}")
+        L = np.asarray(landmarks, float)
+        if L.ndim != 2 or L.shape[1] != 2 or not np.all(np.isfinite(L)):
+            raise InputError(f"still landmarks: expected finite (n, 2) points, got {L.shape}")
+        self.still = still
+        self.landmarks = L
+        H, W = still.shape[:2]
+        centre = (L.min(0) + L.max(0)) / 2
+        half = np.maximum((L.max(0) - L.min(0)) / 2, 1.0)
+        ang = np.linspace(0, 2 * np.pi, n_ring, endpoint=False)
+        ringp = centre + np.column_stack([np.cos(ang) * half[0] * ring[0],
+                                          np.sin(ang) * half[1] * ring[1]])
+        margin = 0.06 * min(H, W)  # ring points stay inside the fixed frame edge
+        ringp = np.clip(ringp, margin, [W - 1 - margin, H - 1 - margin])
+        t = np.linspace(0, 1, edge + 1)[:-1]
+        x1, y1 = W - 1.0, H - 1.0
+        border = np.concatenate([np.column_stack([t * x1, 0 * t]),
+                                 np.column_stack([x1 + 0 * t, t * y1]),
+                                 np.column_stack([x1 - t * x1, y1 + 0 * t]),
+                                 np.column_stack([0 * t, y1 - t * y1])])
+        self._n, self._nr = len(L), n_ring
+        self.ring_ = ringp
+        self.border_ = border
+        self.points_ = np.concatenate([L, ringp, border])
+        self.triangles_ = delaunay(self.points_)
+
+    def target_points(self, landmarks):
+        """Where the still's mesh points go for a face at ``landmarks`` (n_points, 2)."""
+        L = np.asarray(landmarks, float)
+        sim = fit_similarity(self.landmarks, L[None])[0]   # the head's rigid motion
+        ring = apply_similarity(sim[None], self.ring_[None])[0]
+        return np.concatenate([L, ring, self.border_])
+
+    def warp(self, landmarks):
+        """The still with its face moved to ``landmarks`` (n_points, 2): (H, W, 3) uint8."""
+        out = self.still.copy()
+        render_into(out, self.still, self.points_, self.target_points(landmarks),
+                    self.triangles_)
+        return out
+
+    def warp_many(self, landmarks):
+        """:meth:`warp` per frame: (T, n_points, 2) -> (T, H, W, 3) uint8."""
+        return np.stack([self.warp(L) for L in np.asarray(landmarks, float)])
+
+
+def colour_offset(face, picture, mask, *, band=4):
+    """Mean colour step (3,) float32 from a rendered face to the picture around its edge.
+
+    Parameters
+    ----------
+    face, picture : np.ndarray [shape=(h, w, 3)]   the rendered face and what it is drawn over
+    mask : np.ndarray [shape=(h, w), dtype=bool]   the face's pixels
+    band : int     width (pixels) of the edge band just inside the mask that is compared
+
+    Returns
+    -------
+    np.ndarray [shape=(3,)] : ``picture - face`` averaged over the band (0 when it is empty).
+    """
+    import cv2
+    m = mask.astype(np.uint8)
+    inner = cv2.erode(m, np.ones((3, 3), np.uint8), iterations=int(band))
+    ring = (m > 0) & (inner == 0)
+    if not ring.any():
+        return np.zeros(3, np.float32)
+    d = picture[ring].astype(np.float32) - face[ring].astype(np.float32)
+    return np.median(d, axis=0).astype(np.float32)
