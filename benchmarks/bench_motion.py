@@ -1,0 +1,169 @@
+"""Lively, faithful faces: head motion, eyes, blinks, mouth articulation and resynthesis quality.
+
+All on GRID s1's held-out clips (``split_clips``), with the sample AAM (built from training clips)
+and a unit index and a motion index built from the training clips only:
+
+- text: each held-out transcript spoken by espeak-ng, unit selection + ``speech.add_motion``
+  (seed = clip number), against the clip's own AAM track: head-centre and eye-opening standard
+  deviation ratios, blinks per minute, mouth-opening standard deviation ratio.
+- lip-sync: unit selection from the clip's own aligned phones (pocketsphinx), + motion: mouth
+  opening Pearson r and standard deviation ratio against the track.
+- resynthesis: each clip's fitted parameters rendered over its own frames (as
+  ``graphs/resynthesize.json`` does), SSIM against the original frame inside the face box.
+
+Figures are written to ``benchmarks/results/motion.json`` too.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from pathlib import Path
+
+import numpy as np
+
+FIGURES = ["text_head_motion_ratio", "text_eye_motion_ratio", "text_blinks_per_min",
+           "mouth_articulation_ratio_text", "mouth_articulation_ratio_lipsync",
+           "lipsync_mouth_corr", "lipsync_closure_ratio", "resynth_face_ssim"]
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results" / "motion.json"
+
+
+def face_ssim(original, rendered, landmarks, *, pad=0.1):
+    """SSIM (grey, OpenCV's quality module) of two frames (H, W, 3) inside the landmarks' box
+    grown by ``pad`` of its size."""
+    import cv2
+    lo, hi = landmarks.min(0), landmarks.max(0)
+    g = pad * (hi - lo)
+    H, W = original.shape[:2]
+    x0, y0 = (int(max(v, 0)) for v in lo - g)
+    x1, y1 = int(min(hi[0] + g[0], W)), int(min(hi[1] + g[1], H))
+    a = cv2.cvtColor(np.ascontiguousarray(original[y0:y1, x0:x1]), cv2.COLOR_RGB2GRAY)
+    b = cv2.cvtColor(np.ascontiguousarray(rendered[y0:y1, x0:x1]), cv2.COLOR_RGB2GRAY)
+    return float(cv2.quality.QualitySSIM_compute(a, b)[0][0])
+
+
+def _stats(L):
+    from facegraph.nodes.retarget.measures import mouth_opening
+    from facegraph.nodes.speech import motion as M
+    eye = M.eye_opening(L)
+    return {"head": float(np.linalg.norm(M.head_centre(L).std(0))), "eye": float(eye.std()),
+            "blinks": M.detect_blinks(eye)[1], "mouth": mouth_opening(L), "frames": len(L)}
+
+
+def run(quick=False):
+    from bench_text import _alignment
+
+    from facegraph.nodes.aam import sample_model
+    from facegraph.nodes.common import split_clips
+    from facegraph.nodes.io.corpus import read_grid_corpus
+    from facegraph.nodes.io.media import read_audio, read_video
+    from facegraph.nodes.retarget.measures import pearson
+    from facegraph.nodes.speech import motion as M
+    from facegraph.nodes.text.align import grid_clips
+    from facegraph.nodes.text.espeak import synthesize as speak
+    from facegraph.nodes.text.unitsel import build_units
+    from facegraph.runtime.paths import data_root
+
+    root = data_root() / "grid_s1"
+    names = grid_clips(root)
+    aam, tracks = sample_model()
+    alignment, _ = _alignment(root, names)
+    train, held = split_clips(names)
+    held = held[:8] if quick else held
+    corpus = {c.name: c for c in read_grid_corpus(root).clips}
+    t = tracks
+    units = build_units(aam, tracks, alignment, [c for c in train if c in alignment["clips"]])
+    fit_clips = train[::4] if quick else train
+    audio = {c: (read_audio(corpus[c].video, sr=16000, mono=True).mono(), 16000)
+             for c in fit_clips + held}
+    index = M.MotionIndex().fit({c: t[c]["params"] for c in fit_clips},
+                                {c: t[c]["landmarks"] for c in fit_clips},
+                                {c: audio[c] for c in fit_clips}, n_shape=aam.n_shape,
+                                converged={c: t[c]["converged"] for c in fit_clips})
+    proj = M.region_weights(aam)
+    real, text, lips, ssim = [], [], [], []
+    closure = {"synth": [], "real": []}
+    for i, c in enumerate(held):
+        L = np.asarray(t[c]["landmarks"])
+        real.append(_stats(L))
+        # text: espeak-ng's voice and timing
+        wav, phones = speak(corpus[c].transcript)
+        p, _ = units.synthesize(phones)
+        mot = index.synthesize(M.prosody(wav.mono(), wav.sr, len(p)), seed=i)
+        text.append(_stats(aam.landmarks(M.apply_motion(p, mot, proj, n_shape=aam.n_shape))))
+        # lip-sync: the clip's own sound, aligned
+        if c in alignment["clips"]:
+            ph = alignment["clips"][c]
+            p, _ = units.synthesize(ph)
+            mot = index.synthesize(M.prosody(*audio[c], len(p)), seed=i)
+            s = _stats(aam.landmarks(M.apply_motion(p, mot, proj, n_shape=aam.n_shape)))
+            n = min(len(s["mouth"]), len(L))
+            s["r"] = pearson(s["mouth"][:n], real[-1]["mouth"][:n])
+            lips.append(s)
+            for ph_, a, b in zip(ph["phone"], ph["start_s"], ph["end_s"]):
+                f = int(round((a + b) / 2 * 25))
+                if ph_ in ("P", "B", "M") and f < n:
+                    closure["synth"].append(s["mouth"][f])
+                    closure["real"].append(real[-1]["mouth"][f])
+        # resynthesis: the fitted parameters over the clip's own frames
+        frames, _, _ = read_video(corpus[c].video)
+        P = np.asarray(t[c]["params"])
+        rendered = aam.render(P, background=frames, feather=2)
+        ssim.append(np.mean([face_ssim(frames[k], rendered[k], L[k])
+                             for k in range(0, len(frames), 5)]))
+
+    def ratio(key, synth):
+        return float(np.mean([s[key] for s in synth]) / np.mean([r[key] for r in real]))
+
+    def mouth_ratio(synth):
+        return float(np.mean([s["mouth"].std() for s in synth])
+                     / np.mean([r["mouth"].std() for r in real]))
+
+    minutes = lambda xs: sum(x["frames"] for x in xs) / 25.0 / 60.0  # noqa: E731
+    real_bpm = sum(r["blinks"] for r in real) / minutes(real)
+    n = f"{len(held)} held-out GRID s1 clips"
+    figs = {
+        "text_head_motion_ratio": {
+            "value": ratio("head", text), "unit": "ratio", "aim": "0.5 .. 2",
+            "note": f"{n}: head-centre (eye corners, nose bridge) standard deviation, espeak-ng "
+                    f"text + motion / the clip's track (real {np.mean([r['head'] for r in real]):.4f} IOD)"},
+        "text_eye_motion_ratio": {
+            "value": ratio("eye", text), "unit": "ratio", "aim": ">= 0.7",
+            "note": f"{n}: eyelid-gap standard deviation, synthesised / tracked"},
+        "text_blinks_per_min": {
+            "value": sum(s["blinks"] for s in text) / minutes(text), "unit": "per min",
+            "aim": f"~ real ({real_bpm:.0f})",
+            "note": f"{n}: blinks (eyelid gap < 0.6 x median) in the synthesised faces; the "
+                    f"tracked speaker: {real_bpm:.1f}/min"},
+        "mouth_articulation_ratio_text": {
+            "value": mouth_ratio(text), "unit": "ratio", "aim": "0.85 .. 1.2",
+            "note": f"{n}: inner-lip opening standard deviation, espeak-ng text / tracked"},
+        "mouth_articulation_ratio_lipsync": {
+            "value": mouth_ratio(lips), "unit": "ratio", "aim": "0.85 .. 1.2",
+            "note": f"{len(lips)} clips: lip-sync from the clip's aligned phones / tracked"},
+        "lipsync_mouth_corr": {
+            "value": float(np.mean([s["r"] for s in lips])), "unit": "r", "aim": ">= 0.88",
+            "note": f"{len(lips)} clips: lip-sync mouth opening vs tracked, Pearson, mean"},
+        "lipsync_closure_ratio": {
+            "value": float(np.mean(closure["synth"]) / np.mean(closure["real"])), "unit": "ratio",
+            "aim": "<= 1.2",
+            "note": f"mouth opening at the centre of {len(closure['real'])} /p b m/, lip-sync "
+                    "/ tracked (1: closes as much as the speaker)"},
+        "resynth_face_ssim": {
+            "value": float(np.mean(ssim)), "unit": "SSIM", "aim": ">= 0.75 (tests: >= 0.7)",
+            "note": f"{n}: the sample AAM's fit rendered over the clip (feather 2), grey SSIM "
+                    f"in the face box, every 5th frame; worst clip {np.min(ssim):.3f}"},
+    }
+    if not quick:
+        tmp = RESULTS.with_suffix(".tmp")
+        tmp.write_text(json.dumps(figs, indent=1))
+        os.replace(tmp, RESULTS)
+    return figs
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    for k, v in run(quick="--quick" in sys.argv).items():
+        print(k, v)
