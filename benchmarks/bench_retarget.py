@@ -39,29 +39,20 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def _cached_model(name, clips):
+    """An AAM from the labels of ``clips``, kept in the runtime cache (``memo``)."""
     from facegraph.nodes.aam import AAM
-    from facegraph.runtime.paths import cache_root
-    folder = cache_root() / "retarget" / "bench" / name
-    if (folder / "manifest.json").exists():
-        return AAM.load(folder), folder
     from facegraph.nodes.retarget.targets import model_from_clips
-    model_from_clips(clips).save(folder)
-    return AAM.load(folder), folder
+    from facegraph.runtime.cache import memo
+    key = {"what": "bench_retarget.model", "v": 2, "name": name,
+           "clips": [str(c.video) for c in clips]}
+    return memo(key, lambda: model_from_clips(clips), save=lambda m, f: m.save(f), load=AAM.load)
 
 
 def _source():
-    """(model, folder, tracks or None, what)."""
-    from facegraph.nodes.aam import load_tracks
-    from facegraph.nodes.io.corpus import read_grid_corpus
-    from facegraph.runtime.paths import cache_root, data_root
-    sample = cache_root() / "sample_model"
-    if (sample / "recipe.json").exists():
-        from facegraph.nodes.aam import AAM
-        return (AAM.load(sample / "model"), sample / "model", load_tracks(sample / "tracks"),
-                "sample_model")
-    train = read_grid_corpus(data_root() / "grid_s1", split="train").clips
-    model, folder = _cached_model("grid_s1_labels40", train[::len(train) // 40][:40])
-    return model, folder, None, "GRID s1 labels of 40 training clips"
+    """(model, tracks, what): GRID s1's sample model and its tracks."""
+    from facegraph.nodes.aam import sample_model
+    model, tracks = sample_model()
+    return model, tracks, "sample_model"
 
 
 def _heldout_tracks(model, tracks, n):
@@ -105,8 +96,8 @@ def self_error(quick):
     root = data_root() / "grid_s1"
     train = read_grid_corpus(root, split="train").clips
     n = 20 if quick else 40
-    a, _ = _cached_model(f"grid_s1_even{n}", train[0::2][::len(train) // (2 * n)][:n])
-    b, _ = _cached_model(f"grid_s1_odd{n}", train[1::2][::len(train) // (2 * n)][:n])
+    a = _cached_model(f"grid_s1_even{n}", train[0::2][::len(train) // (2 * n)][:n])
+    b = _cached_model(f"grid_s1_odd{n}", train[1::2][::len(train) // (2 * n)][:n])
     held = read_grid_corpus(root, split="heldout").clips
     L = np.concatenate([stack_landmarks(read_clip_landmarks(c, image_size=None))[1]
                         for c in held])
@@ -156,14 +147,15 @@ def stream_fps(source, target, quick):
                  f"with render.cartoon instead {n / (fit_s + map_s + cartoon_s):.0f} frames/s")}}
 
 
-def latency(source_folder, quick):
+def latency(source, quick):
     from facegraph.runtime import default_environment
     from facegraph.runtime.graphfile import load_graph_doc
     from facegraph.runtime.stream import StreamScheduler
     from facegraph.runtime.validate import build_graph
     env = default_environment()
     with tempfile.TemporaryDirectory() as tmp:
-        sets = [("source_model", str(source_folder)), ("out", f"{tmp}/live.mp4"),
+        source.save(f"{tmp}/source")  # the graph loads its source model from a folder
+        sets = [("source_model", f"{tmp}/source"), ("out", f"{tmp}/live.mp4"),
                 ("src.stop", 50 if quick else 75)]
         gdoc = load_graph_doc(ROOT / "graphs" / "clone_live.json", sets=sets)
         graph = build_graph(gdoc, env)
@@ -188,11 +180,11 @@ def latency(source_folder, quick):
 def run(quick=False):
     from facegraph.nodes.retarget.targets import build_target
     warnings.simplefilter("ignore", RuntimeWarning)
-    source, folder, tracks, what = _source()
+    source, tracks, what = _source()
     targets = {t: build_target(t, source=source) for t in TARGETS}
     figures = {}
     figures.update(stream_fps(source, targets["woman"], quick))
-    figures.update(latency(folder, quick))
+    figures.update(latency(source, quick))
     figures.update(mouth_figures(source, _heldout_tracks(source, tracks, 6 if quick else 30),
                                  targets))
     figures.update(self_error(quick))

@@ -64,7 +64,7 @@ def load_sample(kind="mfcc", options=None):
     train, held = split_clips(names)
     feats = corpus_features(corpus, kind, clips=train + held,
                             n_frames={c: len(tracks[c]["params"]) for c in train + held},
-                            cache_dir=cache_root() / "speech", options=options or {})
+                            cache_dir=cache_root(), options=options or {})
     return aam, tracks, feats, train, held, corpus
 
 
@@ -219,24 +219,19 @@ def study(quick=False, sample=None):
     held-out clips. Returns a list of row dicts (one per configuration, averaged over seeds)."""
     from facegraph.nodes.speech.nodes_network import DEFAULT_ALPHA, DEFAULT_CONTEXT, DEFAULT_HIDDEN
     from facegraph.runtime import InputError
+    from facegraph.runtime.cache import memo
     aam, tracks, feats, train, held, _ = sample or load_sample()
     seeds = (0,) if quick else (0, 1)
     rows = []
 
-    cache_path = _study_cache_path()
-    cache = json.loads(cache_path.read_text()) if cache_path.exists() else {}
+    code = _study_code()
 
     def net_row(axis, n_clips, hidden, context, alpha=None):
         alpha = DEFAULT_ALPHA if alpha is None else alpha
-        key = json.dumps([n_clips, hidden, context, alpha, list(seeds)])
-        if key in cache:
-            return dict(cache[key], axis=axis)
-        row = _net_row(axis, n_clips, hidden, context, alpha)
-        cache[key] = row
-        tmp = cache_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(cache))
-        os.replace(tmp, cache_path)
-        return row
+        key = {"what": "bench_speech.study_row", "code": code, "n_clips": n_clips,
+               "hidden": hidden, "context": context, "alpha": alpha, "seeds": list(seeds)}
+        return dict(memo(key, lambda: _net_row(axis, n_clips, hidden, context, alpha)),
+                    axis=axis)
 
     def _net_row(axis, n_clips, hidden, context, alpha):
         clips = train[:n_clips]
@@ -336,19 +331,15 @@ def sklearn_rows(feats, tracks, train, held, aam, hidden, context):
     return rows
 
 
-def _study_cache_path():
-    """Results of finished configurations, keyed by configuration, valid for one version of
-    the network code and of the sample model (a rerun only trains what is new)."""
+def _study_code():
+    """What the study's cached rows depend on: the network code and the sample model's recipe
+    (a rerun only trains what is new; see :func:`facegraph.runtime.cache.memo`)."""
     import hashlib
 
     from facegraph.nodes.aam.corpus import SAMPLE_VERSION, SAMPLE_TRAIN_CLIPS
     from facegraph.nodes.speech import network
-    from facegraph.runtime.paths import cache_root
-    h = hashlib.sha1(Path(network.__file__).read_bytes()
-                     + f"{SAMPLE_VERSION}/{SAMPLE_TRAIN_CLIPS}".encode()).hexdigest()[:12]
-    folder = cache_root() / "speech"
-    folder.mkdir(parents=True, exist_ok=True)
-    return folder / f"study_{h}.json"
+    return hashlib.sha1(Path(network.__file__).read_bytes()
+                        + f"{SAMPLE_VERSION}/{SAMPLE_TRAIN_CLIPS}".encode()).hexdigest()[:12]
 
 
 def _fmt(v, spec=".3f"):

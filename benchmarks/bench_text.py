@@ -8,9 +8,7 @@ viseme clusters to ``out/text/``.
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
 import subprocess
 import sys
 import time
@@ -25,21 +23,21 @@ OUT = ROOT / "out" / "text"
 
 
 def _alignment(root, names):
-    """Corpus alignment, cached as JSON under the facegraph cache (keyed by clip list)."""
+    """``(corpus alignment, seconds or None when it came from the cache)``, kept in the
+    runtime cache (``memo``, keyed by data root and clip list)."""
     from facegraph.nodes.text.align import align_corpus
-    from facegraph.runtime.paths import cache_root
-    key = hashlib.sha1(json.dumps([str(root)] + names).encode()).hexdigest()[:12]
-    path = cache_root() / "text_bench" / f"alignment_{key}.json"
-    if path.exists():
-        return json.loads(path.read_text()), None
-    t0 = time.perf_counter()
-    out = align_corpus(root, names)
-    secs = time.perf_counter() - t0
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".tmp")
-    tmp.write_text(json.dumps(out))
-    os.replace(tmp, path)
-    return out, secs
+    from facegraph.runtime.cache import memo
+    took = {}
+
+    def compute():
+        t0 = time.perf_counter()
+        out = align_corpus(root, names)
+        took["s"] = time.perf_counter() - t0
+        return out
+
+    out = memo({"what": "bench_text.alignment", "v": 2, "data": str(root), "clips": names},
+               compute)
+    return out, took.get("s")
 
 
 def evaluate(aam, tracks, alignment, heldout, *, k=12, context=1, smoothing=0.1, n_params=3):

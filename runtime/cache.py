@@ -19,6 +19,7 @@ still exist.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -286,24 +287,54 @@ def memo(key, fn, *, root=None, save=None, load=None, refresh=False):
         Compute again and replace the stored value.
 
     An entry is ``<root>/memo/<h[:2]>/<h>/`` (``key.json`` + ``value/``), written atomically;
-    an entry that cannot be read is computed again. Two processes may both compute a missing
-    value; both store it and either copy is kept.
+    an entry that cannot be read is computed again. While one thread or process computes a
+    key, others asking for the same key wait for it and then load its value.
     """
+    entry = memo_entry(key, root)
+    if not refresh:
+        got = memo_load(key, root=root, load=load)
+        if got is not None:
+            return got
+    entry.parent.mkdir(parents=True, exist_ok=True)
+    # One computation per key at a time (threads and processes): the others wait, then load.
+    with open(entry.parent / f".{entry.name}.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not refresh:
+            got = memo_load(key, root=root, load=load)
+            if got is not None:
+                return got
+        value = fn()
+        memo_store(key, value, root=root, save=save)
+        return value
+
+
+def memo_entry(key, root=None) -> Path:
+    """The folder of ``key``'s memo entry (it may not exist)."""
     h = memo_key(key)
-    entry = cache_root(root) / "memo" / h[:2] / h
-    save = save or save_builtin
-    load = load or load_builtin
-    if not refresh and (entry / "key.json").is_file():
+    return cache_root(root) / "memo" / h[:2] / h
+
+
+def memo_load(key, *, root=None, load=None):
+    """The stored value of ``key``, or None when there is none (or it cannot be read: a stale
+    or damaged entry counts as none). For callers that compute several values at once;
+    otherwise use :func:`memo`."""
+    entry = memo_entry(key, root)
+    if (entry / "key.json").is_file():
         try:
-            return load(entry / "value")
-        except Exception:  # a stale or damaged entry: compute it again
+            return (load or load_builtin)(entry / "value")
+        except Exception:
             pass
-    value = fn()
+    return None
+
+
+def memo_store(key, value, *, root=None, save=None):
+    """Store ``value`` as ``key``'s memo entry (atomically); True when stored, False when the
+    value cannot be stored (it is then simply not cached)."""
     try:
-        with atomic_folder(entry) as tmp:
-            save(value, tmp / "value")
+        with atomic_folder(memo_entry(key, root)) as tmp:
+            (save or save_builtin)(value, tmp / "value")
             (tmp / "key.json").write_text(json.dumps(key, indent=1, sort_keys=True,
                                                      default=_key_default))
     except (NotCacheable, OSError):
-        pass  # not storable here: the value is still returned
-    return value
+        return False
+    return True

@@ -100,8 +100,9 @@ class ModelFolder:
 # --- writing -------------------------------------------------------------------------------
 
 def _canonical(obj):
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True,
-                      allow_nan=False)
+    # NaN and infinities are written as Python's json does (NaN, Infinity), so that a field
+    # such as an unbounded clamp round-trips.
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True)
 
 
 def manifest_checksum(manifest):
@@ -125,8 +126,6 @@ def _jsonable(v, where):
         return _jsonable(v.tolist(), where)
     if isinstance(v, np.generic):
         return v.item()
-    if isinstance(v, float) and not np.isfinite(v):
-        raise InputError(f"{where}: {v} cannot be stored in a manifest")
     if v is None or isinstance(v, (str, int, float, bool)):
         return v
     if isinstance(v, Path):

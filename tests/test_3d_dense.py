@@ -169,7 +169,7 @@ def test_save_load_round_trip(grid, tmp_path):
     _, dense = grid
     folder = dense.save(tmp_path / "dense")
     manifest = json.loads((folder / "manifest.json").read_text())
-    assert manifest["format"] == "facegraph.dense_aam" and manifest["n_vertices"] == 468
+    assert manifest["kind"] == "dense_aam" and manifest["fields"]["n_vertices"] == 468
     with np.load(folder / "arrays.npz", allow_pickle=False) as z:
         assert not any(z[k].dtype.hasobject for k in z.files)
     back = DenseAAM.load(folder)
@@ -186,7 +186,7 @@ def test_save_load_round_trip(grid, tmp_path):
     (folder / "arrays.npz").write_bytes(b"junk")
     with pytest.raises(InputError, match="checksum"):
         DenseAAM.load(folder)
-    with pytest.raises(InputError, match="not a dense model folder"):
+    with pytest.raises(InputError, match="nothing: no model folder"):
         DenseAAM.load(tmp_path / "nothing")
 
 

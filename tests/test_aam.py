@@ -21,6 +21,7 @@ from facegraph.nodes.io.corpus import read_clip_landmarks
 from facegraph.nodes.io.media import read_video
 from facegraph.nodes.io.pts import read_pts
 from facegraph.runtime import Chunk, InputError, run_node
+from facegraph.runtime.models import manifest_checksum
 
 
 def iod_error(found, truth):
@@ -148,15 +149,38 @@ def test_model_folder_round_trip_and_rejections(grid_aam, labelled, tmp_path):
     assert np.array_equal(b.app_modes, grid_aam.app_modes)
     assert np.array_equal(b.render(params), grid_aam.render(params))
     manifest = json.loads((folder / "manifest.json").read_text())
-    assert manifest["format_version"] == 1 and len(manifest["shape_variance"]) == b.n_shape
-    assert len(manifest["arrays"]["sha256"]) == 64
+    assert manifest["kind"] == "aam" and manifest["format_version"] == 2
+    assert len(manifest["fields"]["shape_variance"]) == b.n_shape
+    assert len(manifest["files"]["arrays.npz"]["sha256"]) == 64
+
+    def edited(name, edit, rechecksum=True):
+        """A copy of the folder with its manifest edited (and, as a newer facegraph or a
+        careful hand would, its checksum made to match again)."""
+        out = tmp_path / name
+        shutil.copytree(folder, out)
+        m = json.loads((folder / "manifest.json").read_text())
+        edit(m)
+        if rechecksum:
+            m["checksum"] = manifest_checksum(m)
+        (out / "manifest.json").write_text(json.dumps(m))
+        return out
+
     # newer format
-    newer = tmp_path / "newer"
-    shutil.copytree(folder, newer)
-    manifest["format_version"] = 99
-    (newer / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(InputError, match="newer"):
-        AAM.load(newer)
+    with pytest.raises(InputError, match="format_version.*newer"):
+        AAM.load(edited("newer", lambda m: m.__setitem__("format_version", 99)))
+    with pytest.raises(InputError, match="'format_version' must be an integer, got a string"):
+        AAM.load(edited("string", lambda m: m.__setitem__("format_version", "2")))
+    # a hand edit of a field that changes tracking is caught by the manifest checksum
+    with pytest.raises(InputError, match="manifest.json: checksum mismatch"):
+        AAM.load(edited("scale", lambda m: m["fields"]["levels"][2].__setitem__("scale", 0.3),
+                        rechecksum=False))
+    # malformed levels name the manifest and the field, not arrays.npz
+    with pytest.raises(InputError, match=r"manifest.json: field 'fields.levels' is missing"):
+        AAM.load(edited("nolevels", lambda m: m["fields"].pop("levels")))
+    with pytest.raises(InputError, match=r"field 'fields.levels\[1\].scale' must be a number"):
+        AAM.load(edited("badscale", lambda m: m["fields"]["levels"][1].__setitem__("scale", "x")))
+    with pytest.raises(InputError, match=r"field 'fields.levels\[0\].size' must be two"):
+        AAM.load(edited("badsize", lambda m: m["fields"]["levels"][0].__setitem__("size", [3])))
     # checksum mismatch: one byte changed
     bad = tmp_path / "bad"
     shutil.copytree(folder, bad)
@@ -165,7 +189,7 @@ def test_model_folder_round_trip_and_rejections(grid_aam, labelled, tmp_path):
     (bad / "arrays.npz").write_bytes(bytes(data))
     with pytest.raises(InputError, match="arrays.npz: checksum mismatch"):
         AAM.load(bad)
-    with pytest.raises(InputError, match="manifest.json"):
+    with pytest.raises(InputError, match="nothing: no model folder"):
         AAM.load(tmp_path / "nothing")
 
 

@@ -18,6 +18,7 @@ from facegraph.nodes.io.pts import read_pts
 from facegraph.nodes.geometry import reference_warp_matrix, umeyama
 from facegraph.nodes.retarget.mapping import Retargeting, shape_params_from_landmarks
 from facegraph.runtime import InputError
+from facegraph.runtime.models import write_model
 
 
 def _orthonormal(rng, k, d):
@@ -184,8 +185,11 @@ def test_save_and_load_round_trip(tmp_path, mean_shape):
     np.testing.assert_array_equal(back.transform(x), r.transform(x))
     assert back.report_ == r.report_ and back.gain == 1.5
     (tmp_path / "bad").mkdir()
-    with pytest.raises(InputError, match="not a retargeting folder"):
+    with pytest.raises(InputError, match=r"bad.manifest\.json: missing \(not a model folder\)"):
         Retargeting.load(tmp_path / "bad")
+    write_model(tmp_path / "aam", "aam", 2)  # another kind of model folder
+    with pytest.raises(InputError, match="field 'kind' is 'aam', expected a 'retargeting'"):
+        Retargeting.load(tmp_path / "aam")
 
 
 def test_reference_warp_moves_an_image_between_frames(mean_shape):

@@ -38,7 +38,7 @@ def heldout_labels(grid_s1):
 
 @pytest.fixture(scope="session")
 def woman(source, tmp_path_factory):
-    return build_target("woman", source=source, cache_dir=tmp_path_factory.mktemp("targets"))
+    return build_target("woman", source=source, cache=tmp_path_factory.mktemp("targets"))
 
 
 def test_cross_person_mapping_keeps_mouth_opening_correlated(source, woman, heldout_labels):

@@ -21,6 +21,7 @@ from facegraph.nodes.speech.common import (corpus_features, evaluate_clips, stac
 from facegraph.nodes.speech.linear import LinearVoiceMap, plot_trajectories, train_linear_map
 from facegraph.nodes.speech.nodes_linear import MapLinear, TrainLinear
 from facegraph.runtime import Chunk, InputError, RunContext, pad_edges, run_node
+from facegraph.runtime.models import manifest_checksum
 
 
 @pytest.fixture(scope="session")
@@ -70,7 +71,8 @@ def test_model_folder_round_trip_without_pickle(lin, tmp_path):
     model = lin["model"]
     folder = model.save(tmp_path / "linear")
     manifest = json.loads((folder / "manifest.json").read_text())
-    assert manifest["kind"] == "speech.linear" and manifest["params"]["context"] == [4, 4]
+    assert manifest["kind"] == "speech.linear"
+    assert manifest["fields"]["params"]["context"] == [4, 4]
     with np.load(folder / "arrays.npz", allow_pickle=False) as z:
         assert all(z[k].dtype != object for k in z.files)
     back = LinearVoiceMap.load(folder)
@@ -87,10 +89,11 @@ def test_model_folder_round_trip_without_pickle(lin, tmp_path):
     with pytest.raises(InputError, match="checksum"):
         LinearVoiceMap.load(folder)
     manifest["kind"] = "speech.network"
+    manifest["checksum"] = manifest_checksum(manifest)  # a consistent folder of another kind
     (folder / "manifest.json").write_text(json.dumps(manifest))
-    with pytest.raises(InputError, match="not 'speech.linear'"):
+    with pytest.raises(InputError, match="expected a 'speech.linear' model"):
         LinearVoiceMap.load(folder)
-    with pytest.raises(InputError, match="not a model folder"):
+    with pytest.raises(InputError, match="no model folder"):
         LinearVoiceMap.load(tmp_path / "nothing_here")
 
 
@@ -215,17 +218,21 @@ def test_corpus_features_cache_is_keyed_by_options_and_source(data_root, tmp_pat
     from facegraph.nodes.speech.common import corpus_features_many
     corpus = read_grid_corpus(data_root / "grid_s1", count=2)
     names = corpus.names()
+    def entries():  # memo entries in the cache (one per clip and feature set)
+        return sorted((tmp_path / "memo").rglob("key.json"))
+
     first = corpus_features_many(corpus, {"lsf": {"order": 10}, "mfcc": {}}, cache_dir=tmp_path)
-    files = sorted((tmp_path / "audio_features").iterdir())
+    files = entries()
     assert len(files) == 4
+    stamps = [f.stat().st_mtime_ns for f in files]
     again = corpus_features(corpus, "lsf", cache_dir=tmp_path, options={"order": 10})
     np.testing.assert_array_equal(again[names[0]], first["lsf"][names[0]])
-    assert len(list((tmp_path / "audio_features").iterdir())) == 4      # read, not recomputed
+    assert [f.stat().st_mtime_ns for f in entries()] == stamps           # read, not recomputed
     np.testing.assert_array_equal(
         again[names[1]], clip_features(corpus.clips[1].video, "lsf", order=10))
     other = corpus_features(corpus, "lsf", cache_dir=tmp_path, options={"order": 12})
     assert other[names[0]].shape[1] == 12
-    assert len(list((tmp_path / "audio_features").iterdir())) == 6
+    assert len(entries()) == 6
     with pytest.raises(InputError, match="not in the corpus"):
         corpus_features(corpus, "lsf", clips=["nosuchclip"])
 

@@ -119,7 +119,7 @@ def test_training_is_reproducible_with_a_seed(voice, net):
 
 def test_model_folder_round_trip(voice, net, net_folder):
     manifest = json.loads((net_folder / "manifest.json").read_text())
-    assert manifest["kind"] == "voice_network" and manifest["params"]["context"] == C
+    assert manifest["kind"] == "voice_network" and manifest["fields"]["params"]["context"] == C
     with np.load(net_folder / "arrays.npz", allow_pickle=False) as z:
         assert "W1" in z.files
     back = VoiceNetwork.load(net_folder)

@@ -89,13 +89,21 @@ def test_smoothing_reduces_jumps_at_joins(units):
     assert not np.allclose(k1, soft)
 
 
+def _other_kind(folder):
+    from facegraph.runtime.models import write_model
+    return write_model(folder, "voice_network", 2, fields={})
+
+
 def test_save_load_roundtrip(units, tmp_path):
     _, tr = E.synthesize("bin red")
     units.save(tmp_path / "u")
     again = UnitIndex.load(tmp_path / "u")
     assert np.allclose(units.synthesize(tr)[0], again.synthesize(tr)[0])
-    with pytest.raises(InputError, match="not a unit index"):
+    with pytest.raises(InputError, match=r"manifest\.json: missing \(not a model folder\)"):
         UnitIndex.load(tmp_path)
+    with pytest.raises(InputError, match="field 'kind' is 'voice_network', expected a "
+                                         "'unit_index' model"):
+        UnitIndex.load(_other_kind(tmp_path / "other"))
 
 
 def test_nodes_build_select_and_track(text_corpus, tmp_path):

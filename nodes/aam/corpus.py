@@ -9,9 +9,6 @@ names to ClipTracks.
 
 from __future__ import annotations
 
-import hashlib
-import json
-import os
 import time
 from pathlib import Path
 
@@ -19,17 +16,19 @@ import numpy as np
 
 from facegraph.nodes.common import Corpus, split_clips
 from facegraph.runtime import InputError
-from facegraph.runtime.files import atomic_folder, sha256_file
+from facegraph.runtime.cache import memo
+from facegraph.runtime.models import read_model, write_model
+from facegraph.runtime.paths import data_root as _data_root
 
 from .fit import track
 from .model import AAM, DEFAULTS, build_aam
 
 __all__ = ["labelled_frames", "build_from_corpus", "track_clip", "track_corpus", "bootstrap",
-           "sample_model", "save_tracks", "load_tracks", "TRACKS_FORMAT"]
+           "sample_model", "save_tracks", "load_tracks", "TRACKS_KIND"]
 
-TRACKS_FORMAT = "facegraph.corpus_tracks"
-TRACKS_VERSION = 1
-SAMPLE_VERSION = 3  # bump when the sample model's recipe changes (invalidates caches)
+TRACKS_KIND = "corpus_tracks"
+TRACKS_VERSION = 2  # 2: the runtime's model layer (one arrays.npz)
+SAMPLE_VERSION = 4  # bump when the sample model's recipe changes (invalidates caches)
 # The sample model is built from the labels of the first 40 training clips: measured on the 30
 # held-out clips (benchmarks/bench_aam.py), models from more labelled clips tracked *worse*
 # (40 clips: 0.0108 IOD, 100: 0.0121, all 270: 0.0153, with 20 shape modes and scales
@@ -182,59 +181,41 @@ def bootstrap(aam, corpus, tracks, clips=None, *, progress=None, **options):
 
 # --- CorpusTracks codec ----------------------------------------------------------------------
 def save_tracks(tracks, folder):
-    """Write CorpusTracks: one ``<clip>.npz`` per clip and ``index.json`` (format, version,
-    per-clip file, frame count, sha256), atomically (temporary sibling folder, then rename)."""
+    """Write CorpusTracks as a model folder of kind ``corpus_tracks`` (runtime model layer):
+    one ``arrays.npz`` holding ``<clip>/<array>`` for every clip, the clips and their frame
+    counts in the manifest."""
     if not isinstance(tracks, dict):
         raise InputError(f"tracks: expected a dict of clip tracks, got {type(tracks).__name__}")
-    folder = Path(folder)
-    with atomic_folder(folder) as tmp:
-        index = {"format": TRACKS_FORMAT, "format_version": TRACKS_VERSION, "clips": {}}
-        for name, tr in tracks.items():
-            if not isinstance(tr, dict) or "landmarks" not in tr:
-                raise InputError(f"tracks[{name!r}]: a clip track needs 'landmarks'")
-            arrays = {k: np.asarray(v) for k, v in tr.items()}
-            for k, a in arrays.items():
-                if a.dtype == object:
-                    raise InputError(f"tracks[{name!r}][{k!r}]: not a numeric array")
-            path = tmp / f"{name}.npz"
-            np.savez(path, **arrays)
-            index["clips"][name] = {"file": path.name, "frames": int(len(arrays["landmarks"])),
-                                    "sha256": sha256_file(path)}
-        (tmp / "index.json").write_text(json.dumps(index, indent=1))
-    return folder
+    arrays, clips = {}, {}
+    for name, tr in tracks.items():
+        if not isinstance(tr, dict) or "landmarks" not in tr:
+            raise InputError(f"tracks[{name!r}]: a clip track needs 'landmarks'")
+        for k, v in tr.items():
+            a = np.asarray(v)
+            if a.dtype == object:
+                raise InputError(f"tracks[{name!r}][{k!r}]: not a numeric array")
+            arrays[f"{name}/{k}"] = a
+        clips[name] = {"frames": int(len(tr["landmarks"])), "arrays": sorted(tr)}
+    return write_model(folder, TRACKS_KIND, TRACKS_VERSION, arrays=arrays,
+                       fields={"clips": clips})
 
 
 def load_tracks(folder, clips=None):
     """Read CorpusTracks written by :func:`save_tracks` (``clips``: only these)."""
-    folder = Path(folder)
-    ipath = folder / "index.json"
-    try:
-        index = json.loads(ipath.read_text())
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{ipath}: not a readable tracks index ({exc})") from None
-    if index.get("format") != TRACKS_FORMAT:
-        raise InputError(f"{ipath}: not a CorpusTracks index")
-    if not isinstance(index.get("format_version"), int) or index["format_version"] > TRACKS_VERSION:
-        raise InputError(f"{ipath}: tracks format version {index.get('format_version')!r} is "
-                         f"newer than this facegraph reads ({TRACKS_VERSION})")
-    names = list(index["clips"]) if clips is None else list(clips)
+    m = read_model(folder, TRACKS_KIND, TRACKS_VERSION, min_version=TRACKS_VERSION)
+    index = m.field("clips", dict)
+    names = list(index) if clips is None else list(clips)
     out = {}
     for name in names:
-        info = index["clips"].get(name)
-        if info is None:
-            raise InputError(f"{ipath}: no track for clip {name!r}")
-        path = folder / info["file"]
-        if not path.is_file():
-            raise InputError(f"{path}: track file missing")
-        if sha256_file(path) != info["sha256"]:
-            raise InputError(f"{path}: checksum mismatch (corrupt or changed)")
-        with np.load(path, allow_pickle=False) as z:
-            out[name] = {k: z[k] for k in z.files}
+        keys = m.field(f"clips.{name}.arrays", list) if name in index else None
+        if keys is None:
+            raise InputError(f"{m.folder / 'manifest.json'}: no track for clip {name!r}")
+        out[name] = {k: m.array(f"{name}/{k}") for k in keys}
     return out
 
 
 # --- the GRID s1 sample model ------------------------------------------------------------------
-def sample_model(data_root=None, cache_dir=None, n_train=None, *, bootstrap_model=False,
+def sample_model(data_root=None, cache=None, n_train=None, *, bootstrap_model=False,
                  progress=None, **options):
     """GRID s1's default person-specific AAM and its tracks of all 300 clips, cached.
 
@@ -243,57 +224,36 @@ def sample_model(data_root=None, cache_dir=None, n_train=None, *, bootstrap_mode
     best measured; ``n_train=0`` uses all 270),
     optionally rebuilt from the converged tracked frames of the training clips
     (``bootstrap_model``), then every clip of the corpus tracked with the final model. The
-    result is cached under ``cache_dir`` (default ``cache_root() / "sample_model"``); a second
-    call with the same recipe loads it.
+    result is kept in the runtime's one cache (``cache``: its root, as ``--cache``; default
+    :func:`facegraph.runtime.paths.cache_root`) through
+    :func:`facegraph.runtime.cache.memo`; a second call with the same recipe loads it, and
+    concurrent callers wait for one build.
 
     Returns
     -------
     (AAM, dict {clip name: ClipTrack})
     """
-    from facegraph.runtime.paths import cache_root
-    base = Path(cache_dir) if cache_dir is not None else cache_root() / "sample_model"
-    recipe = {"version": SAMPLE_VERSION, "n_train": n_train, "bootstrap": bool(bootstrap_model),
-              "options": {k: (list(v) if isinstance(v, tuple) else v)
-                          for k, v in sorted(options.items())}}
-    n_train = SAMPLE_TRAIN_CLIPS if n_train is None else int(n_train)
-    recipe["n_train"] = n_train
-    default = n_train == SAMPLE_TRAIN_CLIPS and not bootstrap_model and not options
-    folder = base if default else base / "variants" / hashlib.sha1(
-        json.dumps(recipe, sort_keys=True).encode()).hexdigest()[:12]
-    cached = _load_sample(folder, recipe)
-    if cached is not None:
-        return cached
-    # One builder at a time: a second process waits for the first, then loads its result.
-    import fcntl
-    base.mkdir(parents=True, exist_ok=True)
-    with open(base.parent / f".{base.name}.lock", "w") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            cached = _load_sample(folder, recipe)
-            if cached is not None:
-                return cached
-            return _build_sample(folder, recipe, default, data_root, n_train, bootstrap_model,
-                                 progress, options)
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
-
-
-def _load_sample(folder, recipe):
-    info_path = folder / "recipe.json"
-    if info_path.is_file():
-        try:
-            if json.loads(info_path.read_text()).get("recipe") == recipe:
-                return AAM.load(folder / "model"), load_tracks(folder / "tracks")
-        except (InputError, ValueError):
-            pass  # a damaged cache is rebuilt
-    return None
-
-
-def _build_sample(folder, recipe, default, data_root, n_train, bootstrap_model, progress,
-                  options):
-    from facegraph.nodes.io.corpus import read_grid_corpus
-    from facegraph.runtime.paths import data_root as _data_root
     root = _data_root(data_root) / "grid_s1"
+    n_train = SAMPLE_TRAIN_CLIPS if n_train is None else int(n_train)
+    key = {"what": "aam.sample_model", "version": SAMPLE_VERSION, "data": str(root),
+           "n_train": n_train, "bootstrap": bool(bootstrap_model),
+           "options": {k: (list(v) if isinstance(v, tuple) else v)
+                       for k, v in sorted(options.items())}}
+    return memo(key, lambda: _build_sample(root, n_train, bootstrap_model, progress, options),
+                root=cache, save=_save_sample, load=_load_sample)
+
+
+def _save_sample(value, folder):
+    value[0].save(Path(folder) / "model")
+    save_tracks(value[1], Path(folder) / "tracks")
+
+
+def _load_sample(folder):
+    return AAM.load(Path(folder) / "model"), load_tracks(Path(folder) / "tracks")
+
+
+def _build_sample(root, n_train, bootstrap_model, progress, options):
+    from facegraph.nodes.io.corpus import read_grid_corpus  # as labelled_frames: io loads av
     report = progress or (lambda *a: None)
     corpus = read_grid_corpus(root)
     train, _ = split_clips(corpus.names())
@@ -305,17 +265,8 @@ def _build_sample(folder, recipe, default, data_root, n_train, bootstrap_model, 
         tr = track_corpus(aam, corpus, train, progress=lambda i, n, c: report(i, n, "bootstrap"))
         aam = bootstrap(aam, corpus, tr, train)
     tracks = track_corpus(aam, corpus, progress=lambda i, n, c: report(i, n, "tracking"))
-    # write everything aside, then swap the folder in
-    with atomic_folder(folder) as tmp:
-        aam.save(tmp / "model")
-        save_tracks(tracks, tmp / "tracks")
-        conv = np.concatenate([t["converged"] for t in tracks.values()])
-        (tmp / "recipe.json").write_text(json.dumps({
-            "recipe": recipe, "data": str(root), "train_clips": train,
-            "build_s": round(t_build, 2), "total_s": round(time.perf_counter() - t0, 2),
-            "converged_fraction": float(conv.mean())}, indent=1))
-        keep = {"variants"} if default else set()
-        for child in keep:  # keep other variants living under the default folder
-            if (folder / child).exists():
-                os.replace(folder / child, tmp / child)
-    return AAM.load(folder / "model"), load_tracks(folder / "tracks")
+    conv = np.concatenate([t["converged"] for t in tracks.values()])
+    aam.manifest["sample"] = {"data": str(root), "build_s": round(t_build, 2),
+                              "total_s": round(time.perf_counter() - t0, 2),
+                              "converged_fraction": float(conv.mean())}
+    return aam, tracks

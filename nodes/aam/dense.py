@@ -35,15 +35,14 @@ import scipy.linalg
 import scipy.spatial
 
 from facegraph.runtime import InputError
-from facegraph.runtime.files import atomic_folder, sha256_file
+from facegraph.runtime.models import ModelFolder, read_model, write_model
 from facegraph.runtime.paths import data_root as _data_root
 
 from ..geometry import apply_similarity, umeyama
 
 MESH_OBJ = "mesh/canonical_face_model.obj"
 MESH_MAP = "mesh/ibug68_to_mediapipe468.json"
-FORMAT = "facegraph.dense_aam"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the runtime's model layer (runtime/models.py)
 
 
 # --------------------------------------------------------------------------------------------
@@ -300,7 +299,7 @@ class RBFMeshFitter:
 # --------------------------------------------------------------------------------------------
 # The dense 2D+3D AAM
 # --------------------------------------------------------------------------------------------
-class DenseAAM:
+class DenseAAM(ModelFolder):
     """A dense 2D+3D shape model on the generic mesh, textured by an AAM's appearance frame.
 
     Built with :meth:`build`; saved and loaded as a model folder (``manifest.json`` +
@@ -323,6 +322,8 @@ class DenseAAM:
     info : dict, JSON-able facts (what built it, errors, fallbacks)
     """
 
+    model_kind = "dense_aam"
+    format_version = FORMAT_VERSION
     ARRAYS = ("triangles", "mean2d", "modes2d", "mean3d", "modes3d", "p_to_c", "uv",
               "landmark_index")
 
@@ -480,35 +481,25 @@ class DenseAAM:
             raise InputError(f"not a dense model: {exc}") from exc
 
     def save(self, folder):
-        """Write ``folder`` (manifest.json + arrays.npz) atomically (a sibling temp folder is
-        renamed into place)."""
-        folder = Path(folder)
-        with atomic_folder(folder) as tmp:
-            arrays = {k: getattr(self, k) for k in self.ARRAYS}
-            np.savez(tmp / "arrays.npz", **arrays)
-            digest = sha256_file(tmp / "arrays.npz")
-            manifest = {"format": FORMAT, "format_version": FORMAT_VERSION,
-                        "ref_size": list(self.ref_size), "n_vertices": self.n_vertices,
-                        "n_shape": self.n_shape, "n_modes3d": self.n_modes3d,
-                        "arrays_sha256": digest, "info": self.info}
-            (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-        return folder
+        """Write ``folder`` (manifest.json + arrays.npz) atomically (runtime model layer)."""
+        return write_model(folder, self.model_kind, self.format_version,
+                           arrays={k: getattr(self, k) for k in self.ARRAYS},
+                           fields={"ref_size": list(self.ref_size), "n_vertices": self.n_vertices,
+                                   "n_shape": self.n_shape, "n_modes3d": self.n_modes3d,
+                                   "info": self.info}, built_by={"module": __name__})
 
     @classmethod
     def load(cls, folder):
-        folder = Path(folder)
-        try:
-            manifest = json.loads((folder / "manifest.json").read_text())
-        except (OSError, ValueError) as exc:
-            raise InputError(f"{folder}: not a dense model folder ({exc})") from exc
-        if manifest.get("format") != FORMAT or manifest.get("format_version", 0) > FORMAT_VERSION:
-            raise InputError(f"{folder}/manifest.json: not a {FORMAT} v{FORMAT_VERSION} model")
-        npz = folder / "arrays.npz"
-        if sha256_file(npz) != manifest.get("arrays_sha256"):
-            raise InputError(f"{npz}: checksum does not match the manifest")
-        with np.load(npz, allow_pickle=False) as z:
-            arrays = {k: z[k] for k in cls.ARRAYS}
-        return cls(ref_size=manifest["ref_size"], info=manifest.get("info", {}), **arrays)
+        """Read a folder written by :meth:`save` (:class:`InputError` naming the file and the
+        field or array for anything missing, malformed, changed or from another format)."""
+        m = read_model(folder, cls.model_kind, cls.format_version,
+                       min_version=cls.format_version)
+        size = m.field("ref_size", list)
+        if len(size) != 2 or not all(isinstance(v, int) and v > 0 for v in size):
+            raise InputError(f"{m.folder / 'manifest.json'}: field 'fields.ref_size' must be "
+                             f"two positive integers, got {size!r}")
+        arrays = {k: m.array(k) for k in cls.ARRAYS}
+        return cls(ref_size=tuple(size), info=m.field("info", dict, default={}), **arrays)
 
 
 def save_dense_model(model, folder):

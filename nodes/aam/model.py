@@ -13,14 +13,12 @@ standard deviations).
 from __future__ import annotations
 
 import datetime
-import json
-from pathlib import Path
 
 import cv2
 import numpy as np
 
 from facegraph.runtime import InputError
-from facegraph.runtime.files import atomic_folder, sha256_file
+from facegraph.runtime.models import ModelFolder, read_model, write_model
 
 from ..geometry import (ReferenceFrame, apply_similarity, check_shapes, delaunay, fit_similarity,
                         generalized_procrustes, invert_similarity, render_into, similarity_basis)
@@ -28,8 +26,11 @@ from .shape import pca, project_shape
 
 __all__ = ["AAM", "build_aam", "FORMAT_VERSION", "DEFAULTS", "grey_pyramid"]
 
-FORMAT_VERSION = 1
-FORMAT_NAME = "facegraph.aam"
+FORMAT_VERSION = 2  # 2: the runtime's model layer (runtime/models.py)
+# The arrays every model folder holds (besides level<i>_points/_app_mean/_app_modes per level).
+_ARRAYS = ["shape_mean", "shape_modes", "shape_sd", "triangles", "ref_size", "frame_size",
+           "default_similarity", "app_mean", "app_modes", "app_sd", "detector_calibration",
+           "train_residual"]
 
 # Build options and their defaults (chosen from benchmarks/bench_aam.py's table; see README).
 DEFAULTS = {
@@ -99,12 +100,15 @@ class FitLevel:
         return self.ref.sample(pyramid_images[self.pyramid], shape, 0.5 ** self.pyramid)
 
 
-class AAM:
+class AAM(ModelFolder):
     """An Active Appearance Model (see the module docstring for the parameter layout).
 
     Build one with :func:`build_aam`, load one with :meth:`AAM.load`. The attributes are those
     of docs/CONTRACTS.md ("aam"); arrays are read-only in spirit (do not modify them).
     """
+
+    model_kind = "aam"
+    format_version = FORMAT_VERSION
 
     def __init__(self, arrays, manifest):
         a = arrays
@@ -309,56 +313,32 @@ class AAM:
         fitter = self.fitter if not options else Fitter(self, **options)
         return fitter.fit(frame, init)
 
-    # --- disk ---------------------------------------------------------------------------
+    # --- disk (the runtime's model layer) -------------------------------------------------
     def save(self, folder):
-        """Write the model folder (manifest.json + arrays.npz) atomically: into a temporary
-        sibling folder, then renamed over ``folder``."""
-        folder = Path(folder)
-        with atomic_folder(folder) as tmp:
-            arrays_path = tmp / "arrays.npz"
-            np.savez(arrays_path, **self._arrays)
-            manifest = dict(self.manifest)
-            manifest["arrays"] = {"file": "arrays.npz", "sha256": sha256_file(arrays_path)}
-            (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1))
-        return folder
+        """Write the model folder (``manifest.json`` + ``arrays.npz``) atomically."""
+        return write_model(folder, self.model_kind, self.format_version, arrays=self._arrays,
+                           fields=self.manifest, built_by={"module": __name__})
 
     @classmethod
     def load(cls, folder):
-        """Read a model folder written by :meth:`save`.
-
-        Raises :class:`InputError` naming the file when the folder or a file is missing, the
-        manifest is not JSON or from a newer format, or the arrays' checksum does not match.
-        """
-        folder = Path(folder)
-        mpath = folder / "manifest.json"
-        if not mpath.is_file():
-            raise InputError(f"{mpath}: no AAM model here (manifest.json missing)")
-        try:
-            manifest = json.loads(mpath.read_text())
-        except (OSError, ValueError) as exc:
-            raise InputError(f"{mpath}: not a readable JSON manifest ({exc})") from None
-        if not isinstance(manifest, dict) or manifest.get("format") != FORMAT_NAME:
-            raise InputError(f"{mpath}: not an AAM model manifest (format is not {FORMAT_NAME!r})")
-        version = manifest.get("format_version")
-        if not isinstance(version, int) or version > FORMAT_VERSION:
-            raise InputError(f"{mpath}: model format version {version!r} is newer than this "
-                             f"facegraph reads ({FORMAT_VERSION}); upgrade facegraph")
-        info = manifest.get("arrays") or {}
-        apath = folder / str(info.get("file", "arrays.npz"))
-        if not apath.is_file():
-            raise InputError(f"{apath}: model arrays file missing")
-        if sha256_file(apath) != info.get("sha256"):
-            raise InputError(f"{apath}: checksum mismatch (the file is corrupt or was changed "
-                             "after the model was saved)")
-        try:
-            with np.load(apath, allow_pickle=False) as z:
-                arrays = {k: z[k] for k in z.files}
-        except Exception as exc:
-            raise InputError(f"{apath}: cannot read model arrays ({exc})") from None
-        try:
-            return cls(arrays, manifest)
-        except KeyError as exc:
-            raise InputError(f"{apath}: model array {exc} missing") from None
+        """Read a model folder written by :meth:`save`; :class:`InputError` naming the file and
+        the field or array for anything missing, malformed, changed or from another format."""
+        m = read_model(folder, cls.model_kind, cls.format_version,
+                       min_version=cls.format_version)
+        for i in range(len(m.field("levels", list))):
+            m.field(f"levels[{i}].scale", float)
+            m.field(f"levels[{i}].pyramid", int)
+            size = m.field(f"levels[{i}].size", list)
+            if len(size) != 2 or not all(isinstance(v, int) and v > 0 for v in size):
+                raise InputError(f"{m.folder / 'manifest.json'}: field 'fields.levels[{i}].size' "
+                                 f"must be two positive integers, got {size!r}")
+            m.field(f"levels[{i}].dilate", int, default=0)
+        arrays = {}
+        names = _ARRAYS + [f"level{i}_{a}" for i in range(len(m.fields["levels"]))
+                           for a in ("points", "app_mean", "app_modes")]
+        for name in names:
+            arrays[name] = m.array(name)
+        return cls(arrays, m.fields)
 
     def __repr__(self):
         return (f"AAM(n_points={self.n_points}, n_shape={self.n_shape}, n_app={self.n_app}, "
@@ -489,7 +469,6 @@ def build_aam(landmarks, frames, *, progress=None, **options):
     arrays["train_residual"] = np.percentile(residual, [50, 90, 99, 100])
     arrays["detector_calibration"] = _calibrate_detector(frames, L, s0, _even_subset(N, 100))
     manifest = {
-        "format": FORMAT_NAME, "format_version": FORMAT_VERSION,
         "built_by": "facegraph.nodes.aam.build_aam",
         "created": datetime.datetime.now(datetime.timezone.utc).isoformat(timespec="seconds"),
         "build_params": {k: (list(v) if isinstance(v, tuple) else v) for k, v in opt.items()},

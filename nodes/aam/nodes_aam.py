@@ -13,6 +13,7 @@ import numpy as np
 
 from facegraph.nodes.common import split_clips
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
+from facegraph.runtime.models import SaveModel
 from facegraph.runtime.paths import resolve_input_path
 
 from .corpus import bootstrap, build_from_corpus, sample_model, track_corpus
@@ -127,23 +128,17 @@ class Load(Node):
     def finish(self):
         path = _in_path(self, "path")
         if path is None:
-            return {"aam": sample_model(self.ctx.data_root or None)[0]}
+            return {"aam": sample_model(self.ctx.data_root or None,
+                                        self.ctx.cache_root or None)[0]}
         return {"aam": AAM.load(path)}
 
 
-class Save(Node):
+class Save(SaveModel):
     """Write an AAM model folder atomically."""
 
     type_name = "aam.save"
     version = "1"
     inputs = {"aam": value("AAMModel", "the model")}
-    outputs = {"path": value("File", "the folder written")}
-    params = {"path": Param("outpath", doc="model folder to write")}
-
-    def finish(self):
-        path = Path(self.p["path"]).expanduser()
-        _model(self, self.values, "aam").save(path)
-        return {"path": str(path)}
 
 
 class Sample(Node):
@@ -158,7 +153,8 @@ class Sample(Node):
                                doc="build from only the first N training clips")}
 
     def finish(self):
-        aam, tracks = sample_model(self.ctx.data_root or None, n_train=self.p["n_train"])
+        aam, tracks = sample_model(self.ctx.data_root or None, self.ctx.cache_root or None,
+                                     n_train=self.p["n_train"])
         return {"aam": aam, "tracks": tracks}
 
 

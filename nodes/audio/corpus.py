@@ -5,23 +5,21 @@ that relate them to AAM tracks: what the CCA analysis (here) and the speech maps
   edge rows repeated past the ends (the padding the schedulers apply to a node with context), so
   a map trained on stacked clips runs unchanged as a stream node.
 - :func:`corpus_features`, :func:`corpus_features_many`: per-clip audio features of a corpus,
-  aligned to its video frames, cached on disk.
+  aligned to its video frames, kept in the runtime's cache (``memo``).
 - :func:`training_pairs`: (audio rows, visual rows) over clips, converged frames only.
 """
 
 from __future__ import annotations
 
 import hashlib
-import json
 import os
-import tempfile
-from pathlib import Path
 
 import numpy as np
 
 from facegraph.nodes.common import visual_params
 from facegraph.nodes.io.media import read_audio
 from facegraph.runtime import InputError
+from facegraph.runtime.cache import memo_load, memo_store
 
 from .features import frame_audio, frame_features_many, to_mono
 
@@ -62,10 +60,10 @@ def stack_context_valid(padded, before, after):
     return np.concatenate([padded[k:k + T] for k in range(before + 1 + after)], axis=1)
 
 
-def _features_key(kind, options, sr, fps, window_s):
-    blob = json.dumps({"kind": kind, "options": options, "sr": sr, "fps": fps,
-                       "window_s": window_s, "v": 1}, sort_keys=True, default=str)
-    return hashlib.sha1(blob.encode()).hexdigest()[:12]
+def _features_key(kind, options, sr, fps, window_s, source, n_frames):
+    """The memo key of one clip's feature set (see :func:`facegraph.runtime.cache.memo`)."""
+    return {"what": "speech.audio_features", "v": 2, "kind": kind, "options": options,
+            "sr": sr, "fps": fps, "window_s": window_s, "source": source, "n_frames": n_frames}
 
 
 def corpus_features(corpus, kind, *, clips=None, n_frames=None, sr=16000, fps=25.0,
@@ -79,7 +77,8 @@ def corpus_features(corpus, kind, *, clips=None, n_frames=None, sr=16000, fps=25
     clips : list of str or None  clip names (default: all)
     n_frames : dict clip -> int or None  rows per clip (the tracks' lengths); default from the
         audio duration
-    cache_dir : path or None  folder for one ``.npz`` per clip and option set (skipped if None)
+    cache_dir : path or None  the cache root (``--cache``, ``ctx.cache_root``): one memo entry
+        per clip and option set (:func:`facegraph.runtime.cache.memo`); None: not cached
     options : dict  feature options (``n_mfcc``, ``order``, ...)
     progress : callable(done, total) or None
 
@@ -104,21 +103,14 @@ def corpus_features_many(corpus, kinds, *, clips=None, n_frames=None, sr=16000, 
     missing = [n for n in names if n not in by_name]
     if missing:
         raise InputError(f"corpus_features: clips not in the corpus: {missing[:5]}")
-    keys = {k: _features_key(k, o, sr, fps, window_s) for k, o in kinds.items()}
-    folder = Path(cache_dir) / "audio_features" if cache_dir else None
     out = {k: {} for k in kinds}
     for i, name in enumerate(names):
         T = None if n_frames is None else n_frames.get(name)
-        todo = []
         src = _source_stamp(by_name[name].video)
+        keys = {k: _features_key(k, o, sr, fps, window_s, src, T) for k, o in kinds.items()}
+        todo = []
         for k in kinds:
-            path = folder / f"{name}_{keys[k]}_{src}.npz" if folder else None
-            f = None
-            if path is not None and path.exists():
-                with np.load(path, allow_pickle=False) as z:
-                    f = z["features"]
-                if T is not None and len(f) != T:
-                    f = None
+            f = memo_load(keys[k], root=cache_dir) if cache_dir else None
             if f is None:
                 todo.append(k)
             else:
@@ -129,9 +121,8 @@ def corpus_features_many(corpus, kinds, *, clips=None, n_frames=None, sr=16000, 
             got = frame_features_many(frames, todo, sr=sr, options=kinds)
             for k in todo:
                 out[k][name] = got[k]
-                if folder is not None:
-                    folder.mkdir(parents=True, exist_ok=True)
-                    _atomic_savez(folder / f"{name}_{keys[k]}_{src}.npz", features=got[k])
+                if cache_dir:
+                    memo_store(keys[k], got[k], root=cache_dir)
         if progress is not None:
             progress(i + 1, len(names))
     return out
@@ -146,19 +137,6 @@ def _source_stamp(path):
     except OSError:
         blob = str(path)
     return hashlib.sha1(blob.encode()).hexdigest()[:8]
-
-
-def _atomic_savez(path, **arrays):
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix="." + path.stem, suffix=".npz")
-    os.close(fd)
-    try:
-        np.savez(tmp, **arrays)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def training_pairs(features, tracks, clips, *, context=(0, 0), converged_only=True):

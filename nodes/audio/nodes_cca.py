@@ -77,7 +77,7 @@ class CCAAnalysis(Node):
             train = set(split_clips(corpus.names())[0])
             names = [n for n in names if n in train]
         feats, Y = pooled_frames(corpus, tracks, self.p["kinds"], clips=names,
-                                 cache_dir=self.ctx.cache_dir or None,
+                                 cache_dir=self.ctx.cache_root or None,
                                  progress=lambda d, t: self.ctx.progress(d, t, "features"))
         try:
             sizes = [int(s) for s in self.p["sizes"]]

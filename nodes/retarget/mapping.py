@@ -46,13 +46,11 @@ docs/CONTRACTS.md (``shape_mean``, ``shape_modes``, ``shape_sd``, ``app_mean``, 
 from __future__ import annotations
 
 import copy
-import json
-from pathlib import Path
 
 import numpy as np
 
 from facegraph.runtime import InputError
-from facegraph.runtime.files import atomic_folder
+from facegraph.runtime.models import ModelFolder, read_model, write_model
 
 from ..aam.shape import project_shape
 from ..geometry import reference_warp_matrix, signed_areas, similarity_matrix, umeyama
@@ -60,7 +58,7 @@ from ..geometry import reference_warp_matrix, signed_areas, similarity_matrix, u
 __all__ = ["Retargeting", "shape_params_from_landmarks", "warp_appearance_basis",
            "FORMAT_VERSION"]
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the runtime's model layer (runtime/models.py)
 SCALINGS = ("sd", "geometric")
 POSES = ("fixed", "follow")
 
@@ -139,7 +137,7 @@ def _orthonormal_extras(directions, basis, sd, min_missing):
 # --------------------------------------------------------------------------------------------
 # the estimator
 # --------------------------------------------------------------------------------------------
-class Retargeting:
+class Retargeting(ModelFolder):
     """Map source-AAM parameters onto a target AAM (expression cloning).
 
     Parameters
@@ -500,6 +498,8 @@ class Retargeting:
         return out
 
     # --- persistence (JSON + npz, no pickle) --------------------------------------------
+    model_kind = "retargeting"
+    format_version = FORMAT_VERSION
     _ARRAYS = ("shape_matrix_", "app_matrix_", "shape_inner_", "app_inner_",
                "extra_shape_modes_", "extra_app_modes_", "target_sd_shape_", "target_sd_app_",
                "source_neutral_", "target_neutral_", "source_similarity_", "target_similarity_")
@@ -508,41 +508,27 @@ class Retargeting:
                "min_missing", "pose")
 
     def save(self, folder):
-        """Write ``folder/retargeting.json`` and ``folder/arrays.npz`` atomically (the folder is
-        built aside and renamed into place)."""
+        """Write the model folder (``manifest.json`` + ``arrays.npz``) atomically (runtime
+        model layer)."""
         self._check_fitted()
-        folder = Path(folder)
-        with atomic_folder(folder) as tmp:
-            np.savez(tmp / "arrays.npz", **{k: getattr(self, k) for k in self._ARRAYS})
-            manifest = {"format": "facegraph.retargeting", "version": FORMAT_VERSION,
-                        "params": {k: getattr(self, k) for k in self._PARAMS},
-                        "counts": {k: int(getattr(self, k)) for k in self._INTS},
-                        "alignment": self.alignment_, "report": self.report_}
-            (tmp / "retargeting.json").write_text(json.dumps(manifest, indent=1))
-        return folder
+        return write_model(folder, self.model_kind, self.format_version,
+                           arrays={k: getattr(self, k) for k in self._ARRAYS},
+                           fields={"params": {k: getattr(self, k) for k in self._PARAMS},
+                                   "counts": {k: int(getattr(self, k)) for k in self._INTS},
+                                   "alignment": self.alignment_, "report": self.report_},
+                           built_by={"module": __name__})
 
     @classmethod
     def load(cls, folder):
-        """Read a folder written by :meth:`save` (``allow_pickle=False``)."""
-        folder = Path(folder)
-        try:
-            manifest = json.loads((folder / "retargeting.json").read_text())
-        except (OSError, ValueError) as exc:
-            raise InputError(f"{folder}: not a retargeting folder ({exc})") from None
-        if manifest.get("format") != "facegraph.retargeting":
-            raise InputError(f"{folder}/retargeting.json: not a facegraph retargeting manifest")
-        if manifest.get("version", 0) > FORMAT_VERSION:
-            raise InputError(f"{folder}: format version {manifest['version']} is newer than "
-                             f"this facegraph reads ({FORMAT_VERSION})")
-        self = cls(**manifest["params"])
-        try:
-            with np.load(folder / "arrays.npz", allow_pickle=False) as z:
-                for k in cls._ARRAYS:
-                    setattr(self, k, z[k])
-        except (OSError, KeyError, ValueError) as exc:
-            raise InputError(f"{folder}/arrays.npz: unreadable ({exc})") from None
-        for k, v in manifest["counts"].items():
-            setattr(self, k, int(v))
-        self.alignment_ = manifest["alignment"]
-        self.report_ = manifest["report"]
+        """Read a folder written by :meth:`save` (:class:`InputError` naming the file and the
+        field or array for anything missing, malformed, changed or from another format)."""
+        m = read_model(folder, cls.model_kind, cls.format_version,
+                       min_version=cls.format_version)
+        self = cls(**{k: m.field(f"params.{k}") for k in cls._PARAMS})
+        for k in cls._ARRAYS:
+            setattr(self, k, m.array(k))
+        for k in cls._INTS:
+            setattr(self, k, m.field(f"counts.{k}", int))
+        self.alignment_ = m.field("alignment")
+        self.report_ = m.field("report")
         return self

@@ -42,6 +42,7 @@ class RetargetTarget(Node):
         source = (self.values or {}).get("source")
         model = build_target(self.p["name"], source=source, augment=self.p["augment"],
                              data_root=self.ctx.data_root or None,
+                             cache=self.ctx.cache_root or None,
                              progress=lambda d, n, w: self.ctx.progress(d, n, w))
         return {"model": model, "still": _first_frame(self.p["name"], self.ctx.data_root)}
 

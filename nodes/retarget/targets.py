@@ -19,16 +19,16 @@ target's own deformations, as far as the fitter found them.
 
 from __future__ import annotations
 
-import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
 
+from facegraph.nodes.aam import AAM, build_aam
 from facegraph.nodes.io.corpus import read_clip_landmarks
 from facegraph.nodes.io.media import iter_video_frames
 from facegraph.runtime import InputError
-from facegraph.runtime.paths import cache_root, data_root as _data_root
+from facegraph.runtime.cache import memo
+from facegraph.runtime.paths import data_root as _data_root
 
 from .mapping import Retargeting
 
@@ -42,7 +42,7 @@ TARGETS = {
     "fgnet": {"video": "talking_face/franck.mp4", "landmarks": "talking_face/landmarks",
               "doc": "FGNET talking face, a man (200 labelled frames of 4800)"},
 }
-BUILD_VERSION = 1
+BUILD_VERSION = 2  # 2: kept by the runtime cache's memo
 
 
 def target_names():
@@ -92,7 +92,6 @@ def labelled_frames(video, landmarks_dir, *, all_frames=False):
 def model_from_clips(clips, **aam_options):
     """An AAM from the labelled frames of corpus clips (``Clip`` objects with ``video`` and
     ``landmarks_dir``): e.g. two GRID s1 models from disjoint clips, or a small source model."""
-    from facegraph.nodes.aam import build_aam
     parts = [labelled_frames(c.video, c.landmarks_dir)[1:3] for c in clips]
     return build_aam(np.concatenate([p[0] for p in parts]),
                      np.concatenate([p[1] for p in parts]), **aam_options)
@@ -134,17 +133,13 @@ def _track_clip(model, source, every, idx, lms, label, progress=None):
     return {"landmarks": out, "ok": ok}
 
 
-def _signature(spec, augment, source, options):
-    src = None
-    if augment and source is not None:
-        src = [getattr(source, "manifest", {}).get("created"), int(source.n_shape),
-               float(np.asarray(source.shape_sd).sum())]
-    blob = json.dumps({"v": BUILD_VERSION, "spec": spec, "augment": augment, "src": src,
-                       "options": options}, sort_keys=True, default=str)
-    return hashlib.sha1(blob.encode()).hexdigest()[:12]
+def _source_key(source):
+    """What of the source model a target built with its help depends on."""
+    return [source.manifest.get("created"), int(source.n_shape),
+            float(np.asarray(source.shape_sd).sum())]
 
 
-def build_target(name, *, source=None, augment=True, data_root=None, cache_dir=None,
+def build_target(name, *, source=None, augment=True, data_root=None, cache=None,
                  min_converged=0.5, progress=None, **aam_options):
     """Build (or load from the cache) a target AAM.
 
@@ -158,8 +153,10 @@ def build_target(name, *, source=None, augment=True, data_root=None, cache_dir=N
     augment : bool
         Track the unlabelled frames and rebuild from labels + converged tracked frames (only
         for clips of at most 300 frames, and only with a ``source``).
-    data_root, cache_dir : path or None
-        Defaults: the project's data root and ``<cache>/retarget/targets``.
+    data_root, cache : path or None
+        The data root and the cache root (``--cache``): targets are kept in the runtime's one
+        cache (:func:`facegraph.runtime.cache.memo`). Defaults: the project's data root and
+        :func:`facegraph.runtime.paths.cache_root`.
     min_converged : float
         Tracked frames are used only when at least this fraction of the clip converged.
     **aam_options
@@ -170,8 +167,6 @@ def build_target(name, *, source=None, augment=True, data_root=None, cache_dir=N
     AAM
         With ``manifest["target"]`` describing how it was built.
     """
-    from facegraph.nodes.aam import AAM, build_aam
-
     spec = TARGETS.get(name) if isinstance(name, str) else dict(name)
     if spec is None:
         raise InputError(f"unknown target {name!r}; known: {target_names()}")
@@ -180,11 +175,16 @@ def build_target(name, *, source=None, augment=True, data_root=None, cache_dir=N
     lm_dir = (Path(spec["landmarks"]) if Path(spec["landmarks"]).is_absolute()
               else root / spec["landmarks"])
     label = name if isinstance(name, str) else video.stem
-    folder = Path(cache_dir) if cache_dir else cache_root() / "retarget" / "targets"
-    folder = folder / f"{label}-{_signature(spec, augment, source, aam_options)}"
-    if (folder / "manifest.json").exists():
-        return AAM.load(folder)
+    key = {"what": "retarget.target", "version": BUILD_VERSION, "name": label, "spec": spec,
+           "video": str(video), "landmarks": str(lm_dir), "augment": bool(augment),
+           "source": _source_key(source) if augment and source is not None else None,
+           "min_converged": min_converged, "options": aam_options}
+    return memo(key, lambda: _build(label, video, lm_dir, source, augment, min_converged,
+                                    progress, aam_options),
+                root=cache, save=lambda m, f: m.save(f), load=AAM.load)
 
+
+def _build(label, video, lm_dir, source, augment, min_converged, progress, aam_options):
     # Augment only short clips (a GRID clip is 75 frames): judged from the last labelled
     # frame, so a long video (FGNET: 4800 frames) is never held in memory whole.
     labels = read_clip_landmarks(lm_dir, image_size=None)
@@ -205,5 +205,4 @@ def build_target(name, *, source=None, augment=True, data_root=None, cache_dir=N
             model = build_aam(all_lm, all_fr, **aam_options)
             info.update(augmented=True, tracked=int(ok.sum()))
     model.manifest["target"] = info
-    model.save(folder)
-    return AAM.load(folder)
+    return model

@@ -10,16 +10,12 @@ AAMParams layout :func:`visual_params`, :func:`full_params` (``facegraph.nodes.c
   array round-trips for model files).
 - :func:`select_training_clips`: the tracked training clips of a corpus.
 - :func:`pearson`, :func:`articulation_ratio`, :func:`evaluate_clips`: the quality figures.
-- :func:`save_model_folder`, :func:`load_model_folder`: a model folder (JSON manifest + one
-  ``arrays.npz``), atomic, without pickle.
+
+Model folders are written and read through the runtime's model layer
+(:mod:`facegraph.runtime.models`).
 """
 
 from __future__ import annotations
-
-import hashlib
-import json
-import zipfile
-from pathlib import Path
 
 import numpy as np
 
@@ -27,9 +23,6 @@ from facegraph.nodes.audio.corpus import (corpus_features, corpus_features_many,
                                           stack_context_valid, training_pairs)
 from facegraph.nodes.common import N_SIMILARITY, full_params, split_clips, visual_params
 from facegraph.runtime import InputError
-from facegraph.runtime.files import atomic_folder
-
-MODEL_FORMAT = 1
 
 
 # --------------------------------------------------------------------------------------------
@@ -166,51 +159,3 @@ def evaluate_clips(predicted, tracks, clips, *, columns=(0, 1, 2), baseline_mean
     return {"corr": float(np.mean(corr)), "articulation": float(np.mean(art)),
             "rmse": float(np.sqrt(np.mean(err))), "baseline_rmse": float(np.sqrt(np.mean(base))),
             "per_clip": np.asarray(corr)}
-
-
-# --------------------------------------------------------------------------------------------
-# model folders
-# --------------------------------------------------------------------------------------------
-def save_model_folder(folder, manifest, arrays):
-    """Write ``manifest.json`` and ``arrays.npz`` into ``folder`` atomically (a sibling temp
-    folder renamed over it). The manifest gets ``format`` and the arrays' SHA-1 checksums."""
-    folder = Path(folder)
-    folder.parent.mkdir(parents=True, exist_ok=True)
-    arrays = {k: np.asarray(v) for k, v in arrays.items()}
-    for k, v in arrays.items():
-        if v.dtype == object:
-            raise InputError(f"save_model_folder: array {k!r} has dtype object (not savable "
-                             f"without pickle)")
-    manifest = dict(manifest, format=MODEL_FORMAT,
-                    checksums={k: hashlib.sha1(np.ascontiguousarray(v).tobytes()).hexdigest()
-                               for k, v in arrays.items()})
-    with atomic_folder(folder) as tmp:
-        np.savez(tmp / "arrays.npz", **arrays)
-        (tmp / "manifest.json").write_text(json.dumps(manifest, indent=2, sort_keys=True))
-    return folder
-
-
-def load_model_folder(folder, expect_kind=None):
-    """``(manifest, arrays)`` of a folder written by :func:`save_model_folder`; checks the
-    format, the kind (``manifest["kind"]``) and the checksums; never unpickles."""
-    folder = Path(folder)
-    try:
-        manifest = json.loads((folder / "manifest.json").read_text())
-    except (OSError, ValueError) as exc:
-        raise InputError(f"{folder}: not a model folder (manifest.json: {exc})") from None
-    if manifest.get("format") != MODEL_FORMAT:
-        raise InputError(f"{folder}: model format {manifest.get('format')!r} is not "
-                         f"{MODEL_FORMAT}")
-    if expect_kind is not None and manifest.get("kind") != expect_kind:
-        raise InputError(f"{folder}: holds a {manifest.get('kind')!r} model, "
-                         f"not {expect_kind!r}")
-    try:
-        with np.load(folder / "arrays.npz", allow_pickle=False) as z:
-            arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, zipfile.BadZipFile) as exc:
-        raise InputError(f"{folder}: cannot read arrays.npz ({exc})") from None
-    for k, want in manifest.get("checksums", {}).items():
-        if k not in arrays or hashlib.sha1(
-                np.ascontiguousarray(arrays[k]).tobytes()).hexdigest() != want:
-            raise InputError(f"{folder}: array {k!r} is missing or does not match its checksum")
-    return manifest, arrays

@@ -21,11 +21,12 @@ import numpy as np
 
 from facegraph.nodes.audio.cca import CCA
 from facegraph.runtime import InputError
+from facegraph.runtime.models import read_model, write_model
 
-from .common import (full_params, load_model_folder, save_model_folder, stack_context,
-                     training_pairs)
+from .common import full_params, stack_context, training_pairs
 
 MODEL_KIND = "speech.linear"
+FORMAT_VERSION = 2  # 2: the runtime's model layer (runtime/models.py)
 MAX_CONTEXT = 5  # frames either side that speech.map_linear can supply (its declared context)
 
 
@@ -134,28 +135,32 @@ class LinearVoiceMap:
         meta = dict(self.meta_)
         if meta.get("default_similarity") is not None:
             arrays["default_similarity"] = np.asarray(meta.pop("default_similarity"), float)
-        manifest = {"kind": MODEL_KIND, "built_by": "facegraph.nodes.speech.linear",
-                    "params": {"n_components": self.n_components, "context": list(self.context_),
-                               "reg": self.reg, "feature": self.feature,
-                               "feature_options": self.feature_options or {}},
-                    "n_audio": self.n_audio_, "n_visual": self.n_visual_, "meta": meta}
-        return save_model_folder(folder, manifest, arrays)
+        fields = {"params": {"n_components": self.n_components, "context": list(self.context_),
+                             "reg": self.reg, "feature": self.feature,
+                             "feature_options": self.feature_options or {}},
+                  "n_audio": self.n_audio_, "n_visual": self.n_visual_, "meta": meta}
+        return write_model(folder, MODEL_KIND, FORMAT_VERSION, arrays=arrays, fields=fields,
+                           built_by={"module": __name__})
 
     @classmethod
     def load(cls, folder):
-        manifest, a = load_model_folder(folder, expect_kind=MODEL_KIND)
-        p = manifest["params"]
-        m = cls(p["n_components"], context=tuple(p["context"]), reg=p["reg"],
-                feature=p["feature"], feature_options=p["feature_options"])
-        c = CCA(p["n_components"], reg=p["reg"])
-        c.x_mean_, c.x_scale_, c.x_weights_ = a["x_mean"], a["x_scale"], a["x_weights"]
-        c.correlations_ = a["correlations"]
-        m.cca_, m.coef_, m.intercept_ = c, a["coef"], a["intercept"]
+        """Read a model folder written by :meth:`save` (runtime model layer: checksums,
+        :class:`InputError` naming the file and the field)."""
+        st = read_model(folder, MODEL_KIND, FORMAT_VERSION, min_version=FORMAT_VERSION)
+        f, a = st.field, st.array
+        n, reg = f("params.n_components", (int, type(None))), f("params.reg", float)
+        m = cls(n, context=tuple(f("params.context", list)), reg=reg,
+                feature=f("params.feature", str),
+                feature_options=f("params.feature_options", dict))
+        c = CCA(n, reg=reg)
+        c.x_mean_, c.x_scale_, c.x_weights_ = a("x_mean"), a("x_scale"), a("x_weights")
+        c.correlations_ = a("correlations")
+        m.cca_, m.coef_, m.intercept_ = c, a("coef"), a("intercept")
         m.correlations_ = c.correlations_
-        m.n_audio_, m.n_visual_ = int(manifest["n_audio"]), int(manifest["n_visual"])
-        m.meta_ = dict(manifest.get("meta", {}))
-        if "default_similarity" in a:
-            m.meta_["default_similarity"] = a["default_similarity"]
+        m.n_audio_, m.n_visual_ = f("n_audio", int), f("n_visual", int)
+        m.meta_ = dict(f("meta", dict, default={}))
+        if "default_similarity" in st.arrays:
+            m.meta_["default_similarity"] = a("default_similarity")
         return m
 
 

@@ -30,11 +30,13 @@ import scipy.optimize
 import threadpoolctl
 
 from facegraph.runtime import InputError
+from facegraph.runtime.models import read_model, write_model
 
-from .common import (N_SIMILARITY, full_params, load_model_folder, save_model_folder,
-                     stack_context, stack_context_valid, visual_params)
+from .common import (N_SIMILARITY, full_params, stack_context, stack_context_valid,
+                     visual_params)
 
-KIND = "voice_network"   # manifest "kind" of the model folder (common.save_model_folder)
+KIND = "voice_network"   # the model folder's kind (runtime model layer)
+FORMAT_VERSION = 2       # 2: the runtime's model layer (runtime/models.py)
 
 # Activation functions and their derivatives written in terms of the activation's output a.
 ACTIVATIONS = {
@@ -397,8 +399,8 @@ class VoiceNetwork:
     def save(self, folder):
         """Write the model folder (``manifest.json`` + ``arrays.npz``) atomically."""
         self._check_fitted()
-        manifest = {
-            "kind": KIND, "built_by": f"{__name__}.VoiceNetwork", "params": self.get_params(),
+        fields = {
+            "params": self.get_params(),
             "n_features_in": int(self.n_features_in_), "n_outputs": int(self.n_outputs_),
             "training": {"n_iter": int(self.n_iter_), "best_iter": int(self.best_iter_),
                          "train_s": float(getattr(self, "train_s_", 0.0)),
@@ -408,22 +410,27 @@ class VoiceNetwork:
                          "best_val_loss": min(self.val_curve_) if self.val_curve_ else None},
             "meta": self.meta,
         }
-        return save_model_folder(folder, manifest,
-                                 {k.rstrip("_"): getattr(self, k) for k in self._ARRAYS})
+        return write_model(folder, KIND, FORMAT_VERSION,
+                           arrays={k.rstrip("_"): getattr(self, k) for k in self._ARRAYS},
+                           fields=fields, built_by={"module": f"{__name__}.VoiceNetwork"})
 
     @classmethod
     def load(cls, folder):
-        """Read a model folder written by :meth:`save` (checksums checked, no pickle)."""
-        manifest, arrays = load_model_folder(folder, expect_kind=KIND)
-        try:
-            self = cls(**manifest["params"])
-            for k in cls._ARRAYS:
-                setattr(self, k, np.asarray(arrays[k.rstrip("_")], dtype=np.float64))
-            self.n_features_in_ = int(manifest["n_features_in"])
-            self.n_outputs_ = int(manifest["n_outputs"])
-        except (KeyError, TypeError) as exc:
-            raise InputError(f"{folder}: incomplete voice network model ({exc!r})") from None
+        """Read a model folder written by :meth:`save` (runtime model layer: checksums,
+        :class:`InputError` naming the file and the field or array, no pickle)."""
+        st = read_model(folder, KIND, FORMAT_VERSION, min_version=FORMAT_VERSION)
+        params = st.field("params", dict)
+        unknown = sorted(set(params) - set(cls._PARAMS))
+        if unknown:
+            raise InputError(f"{st.folder / 'manifest.json'}: field 'fields.params' has "
+                             f"unknown parameters {unknown}")
+        self = cls(**params)
+        for k in cls._ARRAYS:
+            setattr(self, k, st.array(k.rstrip("_"), dtype=np.float64))
+        self.n_features_in_ = st.field("n_features_in", int)
+        self.n_outputs_ = st.field("n_outputs", int)
         self._validate_params()
+        manifest = st.fields
         tr = manifest.get("training", {})
         self.n_iter_, self.best_iter_ = tr.get("n_iter", 0), tr.get("best_iter", 0)
         self.train_s_ = tr.get("train_s", 0.0)

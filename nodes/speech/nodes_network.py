@@ -91,7 +91,7 @@ class TrainNetwork(Node):
         feats = corpus_features(
             corpus, p["feature"], clips=clips,
             n_frames={c: len(tracks[c]["params"]) for c in clips},
-            cache_dir=self.ctx.cache_dir or None, options=options,
+            cache_dir=self.ctx.cache_root or None, options=options,
             progress=lambda d, t: self.ctx.progress(d, t, "audio features"))
         try:
             self.net = train_voice_network(

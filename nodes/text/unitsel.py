@@ -11,13 +11,10 @@ whole utterance), so synthesis runs far faster than real time.
 
 from __future__ import annotations
 
-import json
-import os
-from pathlib import Path
-
 import numpy as np
 
 from facegraph.runtime import InputError
+from facegraph.runtime.models import ModelFolder, read_model, write_model
 
 from . import similarity as sim
 from .phones import PHONE_INDEX, PHONES, check_track
@@ -78,7 +75,7 @@ def mouth_feature_map(shape_modes, n_app=0, app_sd=None, *, points=MOUTH_POINTS 
     return out
 
 
-class UnitIndex:
+class UnitIndex(ModelFolder):
     """An index of phone instances with contexts over a tracked, aligned corpus.
 
     Parameters
@@ -467,6 +464,8 @@ class UnitIndex:
         }
 
     # --- persistence (no pickle) --------------------------------------------------------
+    model_kind = "unit_index"
+    format_version = 2  # 2: the runtime's model layer (1: units.json + units.npz)
     _ARRAYS = ("frames_", "clip_start_", "clip_len_", "inst_phone_", "inst_clip_", "inst_t0_",
                "inst_t1_", "inst_ctx_", "distance_", "raw_distance_", "similarity_", "counts_",
                "default_similarity_", "feature_scale_", "feature_map_")
@@ -474,36 +473,30 @@ class UnitIndex:
                "centre_clips", "random_state")
 
     def save(self, folder):
-        """Write ``units.npz`` and ``units.json`` into ``folder`` atomically (each file)."""
+        """Write the model folder (``manifest.json`` + ``arrays.npz``) atomically (runtime
+        model layer)."""
         self._check_fitted()
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        tmp = folder / "units.tmp.npz"
-        np.savez(tmp, **{k: getattr(self, k) for k in self._ARRAYS})
-        os.replace(tmp, folder / "units.npz")
-        meta = {"format": 1, "params": {k: getattr(self, k) for k in self._PARAMS},
-                "clip_names": self.clip_names_, "n_shape": self.n_shape_, "n_app": self.n_app_,
-                "phone_set": list(PHONES)}
-        tmpj = folder / "units.json.tmp"
-        tmpj.write_text(json.dumps(meta))
-        os.replace(tmpj, folder / "units.json")
+        return write_model(folder, self.model_kind, self.format_version,
+                           arrays={k: getattr(self, k) for k in self._ARRAYS},
+                           fields={"params": {k: getattr(self, k) for k in self._PARAMS},
+                                   "clip_names": self.clip_names_, "n_shape": self.n_shape_,
+                                   "n_app": self.n_app_, "phone_set": list(PHONES)},
+                           built_by={"module": __name__})
 
     @classmethod
     def load(cls, folder):
-        folder = Path(folder)
-        try:
-            meta = json.loads((folder / "units.json").read_text())
-            with np.load(folder / "units.npz", allow_pickle=False) as z:
-                arrays = {k: z[k] for k in cls._ARRAYS}
-        except (OSError, ValueError, KeyError) as exc:
-            raise InputError(f"{folder}: not a unit index folder ({exc})") from None
-        if meta.get("phone_set") != list(PHONES):
-            raise InputError(f"{folder}: unit index uses a different phone set")
-        obj = cls(**meta["params"])
-        for k, v in arrays.items():
-            setattr(obj, k, v)
-        obj.clip_names_ = meta["clip_names"]
-        obj.n_shape_, obj.n_app_ = meta["n_shape"], meta["n_app"]
+        """Read a folder written by :meth:`save` (:class:`InputError` naming the file and the
+        field or array for anything missing, malformed, changed or from another format)."""
+        m = read_model(folder, cls.model_kind, cls.format_version,
+                       min_version=cls.format_version)
+        if m.field("phone_set", list) != list(PHONES):
+            raise InputError(f"{m.folder / 'manifest.json'}: field 'fields.phone_set': the unit "
+                             "index uses a different phone set")
+        obj = cls(**{k: m.field(f"params.{k}") for k in cls._PARAMS})
+        for k in cls._ARRAYS:
+            setattr(obj, k, m.array(k))
+        obj.clip_names_ = m.field("clip_names", list)
+        obj.n_shape_, obj.n_app_ = m.field("n_shape", int), m.field("n_app", int)
         return obj
 
 
