@@ -9,6 +9,7 @@ import pytest
 from facegraph.nodes.common import split_clips
 from facegraph.nodes.io.media import read_audio, read_video
 from facegraph.nodes.speech import motion as M
+from facegraph.runtime import InputError
 
 
 @pytest.fixture(scope="session")
@@ -91,7 +92,7 @@ def test_seeds_blinks_and_roundtrip(motion_setup, tmp_path):
     index.save(tmp_path / "m")
     again = M.MotionIndex.load(tmp_path / "m").synthesize(target, seed=0)
     np.testing.assert_allclose(again["shape"], a["shape"], atol=1e-5)
-    with pytest.raises(Exception, match="not a motion index"):
+    with pytest.raises(InputError, match=r"manifest\.json: missing \(not a model folder\)"):
         M.MotionIndex.load(tmp_path)
 
 

@@ -16,14 +16,11 @@ whose mouth comes from elsewhere (unit selection, a voice map).
 
 from __future__ import annotations
 
-import json
-import os
-from pathlib import Path
-
 import numpy as np
 
 from facegraph.nodes.geometry import similarity_matrix
 from facegraph.runtime import InputError
+from facegraph.runtime.models import ModelFolder, read_model, write_model
 
 __all__ = ["MotionIndex", "apply_motion", "prosody", "eye_opening", "detect_blinks",
            "head_centre", "region_weights", "UPPER_POINTS"]
@@ -164,7 +161,7 @@ def compose_pose(sim, rel, gain=1.0):
     return _sim_params(S @ R)
 
 
-class MotionIndex:
+class MotionIndex(ModelFolder):
     """Whole-face trajectories and prosody of a corpus, for speech-driven head motion and blinks.
 
     Parameters
@@ -340,39 +337,34 @@ class MotionIndex:
         return out
 
     # --- persistence (no pickle) ----------------------------------------------------------
+    model_kind = "motion_index"
+    format_version = 2  # 2: the runtime's model layer (1: motion.json + motion.npz)
     _ARRAYS = ("pose_", "shape_", "app_", "prosody_", "blink_", "clip_start_", "clip_len_",
                "pose_sd_")
     _PARAMS = ("fps", "segment_s", "overlap_s", "top", "join_weight", "weights")
 
     def save(self, folder):
-        """Write ``motion.npz`` and ``motion.json`` into ``folder`` (each file atomically)."""
+        """Write the model folder (``manifest.json`` + ``arrays.npz``) atomically (runtime
+        model layer)."""
         self._check_fitted()
-        folder = Path(folder)
-        folder.mkdir(parents=True, exist_ok=True)
-        tmp = folder / "motion.tmp.npz"
-        np.savez(tmp, **{k: getattr(self, k) for k in self._ARRAYS})
-        os.replace(tmp, folder / "motion.npz")
-        meta = {"format": 1, "params": {k: getattr(self, k) for k in self._PARAMS},
-                "clip_names": self.clip_names_, "n_shape": self.n_shape_,
-                "blinks_per_min": self.blinks_per_min_}
-        tmpj = folder / "motion.json.tmp"
-        tmpj.write_text(json.dumps(meta))
-        os.replace(tmpj, folder / "motion.json")
+        return write_model(folder, self.model_kind, self.format_version,
+                           arrays={k: getattr(self, k) for k in self._ARRAYS},
+                           fields={"params": {k: getattr(self, k) for k in self._PARAMS},
+                                   "clip_names": self.clip_names_, "n_shape": self.n_shape_,
+                                   "blinks_per_min": self.blinks_per_min_},
+                           built_by={"module": __name__})
 
     @classmethod
     def load(cls, folder):
-        folder = Path(folder)
-        try:
-            meta = json.loads((folder / "motion.json").read_text())
-            with np.load(folder / "motion.npz", allow_pickle=False) as z:
-                arrays = {k: z[k] for k in cls._ARRAYS}
-        except (OSError, ValueError, KeyError) as exc:
-            raise InputError(f"{folder}: not a motion index folder ({exc})") from None
-        obj = cls(**meta["params"])
-        for k, v in arrays.items():
-            setattr(obj, k, v)
-        obj.clip_names_, obj.n_shape_ = meta["clip_names"], meta["n_shape"]
-        obj.blinks_per_min_ = meta["blinks_per_min"]
+        """Read a folder written by :meth:`save` (:class:`InputError` naming the file and the
+        field or array for anything missing, malformed, changed or from another format)."""
+        m = read_model(folder, cls.model_kind, cls.format_version,
+                       min_version=cls.format_version)
+        obj = cls(**{k: m.field(f"params.{k}") for k in cls._PARAMS})
+        for k in cls._ARRAYS:
+            setattr(obj, k, m.array(k))
+        obj.clip_names_, obj.n_shape_ = m.field("clip_names", list), m.field("n_shape", int)
+        obj.blinks_per_min_ = m.field("blinks_per_min", float)
         return obj
 
 
