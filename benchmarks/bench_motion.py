@@ -30,20 +30,6 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "motion.json"
 
 
-def face_ssim(original, rendered, landmarks, *, pad=0.1):
-    """SSIM (grey, OpenCV's quality module) of two frames (H, W, 3) inside the landmarks' box
-    grown by ``pad`` of its size."""
-    import cv2
-    lo, hi = landmarks.min(0), landmarks.max(0)
-    g = pad * (hi - lo)
-    H, W = original.shape[:2]
-    x0, y0 = (int(max(v, 0)) for v in lo - g)
-    x1, y1 = int(min(hi[0] + g[0], W)), int(min(hi[1] + g[1], H))
-    a = cv2.cvtColor(np.ascontiguousarray(original[y0:y1, x0:x1]), cv2.COLOR_RGB2GRAY)
-    b = cv2.cvtColor(np.ascontiguousarray(rendered[y0:y1, x0:x1]), cv2.COLOR_RGB2GRAY)
-    return float(cv2.quality.QualitySSIM_compute(a, b)[0][0])
-
-
 def _stats(L):
     from facegraph.nodes.retarget.measures import mouth_opening
     from facegraph.nodes.speech import motion as M
@@ -56,6 +42,7 @@ def run(quick=False):
     from bench_text import _alignment
 
     from facegraph.nodes.aam import sample_model
+    from facegraph.nodes.aam.blend import face_ssim
     from facegraph.nodes.common import split_clips
     from facegraph.nodes.io.corpus import read_grid_corpus
     from facegraph.nodes.io.media import read_audio, read_video

@@ -18,7 +18,7 @@ from facegraph.runtime import InputError
 
 from ..geometry import apply_similarity, delaunay, fit_similarity, render_into
 
-__all__ = ["StillFollower", "colour_offset"]
+__all__ = ["StillFollower", "colour_offset", "face_ssim"]
 
 
 class StillFollower:
@@ -110,3 +110,33 @@ def colour_offset(face, picture, mask, *, band=4):
         return np.zeros(3, np.float32)
     d = picture[ring].astype(np.float32) - face[ring].astype(np.float32)
     return np.median(d, axis=0).astype(np.float32)
+
+
+def face_ssim(original, rendered, landmarks):
+    """Structural similarity (grey, OpenCV's ``quality`` module) of a rendered frame against the
+    original, averaged over the face: the convex hull of the landmarks.
+
+    Parameters
+    ----------
+    original, rendered : np.ndarray [shape=(H, W, 3), dtype=uint8]   RGB frames
+    landmarks : np.ndarray [shape=(n_points, 2)]                      the face, 0-based pixels
+
+    Returns
+    -------
+    float : mean SSIM over the face's pixels, in [-1, 1] (1: identical).
+    """
+    import cv2
+    L = np.asarray(landmarks, float)
+    H, W = original.shape[:2]
+    x0, y0 = (int(max(v - 8, 0)) for v in L.min(0))
+    x1, y1 = (int(min(v + 8, m)) for v, m in zip(L.max(0), (W, H)))
+    if x1 - x0 < 16 or y1 - y0 < 16:
+        raise InputError(f"face_ssim: the face box {x0},{y0}-{x1},{y1} is too small")
+    a = cv2.cvtColor(np.ascontiguousarray(original[y0:y1, x0:x1]), cv2.COLOR_RGB2GRAY)
+    b = cv2.cvtColor(np.ascontiguousarray(rendered[y0:y1, x0:x1]), cv2.COLOR_RGB2GRAY)
+    _, smap = cv2.quality.QualitySSIM_compute(a, b)
+    hull = np.zeros(a.shape, np.uint8)
+    cv2.fillConvexPoly(hull, cv2.convexHull(np.round(L - (x0, y0)).astype(np.int32)), 1)
+    smap = np.asarray(smap)
+    smap = smap[..., 0] if smap.ndim == 3 else smap
+    return float(smap[hull > 0].mean())
