@@ -5,7 +5,7 @@
 set -euo pipefail
 cd "$(dirname "$0")"
 log=$(mktemp)
-if ! python3 -m pip install -q -e . >"$log" 2>&1; then
+if ! python3 -m pip install -q -e ".[landmarks]" >"$log" 2>&1; then
   cat "$log"; echo "quickstart: installing facegraph failed (the pip output is above)" >&2; exit 1
 fi
 rm -f "$log"
