@@ -77,14 +77,14 @@ def _rbf(quick):
     from facegraph.nodes.aam.dense import RBFMeshFitter, load_face_mesh
 
     mesh = load_face_mesh()
-    f = RBFMeshFitter(mesh)
+    f = RBFMeshFitter().fit(mesh)
     rng = np.random.default_rng(0)
     shapes = mesh.landmarks[:, :2] * 12 + 150 + rng.normal(0, 2, (200, 68, 2))
-    f.fit(shapes[0])
+    f.transform(shapes[0])
     n = 500 if quick else 3000
     t0 = time.perf_counter()
     for i in range(n):
-        f.fit(shapes[i % len(shapes)])
+        f.transform(shapes[i % len(shapes)])
     ms = (time.perf_counter() - t0) / n * 1e3
     return {"rbf_fit_ms": {"value": ms, "unit": "ms", "aim": "<= 0.2",
                            "note": "one 68-point 2D shape -> 468 vertices (similarity + one "

@@ -162,7 +162,10 @@ def cmd_nodes(args):
         for k, p in d["params"].items():
             extra = "required" if p["required"] else f"default {json.dumps(p['default'], default=str)}"
             if "range" in p:
-                extra += f", range {p['range']}"
+                closed = p.get("closed", "both")
+                lo, hi = p["range"]
+                extra += (f", range {'[' if closed in ('both', 'left') else '('}{lo}, {hi}"
+                          f"{']' if closed in ('both', 'right') else ')'}")
             if "choices" in p:
                 extra += f", one of {p['choices']}"
             print(f"    {k:<14} {p['type']}  {extra}  {p['doc']}")

@@ -111,7 +111,12 @@ class Param:
     default : object
         ``REQUIRED`` when the graph must give it. ``None`` is a legal default for any type.
     range : (lo, hi)
-        Inclusive bounds for numbers; either may be ``None``.
+        Bounds for numbers; either may be ``None``.
+    closed : {"both", "left", "right", "neither"}
+        Which bounds of ``range`` are allowed values themselves (default: both).
+    nullable : bool
+        ``None`` is allowed even though the default is not ``None`` (with a ``None`` default it
+        always is).
     choices : sequence
         The allowed values.
     doc : str
@@ -123,6 +128,21 @@ class Param:
     range: Optional[tuple] = None
     choices: Optional[Sequence] = None
     doc: str = ""
+    closed: str = "both"
+    nullable: bool = False
+
+    def __post_init__(self):
+        if self.closed not in ("both", "left", "right", "neither"):
+            raise ValueError(f"Param closed must be both, left, right or neither, not "
+                             f"{self.closed!r}")
+
+    @property
+    def range_text(self):
+        """The range in interval notation, e.g. ``(0, 1]``."""
+        lo, hi = self.range
+        left = "[" if self.closed in ("both", "left") else "("
+        right = "]" if self.closed in ("both", "right") else ")"
+        return f"{left}{lo}, {hi}{right}"
 
     @property
     def required(self):
@@ -130,7 +150,7 @@ class Param:
 
     def check(self, value):
         """Return ``(value, None)`` with the value coerced, or ``(None, message)``."""
-        if value is None and not self.required and self.default is None:
+        if value is None and not self.required and (self.default is None or self.nullable):
             return None, None
         t = self.type
         if t in ("path", "outpath"):
@@ -163,8 +183,11 @@ class Param:
                 return None, f"expected an object, got {_describe(value)}"
         if self.range is not None:
             lo, hi = self.range
-            if (lo is not None and value < lo) or (hi is not None and value > hi):
-                return None, f"{value!r} is out of range [{lo}, {hi}]"
+            lo_ok = self.closed in ("both", "left")
+            hi_ok = self.closed in ("both", "right")
+            if ((lo is not None and (value < lo or (value == lo and not lo_ok)))
+                    or (hi is not None and (value > hi or (value == hi and not hi_ok)))):
+                return None, f"{value!r} is out of range {self.range_text}"
         if self.choices is not None and value not in self.choices:
             return None, f"{value!r} is not one of {list(self.choices)}"
         return value, None
@@ -356,6 +379,8 @@ class Node:
                 d["default"] = p.default
             if p.range is not None:
                 d["range"] = list(p.range)
+                if p.closed != "both":
+                    d["closed"] = p.closed
             if p.choices is not None:
                 d["choices"] = list(p.choices)
             return d

@@ -28,14 +28,14 @@ def param_schema(p):
     if p.range is not None:
         lo, hi = p.range
         if lo is not None:
-            s["minimum"] = lo
+            s["minimum" if p.closed in ("both", "left") else "exclusiveMinimum"] = lo
         if hi is not None:
-            s["maximum"] = hi
+            s["maximum" if p.closed in ("both", "right") else "exclusiveMaximum"] = hi
     if p.choices is not None:
         s["enum"] = list(p.choices)
     if not p.required:
         s["default"] = p.default
-        if p.default is None and "type" in s:
+        if (p.default is None or p.nullable) and "type" in s:
             s["type"] = [s["type"], "null"]
     return {"anyOf": [s, _REF]} if s.get("type") != "string" else s
 

@@ -30,36 +30,36 @@ def test_generic_mesh(mesh):
 
 
 def test_rbf_passes_through_the_constraints(mesh):
-    f = RBFMeshFitter(mesh, reg=0.0)
+    f = RBFMeshFitter(reg=0.0).fit(mesh)
     rng = np.random.default_rng(0)
     base2 = mesh.landmarks[:, :2] * 12 + [180, 140]
     for target in (base2 + rng.normal(0, 2.0, base2.shape),                 # 2D, pixels
                    mesh.landmarks * 0.8 + rng.normal(0, 0.3, (68, 3))):      # 3D
-        dense = f.fit(target)
+        dense = f.transform(target)
         d = target.shape[1]
         err = np.abs(dense[mesh.landmark_index, :d] - target).max()
         assert err < 1e-6 * np.ptp(target), err
     # with the default regularisation it stays within a few hundredths of a pixel
-    g = RBFMeshFitter(mesh)
+    g = RBFMeshFitter().fit(mesh)
     t = base2 + rng.normal(0, 2.0, base2.shape)
-    assert np.abs(g.fit(t)[mesh.landmark_index, :2] - t).max() < 0.05
+    assert np.abs(g.transform(t)[mesh.landmark_index, :2] - t).max() < 0.05
 
 
 def test_similar_shapes_move_the_whole_mesh_rigidly(mesh):
     """A similarity-transformed generic face is fitted by the similarity alone: every vertex
     (not only the constrained ones) lands on the transformed mesh."""
-    f = RBFMeshFitter(mesh)
+    f = RBFMeshFitter().fit(mesh)
     a = np.radians(20)
     R = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
     moved = apply_similarity(Similarity(1.7, R, np.array([5.0, -3.0, 2.0])), mesh.vertices)
-    dense = f.fit(moved[mesh.landmark_index])
+    dense = f.transform(moved[mesh.landmark_index])
     assert np.abs(dense - moved).max() < 1e-6
 
 
 def test_rbf_is_smooth_between_the_constraints(mesh):
     """Constraints displaced by a smooth field: the free vertices follow the same field (an
     interpolant of a smooth function, not wild oscillation), far better than no displacement."""
-    f = RBFMeshFitter(mesh)
+    f = RBFMeshFitter().fit(mesh)
     V = mesh.vertices
     size = f.size_
 
@@ -68,7 +68,7 @@ def test_rbf_is_smooth_between_the_constraints(mesh):
                                        np.sin((x[:, 0] + x[:, 1]) / size)], axis=1)
 
     target = V[mesh.landmark_index] + field(V[mesh.landmark_index])
-    dense = f.fit(target)
+    dense = f.transform(target)
     free = np.setdiff1d(np.arange(len(V)), mesh.landmark_index)
     # compare on the vertices inside the landmarks' extent (outside is extrapolation)
     lo, hi = V[mesh.landmark_index].min(0), V[mesh.landmark_index].max(0)
@@ -88,11 +88,11 @@ def test_regularisation_keeps_close_constraints_stable(mesh):
     idx = mesh.landmark_index.copy()
     idx[1] = idx[0]
     m2 = FaceMesh(mesh.vertices, mesh.uv, mesh.triangles, idx)
-    f = RBFMeshFitter(m2, reg=1e-3)
+    f = RBFMeshFitter(reg=1e-3).fit(m2)
     assert f.condition_ < 1e8
     t = mesh.landmarks[:, :2] * 10
     t[1] += 0.5  # conflicting targets for the shared vertex
-    out = f.fit(t)
+    out = f.transform(t)
     assert np.isfinite(out).all()
     assert np.abs(out[idx[2:], :2] - t[2:]).max() < 0.05 * np.ptp(t)
 
@@ -101,9 +101,9 @@ def test_mesh_map_must_match_the_landmark_count(mesh):
     with pytest.raises(InputError, match="mesh map has 68 entries but the shapes have 49"):
         check_landmark_map(mesh, 49)
     with pytest.raises(InputError, match=r"expected a \(68, 2\|3\) shape"):
-        RBFMeshFitter(mesh).fit(np.zeros((49, 2)))
+        RBFMeshFitter().fit(mesh).transform(np.zeros((49, 2)))
     with pytest.raises(InputError, match="width must be > 0"):
-        RBFMeshFitter(mesh, width=0)
+        RBFMeshFitter(width=0).fit(mesh)
 
 
 def test_bad_obj(tmp_path):
@@ -135,8 +135,8 @@ def test_dense_model_follows_the_sparse_aam(grid, mesh):
     assert np.abs(d2[:, mesh.landmark_index] - sparse).max() < 0.05
     # and matches the RBF fit of each shape to a fraction of a pixel (the linear shortcut
     # holds the alignment at the mean shape's; the full fit re-aligns per shape)
-    f = RBFMeshFitter(mesh)
-    direct = f.fit(dense.mean2d[mesh.landmark_index] + (sparse[0] - aam.shape_instance(
+    f = RBFMeshFitter().fit(mesh)
+    direct = f.transform(dense.mean2d[mesh.landmark_index] + (sparse[0] - aam.shape_instance(
         np.zeros(aam.n_shape))))[:, :2]
     assert np.abs(direct - d2[0]).max() < 0.25
     # texture coordinates inside the frame; the landmarks' ones at their reference pixels

@@ -118,7 +118,7 @@ def test_still_follows_the_face(grid_aam, grid_s1):
     from facegraph.nodes.aam.blend import StillFollower
     frames, _, _ = read_video(grid_s1 / "video" / "bbaf2n.mpg", stop=1)
     still = frames[0]
-    fit = grid_aam.fit(still)
+    fit = grid_aam.fit_frame(still)
     assert fit["converged"]
     f = StillFollower(still, fit["landmarks"])
     same = f.warp(fit["landmarks"])

@@ -11,7 +11,7 @@ Pighin et al. (1998), a sparse shape (68 landmarks, 2D or 3D) is made dense by
    and displace every vertex by ``f(x) = sum_i c_i phi(||x - x_i||)``.
 
 The RBF system depends only on the generic mesh, so it is factorised once
-(:class:`RBFMeshFitter`); fitting one shape is then a similarity estimate and one
+(:meth:`RBFMeshFitter.fit`); making one shape dense is then a similarity estimate and one
 (468 x 68) @ (68 x d) product.
 
 Coordinates. Everything here uses image-like axes: x to the right, y **down**, z towards the
@@ -38,6 +38,7 @@ from facegraph.runtime import InputError
 from facegraph.runtime.models import ModelFolder, read_model, write_model
 from facegraph.runtime.paths import data_root as _data_root
 
+from ..constraints import Interval, validate_params
 from ..geometry import apply_similarity, umeyama
 
 MESH_OBJ = "mesh/canonical_face_model.obj"
@@ -178,19 +179,23 @@ def check_landmark_map(mesh, n_landmarks, where="landmark map"):
 class RBFMeshFitter:
     """Fits a generic mesh to sparse shapes: similarity alignment + Gaussian RBF of the residual.
 
+    ``RBFMeshFitter(width=..., reg=...).fit(mesh)`` factorises the RBF system of the mesh's
+    constrained vertices once; :meth:`transform` then makes one sparse shape dense.
+
     Parameters
     ----------
-    mesh : FaceMesh
-    width : float
+    width : float > 0
         Gaussian kernel width ``sigma`` relative to the mesh size (RMS radius of the mapped
         vertices): ``phi(r) = exp(-(r / (width * size))**2)``.
-    reg : float
+    reg : float >= 0
         Tikhonov regularisation added to the kernel matrix's diagonal (its diagonal is 1), which
         keeps the solve stable when constrained vertices are close together. 0 interpolates
         exactly (when the kernel matrix is invertible).
 
     Attributes
     ----------
+    mesh_ : FaceMesh
+        The generic mesh fitted.
     interp_ : np.ndarray [shape=(n_vertices, n_landmarks)]
         ``Phi_all @ (Phi + reg I)^-1``: dense displacement = ``interp_ @ sparse displacement``.
     size_ : float
@@ -199,19 +204,19 @@ class RBFMeshFitter:
         Condition number of the regularised kernel matrix.
     """
 
-    def __init__(self, mesh, *, width=0.35, reg=1e-6):
-        if width <= 0:
-            raise InputError(f"RBF width must be > 0, got {width}")
-        if reg < 0:
-            raise InputError(f"RBF reg must be >= 0, got {reg}")
-        self.mesh = mesh
+    _parameter_constraints = {"width": [Interval(float, 0, None, closed="neither")],
+                              "reg": [Interval(float, 0, None)]}
+
+    def __init__(self, *, width=0.35, reg=1e-6):
         self.width = width
         self.reg = reg
-        self._factorise()
 
-    def _factorise(self):
-        V = self.mesh.vertices
-        C = self.mesh.landmarks
+    def fit(self, mesh):
+        """Factorise the RBF system of ``mesh`` (a :class:`FaceMesh`); returns self."""
+        validate_params(self)
+        self.mesh_ = mesh
+        V = mesh.vertices
+        C = mesh.landmarks
         self.size_ = float(np.sqrt(((C - C.mean(0)) ** 2).sum(1).mean()))
         sigma = self.width * self.size_
         K = np.exp(-scipy.spatial.distance.cdist(C, C, "sqeuclidean") / sigma ** 2)
@@ -229,8 +234,13 @@ class RBFMeshFitter:
         self._A2perp = np.ascontiguousarray(np.column_stack([-self._A2[:, 1], self._A2[:, 0]]))
         self._var2 = float((self._A2 ** 2).sum())
         self._V2c = V[:, :2] - mu2
+        return self
 
-    def fit(self, shape):
+    def _check_fitted(self):
+        if not hasattr(self, "interp_"):
+            raise InputError("RBFMeshFitter: not fitted yet (call fit(mesh))")
+
+    def transform(self, shape):
         """Dense vertices for one sparse shape.
 
         Parameters
@@ -244,14 +254,15 @@ class RBFMeshFitter:
             In the shape's frame. For a 2D shape, z is the generic mesh's depth scaled by the
             alignment (the RBF displaces x and y only).
         """
+        self._check_fitted()
         X = np.asarray(shape, float)
-        idx = self.mesh.landmark_index
+        idx = self.mesh_.landmark_index
         if X.ndim != 2 or X.shape[0] != len(idx) or X.shape[1] not in (2, 3):
             raise InputError(f"RBF fit: expected a ({len(idx)}, 2|3) shape, got {X.shape}")
         d = X.shape[1]
         if d == 2:
-            return self._fit2d(X)
-        V = self.mesh.vertices
+            return self._transform2d(X)
+        V = self.mesh_.vertices
         C = V[idx]
         sim = umeyama(C, X)
         s, R, t = sim
@@ -265,8 +276,8 @@ class RBFMeshFitter:
             out[:, 2] *= s
         return out
 
-    def _fit2d(self, X):
-        """:meth:`fit` of a 2D shape, with the similarity in closed form around the precomputed
+    def _transform2d(self, X):
+        """:meth:`transform` of a 2D shape, with the similarity in closed form around the precomputed
         centred constraints (the per-shape cost is a few small products)."""
         mu = X.mean(0)
         B = X - mu
@@ -276,11 +287,7 @@ class RBFMeshFitter:
         # target in the mesh frame, minus the constraints: B R / s - A
         resid = B @ (np.array([[ca, -sa], [sa, ca]]) / s2) - self._A2
         xy = (self._V2c + self.interp_ @ resid) @ np.array([[ca, sa], [-sa, ca]]) + mu
-        return np.column_stack([xy, self.mesh.vertices[:, 2] * np.sqrt(s2)])
-
-    def fit_many(self, shapes):
-        """:meth:`fit` for a stack (T, n_landmarks, d) -> (T, n_vertices, 3)."""
-        return np.stack([self.fit(x) for x in np.asarray(shapes, float)])
+        return np.column_stack([xy, self.mesh_.vertices[:, 2] * np.sqrt(s2)])
 
     def displace(self, displacement):
         """The dense displacement field of sparse displacements in the mesh frame.
@@ -387,7 +394,7 @@ class DenseAAM(ModelFolder):
         if basis.mean_.shape != (n, 3):
             raise InputError(f"dense model: the 3D basis has {basis.mean_.shape[0]} points, the "
                              f"AAM {n}")
-        fitter = RBFMeshFitter(mesh, width=width, reg=reg)
+        fitter = RBFMeshFitter(width=width, reg=reg).fit(mesh)
         s0 = np.asarray(aam.shape_mean, float)
         S = np.asarray(aam.shape_modes, float).reshape(-1, n, 2)
         h, w = (int(x) for x in aam.ref_size)
@@ -395,7 +402,7 @@ class DenseAAM(ModelFolder):
         # Dense 2D: the fit with the alignment held at the mean shape is linear, so the dense
         # image of every training shape s0 + S p is mean2d + sum p_i modes2d[i]: fitting every
         # training shape and running PCA would span the same space.
-        dense0 = fitter.fit(s0)
+        dense0 = fitter.transform(s0)
         sc, R, _ = umeyama(mesh.landmarks[:, :2], s0)
         modes2d = np.stack([sc * fitter.displace(m @ R / sc) @ R.T for m in S]) if len(S) else \
             np.zeros((0, mesh.n_vertices, 2))
@@ -416,7 +423,7 @@ class DenseAAM(ModelFolder):
         mean3[:, :2] += t2
         mean3[:, 2] -= mean3[:, 2].mean()
         modes3 = s3 * np.asarray(basis.modes_, float) @ R3.T
-        dense3 = fitter.fit(mean3)
+        dense3 = fitter.transform(mean3)
         sm, Rm, _ = umeyama(mesh.landmarks, mean3)
         modes3d = np.stack([sm * fitter.displace(m @ Rm / sm) @ Rm.T for m in modes3]) \
             if len(modes3) else np.zeros((0, mesh.n_vertices, 3))

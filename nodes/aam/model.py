@@ -307,8 +307,9 @@ class AAM(ModelFolder):
             self._fitter = Fitter(self)
         return self._fitter
 
-    def fit(self, frame, init=None, **options):
-        """Fit one RGB frame; see :meth:`facegraph.nodes.aam.fit.Fitter.fit`."""
+    def fit_frame(self, frame, init=None, **options):
+        """Fit the model to one RGB frame (an image, not training data: the model is already
+        built); see :meth:`facegraph.nodes.aam.fit.Fitter.fit`."""
         from .fit import Fitter
         fitter = self.fitter if not options else Fitter(self, **options)
         return fitter.fit(frame, init)

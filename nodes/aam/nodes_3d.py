@@ -18,8 +18,9 @@ from facegraph.nodes.common import split_clips
 from facegraph.runtime import InputError, Node, Param, Port, value
 from facegraph.runtime.paths import resolve_input_path
 
-from .dense import DenseAAM, load_face_mesh
-from .nrsfm import INITS, PRIORS, NRSfM, NRSfMWarning
+from ..constraints import node_params
+from .dense import DenseAAM, RBFMeshFitter, load_face_mesh
+from .nrsfm import NRSfM, NRSfMWarning
 
 
 def _even(n, k):
@@ -103,18 +104,18 @@ class NRSfMNode(Node):
     outputs = {"basis": value("Json", "NRSfM.to_dict(): mean (n, 3), modes (K, n, 3), coefs, "
                                       "rotations, scales, x2d, info")}
     params = {
-        "n_modes": Param(int, 5, range=(0, 30), doc="3D deformation modes K"),
-        "prior": Param(str, "none", choices=PRIORS, doc="generic-face prior: none, regularise "
-                       "(pull the mean towards it), rigid (take its depth)"),
-        "prior_weight": Param(float, 0.005, range=(0.0, None), doc="weight of the prior, "
-                              "relative to the data term"),
-        "init": Param(str, "rigid", choices=INITS, doc="starting rotations: rigid "
-                      "factorisation, or dai (Dai, Li & He; for large deformations)"),
+        **node_params(
+            NRSfM, n_modes="3D deformation modes K",
+            prior="generic-face prior: none, regularise (pull the mean towards it), rigid (take "
+                  "its depth)",
+            prior_weight="weight of the prior, relative to the data term",
+            init="starting rotations: rigid factorisation, or dai (Dai, Li & He; for large "
+                 "deformations)",
+            min_rotation_deg="fall back to the rigid prior below this head rotation (90th "
+                             "percentile)"),
         "clips": Param(str, "train", choices=("train", "all"), doc="clips of tracks/corpus used"),
         "max_frames": Param(int, 300, range=(10, None), doc="shapes used at most (evenly "
                             "spread); more frames cost time, not accuracy"),
-        "min_rotation_deg": Param(float, 5.0, range=(0.0, 90.0), doc="fall back to the rigid "
-                                  "prior below this head rotation (90th percentile)"),
     }
     stateful = True
 
@@ -141,11 +142,10 @@ class NRSfMNode(Node):
     def finish(self):
         X = self._shapes()
         X = X[_even(len(X), self.p["max_frames"])]
-        model = NRSfM(n_modes=self.p["n_modes"], prior=self.p["prior"],
-                      prior_weight=self.p["prior_weight"], init=self.p["init"],
+        model = NRSfM(**{k: self.p[k] for k in ("n_modes", "prior", "prior_weight", "init",
+                                                 "min_rotation_deg")},
                       prior_shape=load_face_mesh(self.ctx.data_root or None,
-                                                 n_landmarks=X.shape[1]).landmarks,
-                      min_rotation_deg=self.p["min_rotation_deg"])
+                                                 n_landmarks=X.shape[1]).landmarks)
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always", NRSfMWarning)
             model.fit(X)
@@ -168,10 +168,8 @@ class DenseModel(Node):
     }
     outputs = {"dense": value("Json", "DenseAAM.to_dict()")}
     params = {
-        "width": Param(float, 0.35, range=(0.01, 10.0), doc="RBF kernel width, relative to the "
-                       "face size"),
-        "reg": Param(float, 1e-6, range=(0.0, 1.0), doc="RBF regularisation (kernel diagonal "
-                     "is 1)"),
+        **node_params(RBFMeshFitter, width="RBF kernel width, relative to the face size",
+                      reg="RBF regularisation (kernel diagonal is 1)"),
         "path": Param("outpath", None, doc="also write the model folder here"),
     }
 

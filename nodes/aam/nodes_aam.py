@@ -295,7 +295,7 @@ def _still_follower(node, still):
     """A :class:`~.blend.StillFollower` of the still, its face found by fitting the model
     (from a face detection); ``None`` with a warning when the model does not fit it."""
     from .blend import StillFollower
-    fit = node.aam.fit(still)
+    fit = node.aam.fit_frame(still)
     if not fit.get("converged") or fit.get("landmarks") is None:
         node.ctx.warn(f"{node.ctx.node_id}: the model does not fit the still; the face is "
                       "drawn over it without moving it (set follow=false to silence this)")

@@ -45,6 +45,7 @@ import numpy as np
 
 from facegraph.runtime import InputError
 
+from ..constraints import Interval, Options, validate_params
 from ..geometry import apply_similarity, procrustes_error, umeyama
 from .dense import load_face_mesh
 
@@ -239,6 +240,18 @@ class NRSfM:
     info_ : dict, JSON-able summary
     """
 
+    _parameter_constraints = {
+        "n_modes": [Interval(int, 0, None)],
+        "prior": [Options(*PRIORS)],
+        "prior_weight": [Interval(float, 0, None)],
+        "init": [Options(*INITS)],
+        "n_iter": [Interval(int, 1, None)],
+        "tol": [Interval(float, 0, None)],
+        "min_frames": [Interval(int, 2, None), None],
+        "min_rotation_deg": [Interval(float, 0, 90)],
+        "ridge": [Interval(float, 0, None)],
+    }
+
     def __init__(self, n_modes=5, *, prior="none", prior_weight=0.005, prior_shape=None,
                  init="rigid", n_iter=60, tol=1e-4, min_frames=None, min_rotation_deg=5.0,
                  ridge=1e-6):
@@ -255,12 +268,7 @@ class NRSfM:
 
     # ---------------------------------------------------------------------------------------
     def _validate(self, X):
-        if self.init not in INITS:
-            raise InputError(f"NRSfM: init must be one of {INITS}, got {self.init!r}")
-        if self.prior not in PRIORS:
-            raise InputError(f"NRSfM: prior must be one of {PRIORS}, got {self.prior!r}")
-        if not (isinstance(self.n_modes, (int, np.integer)) and self.n_modes >= 0):
-            raise InputError(f"NRSfM: n_modes must be an integer >= 0, got {self.n_modes!r}")
+        validate_params(self)
         X = np.asarray(X, float)
         if X.ndim != 3 or X.shape[2] != 2 or X.shape[1] < 4:
             raise InputError(f"NRSfM: expected 2D shapes (T, n_points, 2), got {X.shape}")

@@ -53,6 +53,7 @@ from facegraph.runtime import InputError
 from facegraph.runtime.models import ModelFolder, read_model, write_model
 
 from ..aam.shape import project_shape
+from ..constraints import Interval, Options, validate_params
 from ..geometry import reference_warp_matrix, signed_areas, similarity_matrix, umeyama
 
 __all__ = ["Retargeting", "shape_params_from_landmarks", "warp_appearance_basis",
@@ -187,6 +188,17 @@ class Retargeting(ModelFolder):
         How much of each source mode the target captures, the alignment, the mode counts.
     """
 
+    _parameter_constraints = {
+        "clamp": [Interval(float, 0, None, closed="neither"), None],
+        "gain": [Interval(float, 0, None)],
+        "scaling": [Options(*SCALINGS)],
+        "max_sd_ratio": [Interval(float, 1, None)],
+        "appearance": [bool],
+        "append_missing": [bool],
+        "min_missing": [Interval(float, 0, 1, closed="neither")],
+        "pose": [Options(*POSES)],
+    }
+
     def __init__(self, clamp=3.0, gain=1.0, *, scaling="sd", max_sd_ratio=1.5, appearance=True,
                  append_missing=False, min_missing=0.2, pose="fixed", source_neutral=None,
                  target_neutral=None):
@@ -202,22 +214,6 @@ class Retargeting(ModelFolder):
         self.target_neutral = target_neutral
 
     # --- validation ---------------------------------------------------------------------
-    def _validate_params(self):
-        if self.clamp is not None and not (float(self.clamp) > 0):
-            raise InputError(f"Retargeting: clamp must be > 0 (or None), got {self.clamp!r}")
-        if not (float(self.gain) >= 0):
-            raise InputError(f"Retargeting: gain must be >= 0, got {self.gain!r}")
-        if self.scaling not in SCALINGS:
-            raise InputError(f"Retargeting: scaling must be one of {SCALINGS}, "
-                             f"got {self.scaling!r}")
-        if self.pose not in POSES:
-            raise InputError(f"Retargeting: pose must be one of {POSES}, got {self.pose!r}")
-        if not float(self.max_sd_ratio) >= 1:
-            raise InputError(f"Retargeting: max_sd_ratio must be >= 1, got {self.max_sd_ratio!r}")
-        if not 0 < float(self.min_missing) < 1:
-            raise InputError(f"Retargeting: min_missing must lie in (0, 1), "
-                             f"got {self.min_missing!r}")
-
     @staticmethod
     def _check_model(model, name):
         need = ("shape_mean", "shape_modes", "shape_sd", "app_mean", "app_modes", "app_sd",
@@ -264,7 +260,7 @@ class Retargeting(ModelFolder):
         -------
         self
         """
-        self._validate_params()
+        validate_params(self)
         sname = _model_name(source, source_name, "source")
         tname = _model_name(target, target_name, "target")
         self._check_model(source, sname)
@@ -504,8 +500,7 @@ class Retargeting(ModelFolder):
                "extra_shape_modes_", "extra_app_modes_", "target_sd_shape_", "target_sd_app_",
                "source_neutral_", "target_neutral_", "source_similarity_", "target_similarity_")
     _INTS = ("n_shape_source_", "n_app_source_", "n_shape_target_", "n_app_target_")
-    _PARAMS = ("clamp", "gain", "scaling", "max_sd_ratio", "appearance", "append_missing",
-               "min_missing", "pose")
+    _PARAMS = tuple(_parameter_constraints)  # the estimator parameters a folder keeps
 
     def save(self, folder):
         """Write the model folder (``manifest.json`` + ``arrays.npz``) atomically (runtime

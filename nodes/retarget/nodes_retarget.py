@@ -14,7 +14,8 @@ import numpy as np
 from facegraph.nodes.io.pts import read_pts
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 
-from .mapping import POSES, SCALINGS, Retargeting
+from ..constraints import node_params
+from .mapping import Retargeting
 
 
 class RetargetBuild(Node):
@@ -32,20 +33,16 @@ class RetargetBuild(Node):
                                            "(with the appended modes when append_missing)"),
                "report": value("Json", "captured fraction per source mode, mode counts")}
     params = {
-        "clamp": Param(float, 3.0, range=(0.1, None),
-                       doc="clamp mapped parameters to +-clamp target standard deviations"),
-        "gain": Param(float, 1.0, range=(0, 10), doc="exaggerate (>1) or attenuate (<1)"),
-        "scaling": Param(str, "sd", choices=SCALINGS,
-                         doc="sd: match each person's range of motion; geometric: same pixels"),
-        "max_sd_ratio": Param(float, 1.5, range=(1, 100),
-                              doc="bound on the sd scaling relative to the geometric one"),
-        "appearance": Param(bool, True, doc="map appearance too"),
-        "append_missing": Param(bool, False,
-                                doc="append source directions the target lacks as extra modes"),
-        "min_missing": Param(float, 0.2, range=(0.01, 0.99),
-                             doc="energy fraction outside the target above which to append"),
-        "pose": Param(str, "fixed", choices=POSES,
-                      doc="fixed: target at its default place; follow: copy head motion"),
+        **node_params(
+            Retargeting,
+            clamp="clamp mapped parameters to +-clamp target standard deviations",
+            gain="exaggerate (>1) or attenuate (<1)",
+            scaling="sd: match each person's range of motion; geometric: same pixels",
+            max_sd_ratio="bound on the sd scaling relative to the geometric one",
+            appearance="map appearance too",
+            append_missing="append source directions the target lacks as extra modes",
+            min_missing="energy fraction outside the target above which to append",
+            pose="fixed: target at its default place; follow: copy head motion"),
         "source_neutral": Param("path", None, doc=".pts of the source's neutral face"),
         "target_neutral": Param("path", None, doc=".pts of the target's neutral face"),
         "source_name": Param(str, "source", doc="name of the source model in messages"),
@@ -62,10 +59,7 @@ class RetargetBuild(Node):
         p = self.p
         neutrals = {k: (read_pts(p[k]) if p[k] else None)
                     for k in ("source_neutral", "target_neutral")}
-        r = Retargeting(clamp=p["clamp"], gain=p["gain"], scaling=p["scaling"],
-                        max_sd_ratio=p["max_sd_ratio"],
-                        appearance=p["appearance"], append_missing=p["append_missing"],
-                        min_missing=p["min_missing"], pose=p["pose"], **neutrals)
+        r = Retargeting(**{k: p[k] for k in Retargeting._parameter_constraints}, **neutrals)
         r.fit(self.values["source"], self.values["target"], source_name=p["source_name"],
               target_name=p["target_name"])
         rep = r.report_
@@ -101,7 +95,7 @@ class RetargetMap(Node):
         "neutral_frame": Param(int, -1, range=(-1, None),
                                doc="source frame index taken as the neutral face (-1: the "
                                    "retargeting's neutral)"),
-        "gain": Param(float, None, range=(0, 10), doc="override the retargeting's gain"),
+        **node_params(Retargeting, gain=("override the retargeting's gain", None)),
         "track": Param("outpath", None, doc="also write the target track here (NPZ as "
                                             "io.write_track: landmarks in the target frame, "
                                             "params, timestamps_us, converged)"),
