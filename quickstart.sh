@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# Quick start: install facegraph (editable) and run the main job on the sample data:
+# Quick start: install facegraph (editable, with the test and landmark extras, so the README's
+# test command passes next) and run the main job on the sample data:
 # text -> speech + face video with sound (out/text_to_face.mp4).
 # Extra arguments go to `facegraph run`, e.g.  bash quickstart.sh --set text="place red at c four please"
 set -euo pipefail
 cd "$(dirname "$0")"
 log=$(mktemp)
-if ! python3 -m pip install -q -e ".[landmarks]" >"$log" 2>&1; then
+if ! python3 -m pip install -q -e ".[test,landmarks]" >"$log" 2>&1; then
   cat "$log"; echo "quickstart: installing facegraph failed (the pip output is above)" >&2; exit 1
 fi
 rm -f "$log"

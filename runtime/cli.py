@@ -1,5 +1,7 @@
 """The ``facegraph`` command.
 
+    facegraph --version
+    facegraph run GRAPH --help          the graph's own parameters, their defaults and docs
     facegraph run GRAPH [--set k=v ...] [--mode batch|stream] [--executor local|dask]
                         [--scheduler ADDR] [--map name=a,b,c] [--events FILE] [--no-cache]
                         [--max-in-flight N]
@@ -26,6 +28,7 @@ import sys
 import time
 import traceback
 import warnings
+from pathlib import Path
 
 from .errors import FacegraphError, GraphError, InputError, NodeError
 
@@ -99,6 +102,7 @@ def cmd_run(args):
                               "cached") if r["ok"] else " ".join(
                         line.strip() for line in r["message"].splitlines()[:2])
                     print(f"{r['item']}: {state} ({detail})")
+                    _print_outputs(r.get("outputs") or {})
                 print(f"{len(results) - len(failed)} of {len(results)} items ok")
                 for r in failed:
                     print(f"\nitem {r['item']} failed:\n{r['message']}", file=sys.stderr)
@@ -121,9 +125,7 @@ def cmd_run(args):
             secs = time.perf_counter() - t0
             print(f"{graph.name}: {len(result.executed)} node(s) ran, {len(result.cached)} "
                   f"cached, {secs:.2f} s")
-            for nid, outs in summary["outputs"].items():
-                for port, v in outs.items():
-                    print(f"  {nid}.{port} = {v}")
+            _print_outputs(summary["outputs"])
             for nid, st in (result.stats or {}).items():
                 print(f"  {nid:<16} packets {st['packets']:>6}  drops {st['drops']:>5}  "
                       f"errors {st['errors']:>3}  latency mean {st['latency_mean_ms']:.2f} ms  "
@@ -135,6 +137,75 @@ def cmd_run(args):
     finally:
         events.emit("run_done", ok=ok, seconds=round(time.perf_counter() - t0, 4))
         events.close()
+
+
+def _print_outputs(outputs):
+    """The value outputs of a run's sink nodes (the paths it wrote), one ``node.port = v`` line
+    each; nothing for outputs that are off (None)."""
+    for nid, outs in outputs.items():
+        for port, v in outs.items():
+            if v is not None:
+                print(f"  {nid}.{port} = {v}")
+
+
+def graph_help(path, data=None):
+    """The text of ``facegraph run GRAPH --help``: the graph's doc and each graph parameter with
+    its default and what it sets (the docs of the node parameters that refer to it)."""
+    from .graphfile import _WHOLE, _TOKEN, load_graph_doc
+    env = _env()
+    doc = load_graph_doc(path, data=data, migrations=env.migrations).doc
+    params = doc.get("params") if isinstance(doc.get("params"), dict) else {}
+    uses = {name: [] for name in params}
+    for nid, ndoc in (doc.get("nodes") or {}).items():
+        if not isinstance(ndoc, dict) or not isinstance(ndoc.get("params"), dict):
+            continue
+        cls = env.nodes.get(ndoc.get("type"))
+        described = cls.describe()["params"] if cls is not None else {}
+        for pname, raw in ndoc["params"].items():
+            if not isinstance(raw, str):
+                continue
+            names = {m.group(1) for m in [_WHOLE.match(raw)] if m} or {
+                t.group(1) or t.group(2) for t in _TOKEN.finditer(raw)} - {None}
+            spec = described.get(pname)
+            for name in names & set(uses):
+                uses[name].append((f"{nid}.{pname}", spec))
+    lines = [f"{doc.get('name') or Path(path).stem}: {doc.get('doc', '')}".rstrip(": "), "",
+             f"usage: facegraph run {path} [--set NAME=VALUE ...] [run options: "
+             "facegraph run --help]", "", "graph parameters (--set NAME=VALUE):"]
+    width = max((len(n) for n in params), default=0)
+    for name, default in params.items():
+        lines.append(f"  {name:<{width}}  default {json.dumps(default)}")
+        for where, spec in uses[name]:
+            what = ""
+            if spec is not None:
+                limits = (f", one of {spec['choices']}" if "choices" in spec else "") + (
+                    f", range {spec['range']}" if "range" in spec else "")
+                what = f" ({spec['type']}{limits})" + (f": {spec['doc']}" if spec["doc"] else "")
+            lines.append(f"  {'':<{width}}    sets {where}{what}")
+        if not uses[name]:
+            lines.append(f"  {'':<{width}}    (used inside other graph parameters)")
+    lines += ["", "node parameters: --set NODE.PARAM=VALUE (see `facegraph nodes TYPE`); values "
+              "are JSON when they parse, else literal text"]
+    return "\n".join(lines)
+
+
+class _RunHelp(argparse.Action):
+    """``run --help``: with a graph before it, that graph's parameters; else the options."""
+
+    def __init__(self, option_strings, dest, **kw):
+        super().__init__(option_strings, dest, nargs=0, default=argparse.SUPPRESS, **kw)
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        graph = getattr(namespace, "graph", None)
+        if not graph:
+            parser.print_help()
+            parser.exit()
+        try:
+            text = graph_help(graph, getattr(namespace, "data", None))
+        except FacegraphError as exc:
+            parser.exit(2, f"facegraph: error: {exc}\n")
+        print(text)
+        parser.exit()
 
 
 def cmd_nodes(args):
@@ -234,17 +305,21 @@ def cmd_cache(args):
 
 def build_parser():
     ap = argparse.ArgumentParser(prog="facegraph", description="Run and inspect facegraph graphs.")
+    ap.add_argument("--version", action="version", version=f"facegraph {_version()}")
     sub = ap.add_subparsers(dest="command", required=True)
 
     def graph_args(p):
         p.add_argument("graph", help="a graph JSON file")
         p.add_argument("--set", action="append", metavar="K=V",
                        help="override a graph parameter (name=value) or a node parameter "
-                            "(node.param=value); values are JSON when they parse")
+                            "(node.param=value); values are JSON when they parse, else literal "
+                            "text (a $ is a reference only in exactly $name)")
         p.add_argument("--data", metavar="DIR", help="the data root (default $FACEGRAPH_DATA "
                                                      "or ../shared/data)")
 
-    p = sub.add_parser("run", help="run a graph")
+    p = sub.add_parser("run", help="run a graph", add_help=False)
+    p.add_argument("-h", "--help", action=_RunHelp,
+                   help="show this help; after GRAPH: the graph's parameters")
     graph_args(p)
     p.add_argument("--mode", choices=["batch", "stream"],
                    help="default: the graph's 'mode' key, else batch")
@@ -292,6 +367,14 @@ def build_parser():
     p.add_argument("--json", action="store_true")
     p.set_defaults(fn=cmd_plugins)
     return ap
+
+
+def _version():
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        return version("facegraph")
+    except PackageNotFoundError:  # run from a checkout that is not installed
+        return "unknown (not installed)"
 
 
 def _max_in_flight(args, gdoc):

@@ -17,7 +17,9 @@ The format (version 1)::
   inside a longer string interpolates it; ``"$$"`` is a literal ``$``. Graph parameters may refer
   to other graph parameters.
 - ``--set name=value`` overrides graph parameter ``name``; ``--set node.param=value`` overrides
-  one node parameter. Values are parsed as JSON when they parse, else taken as strings.
+  one node parameter. Values are parsed as JSON when they parse, else taken as strings. A value
+  is literal text (``--set text="it costs $3.50"``) unless it is exactly ``$name``, a reference
+  to another graph parameter.
 - Relative input paths (``Param("path")``) resolve against the graph file's folder, ``data:...``
   against the data root, and values that came from the command line against the working
   directory. Output paths (``Param("outpath")``) resolve against the working directory.
@@ -139,11 +141,26 @@ def migrate(doc, source="graph", extra=None):
 # --- values from the command line ----------------------------------------------------------
 
 def parse_cli_value(text):
-    """A ``--set`` value: JSON when it parses (``3``, ``true``, ``[1, 2]``), else the string."""
+    """A ``--set`` value: JSON when it parses (``3``, ``true``, ``[1, 2]``), else the string.
+
+    Strings are literal: every ``$`` is escaped as ``$$`` unless the whole string is a ``$name``
+    reference, so a shell user's ``"it costs $3.50"`` is not read as a malformed reference.
+    """
     try:
-        return json.loads(text)
+        value = json.loads(text)
     except ValueError:
-        return text
+        value = text
+    return _literal(value)
+
+
+def _literal(value):
+    if isinstance(value, str):
+        return value if _WHOLE.match(value) else value.replace("$", "$$")
+    if isinstance(value, list):
+        return [_literal(v) for v in value]
+    if isinstance(value, dict):
+        return {k: _literal(v) for k, v in value.items()}
+    return value
 
 
 def parse_set(item):
@@ -262,8 +279,8 @@ def apply_sets(doc, sets):
     for key, value in sets:
         if key in raw or ("." not in key and key not in nodes):
             if key not in raw:
-                problems.append(("unknown_set", key, f"--set {key}: the graph has no parameter "
-                                 f"{key!r}", f"graph parameters: {', '.join(sorted(raw)) or '(none)'}"
+                problems.append(("unknown_set", key, f"the graph has no parameter {key!r}",
+                                 f"graph parameters: {', '.join(sorted(raw)) or '(none)'}"
                                  "; node parameters are set as node.param=value"))
                 continue
             raw[key] = value
@@ -271,8 +288,8 @@ def apply_sets(doc, sets):
         else:
             node, _, param = key.partition(".")
             if node not in nodes or not param:
-                problems.append(("unknown_set", key, f"--set {key}: no graph parameter {key!r} "
-                                 f"and no node {node!r}",
+                problems.append(("unknown_set", key, f"no graph parameter {key!r} and no "
+                                 f"node {node!r}",
                                  f"nodes: {', '.join(sorted(nodes))}"))
                 continue
             node_sets[(node, param)] = value

@@ -1,0 +1,116 @@
+"""CLI conventions a newcomer expects: ``--version``, ``run GRAPH --help``, literal ``--set``
+values, every run's output paths printed (mapped runs too)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from importlib.metadata import version
+from pathlib import Path
+
+import pytest
+
+import runtime_testnodes
+from facegraph.runtime import load_environment, plugins
+from facegraph.runtime.cli import main
+from facegraph.runtime.graphfile import load_graph_doc, parse_cli_value
+from facegraph.runtime.validate import build_graph, check_graph
+
+ROOT = Path(__file__).resolve().parents[1]
+
+GRAPH = {"facegraph": 1, "name": "note", "doc": "writes a note",
+         "params": {"text": "hello", "alias": "$text", "out": "out/${name}.json", "name": "n"},
+         "nodes": {"src": {"type": "test.const", "params": {"value": "$alias"}},
+                   "w": {"type": "test.write", "in": {"value": "src.value"},
+                         "params": {"path": "$out"}}}}
+
+
+@pytest.fixture(scope="module")
+def env():
+    return load_environment(extra_plugins=[("testnodes", runtime_testnodes)],
+                            use_entry_points=False)
+
+
+@pytest.fixture
+def cli(env, monkeypatch, tmp_path, capsys):
+    monkeypatch.setattr(plugins, "_default_env", env)
+    monkeypatch.setenv("FACEGRAPH_CACHE", str(tmp_path / "cache"))
+    monkeypatch.chdir(tmp_path)
+
+    def call(*args):
+        try:
+            rc = main([str(a) for a in args])
+        except SystemExit as exc:  # argparse's --help / --version
+            rc = exc.code
+        out, err = capsys.readouterr()
+        return rc, out, err
+    return call
+
+
+def graph_file(tmp_path, doc=GRAPH):
+    p = tmp_path / "g.json"
+    p.write_text(json.dumps(doc))
+    return p
+
+
+def test_version_and_graph_help_through_a_real_process():
+    r = subprocess.run([sys.executable, "-m", "facegraph", "--version"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0 and r.stdout.strip() == f"facegraph {version('facegraph')}"
+    r = subprocess.run([sys.executable, "-m", "facegraph", "run", "graphs/lipsync.json",
+                        "--help"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    lines = r.stdout.splitlines()
+    assert lines[0].startswith("lipsync: ")
+    # every graph parameter with its default, and the node parameter it sets with that doc
+    doc = json.loads((ROOT / "graphs" / "lipsync.json").read_text())
+    for name, default in doc["params"].items():
+        assert f"  {name}" in r.stdout and f"default {json.dumps(default)}" in r.stdout
+    i = next(i for i, line in enumerate(lines) if line.strip().startswith("min_score "))
+    assert "sets phones.min_score (number" in lines[i + 1]
+    # without a graph: the run options
+    r = subprocess.run([sys.executable, "-m", "facegraph", "run", "--help"], capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 0 and "--max-in-flight" in r.stdout
+
+
+def test_graph_help_in_process(cli, tmp_path):
+    p = graph_file(tmp_path)
+    rc, out, _ = cli("run", p, "--help")
+    assert rc == 0
+    assert out.splitlines()[0] == "note: writes a note"
+    assert "sets src.value" in out and "sets w.path (outpath): output file" in out
+    assert "(used inside other graph parameters)" in out  # text and name feed other params
+    rc, _, err = cli("run", tmp_path / "missing.json", "--help")
+    assert rc == 2 and "graph file not found" in err
+
+
+def test_set_values_are_literal_unless_exactly_a_reference(env, tmp_path):
+    p = graph_file(tmp_path)
+    g = build_graph(load_graph_doc(p, sets=["text=it costs $3.50 (${x} $$)"]), env)
+    assert g.nodes["src"].params["value"] == "it costs $3.50 (${x} $$)"
+    g = build_graph(load_graph_doc(p, sets=["alias=$name"]), env)
+    assert g.nodes["src"].params["value"] == "n"
+    g = build_graph(load_graph_doc(p, sets=["src.value=$5"]), env)
+    assert g.nodes["src"].params["value"] == "$5"
+    assert parse_cli_value('["a$", {"k": "$b"}]') == ["a$$", {"k": "$b"}]
+    assert parse_cli_value("3") == 3 and parse_cli_value("null") is None
+
+
+def test_set_problems_do_not_repeat_their_prefix(env, tmp_path):
+    _, problems = check_graph(load_graph_doc(graph_file(tmp_path),
+                                             sets=["nope=1", "nosuch.x=1"]), env)
+    assert [p.code for p in problems] == ["unknown_set", "unknown_set"]
+    for pr in problems:
+        assert pr.path.startswith("--set ") and not pr.message.startswith("--set")
+
+
+def test_every_run_prints_its_output_paths(cli, tmp_path):
+    p = graph_file(tmp_path)
+    rc, out, _ = cli("run", p)
+    assert rc == 0 and f"  w.path = {tmp_path / 'out' / 'n.json'}" in out
+    rc, out, _ = cli("run", p, "--map", "name=a,b")
+    assert rc == 0, out
+    assert f"w.path = {tmp_path / 'out' / 'a.json'}" in out and "b.json" in out
+    assert json.loads((tmp_path / "out" / "b.json").read_text()) == "hello"
