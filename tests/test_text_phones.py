@@ -114,8 +114,9 @@ def test_transcript_with_digits_and_unknown_words(bbaf2n):
 def test_align_node_fails_clearly_on_wrong_transcript(bbaf2n):
     with pytest.raises(InputError, match="does not match"):
         run_node(Align, {"transcript": "place green with q nine soon"}, {"audio": bbaf2n})
-    with pytest.raises(InputError, match="transcript"):
-        run_node(Align, {}, {"audio": bbaf2n})
+    # no transcript: the phones are recognised from the audio alone (issue 15), not an error
+    rec = run_node(Align, {}, {"audio": bbaf2n})
+    assert rec["report"]["recognised"] and rec["phones"]["words"] == []
     out = run_node(Align, {"transcript": "bin blue at f two now"}, {"audio": bbaf2n})
     assert out["report"]["score"] > 0.8 and out["phones"]["words"][-1] == "now"
 

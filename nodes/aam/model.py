@@ -224,9 +224,13 @@ class AAM(ModelFolder):
     def appearance_params(self, frame, shape):
         """lambda (n_app,) of an RGB frame (H, W, 3) whose face has ``shape`` (n, 2)."""
         if getattr(self, "_mean_proj", None) is None:  # modes @ mean, once
-            self._mean_proj = self.app_modes @ self.app_mean.ravel()
+            # C order: the loaded modes are Fortran-ordered, and that product is 25-80x
+            # slower (0.13 ms -> 3.5-10 ms per frame, threaded OpenBLAS on 2 busy cores), which
+            # made it 80% of tracking time
+            self._modes_c = np.ascontiguousarray(self.app_modes)
+            self._mean_proj = self._modes_c @ self.app_mean.ravel()
         v = self.reference.sample(frame, shape).reshape(-1)
-        return (self.app_modes @ v - self._mean_proj).astype(np.float64)
+        return (self._modes_c @ v - self._mean_proj).astype(np.float64)
 
     # --- rendering --------------------------------------------------------------------
     def render(self, params, frame_size=None, background=None, alpha=1.0, feather=0,

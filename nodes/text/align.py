@@ -1,4 +1,5 @@
-"""Forced alignment of speech to its transcript at phone level, with pocketsphinx.
+"""Forced alignment of speech to its transcript at phone level, with pocketsphinx; and phone
+recognition from the recording alone (no transcript).
 
 pocketsphinx 5 (its US-English acoustic model and CMU dictionary ship in the wheel) aligns in
 two passes: ``set_align_text`` and a decode give the word segmentation, ``set_alignment`` and a
@@ -8,6 +9,12 @@ compares the forced alignment's acoustic log-likelihood per frame with an uncons
 loop's (the usual likelihood-ratio confidence), mapped to 0..1 by a logistic calibrated on GRID
 s1 (correct transcripts: ratio median -6, wrong ones: median -19, units of pocketsphinx's
 log base 1.0001 after its score scaling).
+
+Without a transcript, :func:`recognise_phones` decodes the recording with pocketsphinx's
+free phone loop (``allphone`` with the phone language model in the wheel), as Rhubarb Lip Sync
+does for audio without dialog text: the phones are less exact than a forced alignment's (GRID s1
+held-out clips: frame-level agreement with the forced alignment in ``benchmarks/bench_newcomer``),
+but they need nothing but the audio.
 """
 
 from __future__ import annotations
@@ -22,7 +29,7 @@ import numpy as np
 
 from facegraph.runtime import InputError
 
-from .phones import PAUSES, label_pauses, make_track, strip_stress
+from .phones import PAUSES, PHONE_INDEX, label_pauses, make_track, strip_stress
 
 SR = 16000          # pocketsphinx's model rate
 FRAME_S = 0.01      # pocketsphinx frame period
@@ -228,6 +235,74 @@ def grid_clips(root):
         raise InputError(f"{root}: not a GRID speaker folder (needs video/ and align/)")
     return sorted(p.stem for p in (root / "align").glob("*.align")
                   if (root / "video" / f"{p.stem}.mpg").exists())
+
+
+class PhoneRecogniser:
+    """Phones from a recording alone: pocketsphinx's phone loop (``allphone`` decoding with its
+    US-English phone language model), reusable across utterances.
+
+    Filler units (``+NSN+`` noise, ``+SPN+`` and the like) count as silence; the result is a
+    PhoneTrack with no words (``word`` all -1), ``score`` 1 and ``recognised`` True.
+    """
+
+    def __init__(self):
+        self._decoder = None
+
+    def recognise(self, y, sr, source="audio"):
+        """Recognise the phones of mono samples ``y`` (any rate ``sr``); returns a PhoneTrack."""
+        from pocketsphinx import Decoder, get_model_path
+        y = np.asarray(y, dtype=np.float32).reshape(-1)
+        if y.size < sr * 0.1 or not np.all(np.isfinite(y)):
+            raise InputError(f"text.align: {source} is shorter than 0.1 s or not finite")
+        pcm = to_pcm16(y, sr)
+        n_frames = len(pcm) // 2 // int(SR * FRAME_S)
+        with _LOCK:
+            if self._decoder is None:
+                lm = os.path.join(get_model_path(), "en-us", "en-us-phone.lm.bin")
+                self._decoder = Decoder(samprate=SR, allphone=lm, bestpath=False,
+                                        loglevel="FATAL", cmn="batch")
+            dec = self._decoder
+            dec.start_utt()
+            dec.process_raw(pcm, full_utt=True)
+            dec.end_utt()
+            segs = [(s.word, s.start_frame, s.end_frame + 1) for s in dec.seg()]
+        return recognised_track(segs, n_frames)
+
+
+def recognised_track(segments, n_frames):
+    """A PhoneTrack from decoder segments ``(unit, start_frame, end_frame)`` (10 ms frames, end
+    exclusive): fillers and unknown units become pauses, neighbouring pauses merge, gaps are
+    closed, the track covers ``0 .. n_frames``."""
+    phones, starts, ends = [], [], []
+    for unit, a, b in segments:
+        p = strip_stress(unit)
+        if p not in PHONE_INDEX or p in PAUSES:
+            p = "_"
+        a = max(a, ends[-1] if ends else 0)
+        if b <= a:
+            continue
+        if starts and a > ends[-1]:
+            ends[-1] = a             # close gaps: the previous unit lasts until this one
+        if phones and p == "_" and phones[-1] == "_":
+            ends[-1] = b
+            continue
+        phones.append(p)
+        starts.append(a)
+        ends.append(b)
+    if not phones:
+        phones, starts, ends = ["_"], [0], [max(n_frames, 1)]
+    starts[0] = 0
+    if ends[-1] < n_frames:
+        if phones[-1] == "_":
+            ends[-1] = n_frames
+        else:
+            phones.append("_")
+            starts.append(ends[-1])
+            ends.append(n_frames)
+    st = [a * FRAME_S for a in starts]
+    en = [b * FRAME_S for b in ends]
+    return make_track(label_pauses(phones, st, en), st, en, [], [-1] * len(phones), [], [],
+                      score=1.0, ok=True, llr_per_frame=None, added_words=[], recognised=True)
 
 
 def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progress=None,

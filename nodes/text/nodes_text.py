@@ -55,9 +55,10 @@ class Speak(Node):
 
 
 class Align(Node):
-    """Forced alignment of a recording to its transcript (pocketsphinx), for lip-syncing a
-    user's own voice. A transcript that does not fit scores low (and fails below min_score)
-    instead of getting invented timings."""
+    """Phones of a recording, for lip-syncing a user's own voice: forced alignment to its
+    transcript (pocketsphinx), or, with no transcript, phone recognition from the recording
+    alone (pocketsphinx's phone loop, as Rhubarb Lip Sync does). A transcript that does not
+    fit scores low (and fails below min_score) instead of getting invented timings."""
 
     type_name = "text.align"
     version = "1"
@@ -67,7 +68,8 @@ class Align(Node):
         "report": value("Json", "score, llr_per_frame, words added from espeak-ng"),
     }
     params = {
-        "transcript": Param(str, None, doc="the words spoken"),
+        "transcript": Param(str, None, doc="the words spoken (none: recognise the phones "
+                            "from the recording alone)"),
         "transcript_path": Param("path", None, doc="a text file with the words (instead)"),
         "min_score": Param(float, 0.2, range=(0.0, 1.0),
                            doc="fail when the alignment confidence is below this"),
@@ -88,11 +90,17 @@ class Align(Node):
             except (OSError, UnicodeDecodeError) as exc:
                 raise InputError(f"{self.ctx.node_id}: cannot read transcript {path}: "
                                  f"{exc}") from None
-        if not text or not text.strip():
-            raise InputError(f"{self.ctx.node_id}: give 'transcript' or 'transcript_path'")
+        source = self.audio.source or "audio"
+        if text is None or (path is None and not text.strip()):
+            track = A.PhoneRecogniser().recognise(self.audio.mono(), self.audio.sr, source)
+            return {"phones": track, "report": {"score": None, "ok": True, "recognised": True,
+                                                "llr_per_frame": None, "added_words": []}}
+        if not text.strip():
+            raise InputError(f"{self.ctx.node_id}: the transcript file {path} is empty")
         track = A.Aligner(confidence=self.p["confidence"]).align(
             self.audio.mono(), self.audio.sr, text, source=self.audio.source or "audio")
         report = {k: track[k] for k in ("score", "ok", "llr_per_frame", "added_words")}
+        report["recognised"] = False
         if not track["ok"] or track["score"] < self.p["min_score"]:
             raise InputError(
                 f"{self.ctx.node_id}: the transcript does not match "
@@ -260,26 +268,33 @@ class UnitSelect(Node):
 
 
 class ExportTimeline(Node):
-    """Phone and viseme timeline for animators: JSON (Rhubarb-style mouthCues plus phones) and
-    TSV (start<TAB>value), beside each other. Nothing is written when path is empty."""
+    """Phone and viseme timeline for animators, in Rhubarb Lip Sync's formats beside each
+    other: JSON (mouthCues, metadata.soundFile and duration, plus the ARPAbet phones), TSV, XML,
+    Moho DAT, and the phones as TSV. Nothing is written when path is empty."""
 
     type_name = "text.export_timeline"
-    version = "1"
+    version = "2"
     inputs = {
         "phones": value("PhoneTrack", "phones with times"),
         "similarity": value("Json", "text.build_units similarity (for visemes='data')",
                             optional=True),
+        "audio": value("Audio", "the sound the cues go with (its file and duration go into "
+                       "the metadata)", optional=True),
     }
     outputs = {"paths": value("Json", "files written")}
     params = {
-        "path": Param("outpath", None, doc="<stem>.json; .tsv and .phones.tsv go beside it"),
+        "path": Param("outpath", None, doc="<stem>.json; .tsv, .xml, .dat and .phones.tsv go "
+                      "beside it"),
         "visemes": Param(str, "rhubarb", choices=("rhubarb", "data"),
                          doc="Rhubarb's A-H/X shapes, or the learned clusters"),
-        "sound": Param(str, "", doc="sound file named in the metadata"),
+        "sound": Param(str, "", doc="sound file named in the metadata (default: the audio "
+                       "input's file)"),
+        "dat_fps": Param(float, 24.0, range=(1.0, 240.0), doc="frame rate of the Moho DAT file"),
     }
 
     def setup(self, values):
         self.phones, self.sim = values.get("phones"), values.get("similarity")
+        self.audio = values.get("audio")
 
     def finish(self):
         if not self.p["path"]:
@@ -287,9 +302,12 @@ class ExportTimeline(Node):
         if self.phones is None:
             raise InputError(f"{self.ctx.node_id}: connect 'phones'")
         groups = self.sim.get("visemes") if isinstance(self.sim, dict) else None
-        tl = X.timeline(self.phones, visemes=self.p["visemes"], groups=groups,
-                        source=self.p["sound"])
-        return {"paths": X.write_timeline(Path(self.p["path"]).expanduser(), tl)}
+        sound = self.p["sound"] or (getattr(self.audio, "source", "") or "")
+        duration = self.audio.duration_s if self.audio is not None else None
+        tl = X.timeline(self.phones, visemes=self.p["visemes"], groups=groups, source=sound,
+                        duration=duration)
+        return {"paths": X.write_timeline(Path(self.p["path"]).expanduser(), tl,
+                                          dat_fps=self.p["dat_fps"])}
 
 
 class TrackOut(Node):
