@@ -30,13 +30,20 @@ def _jsonable(v):
 
 
 class Events:
-    """Event sink: writes JSON lines to ``path`` (if given), progress to ``stream`` (a TTY by
-    default; ``tty=False`` turns the terminal display off), and keeps the events in ``log``
-    (``keep=True``) for tests and summaries. Thread-safe."""
+    """Event sink: writes JSON lines to ``path`` (if given), progress to ``stream``, and keeps
+    the events in ``log`` (``keep=True``) for tests and summaries. Thread-safe.
+
+    ``tty=None`` (the default) shows progress bars when ``stream`` is a terminal, and otherwise
+    (a log file, a pipe, CI) one plain line per stage of long work (when a node's progress
+    ``what`` changes) and per finished node; ``tty=True`` forces the bars, ``tty=False`` shows
+    nothing."""
 
     def __init__(self, path=None, stream=None, tty=None, keep=True, listeners=()):
         self.stream = stream if stream is not None else sys.stderr
-        self.tty = self.stream.isatty() if tty is None and hasattr(self.stream, "isatty") else bool(tty)
+        isatty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.tty = isatty if tty is None else bool(tty)
+        self.lines = tty is None and not isatty   # plain lines instead of bars
+        self._stage = {}
         try:
             self._file = open(path, "a", encoding="utf-8") if path else None
         except OSError as exc:
@@ -59,6 +66,8 @@ class Events:
                 self._file.flush()
             if self.tty:
                 self._show(rec)
+            elif self.lines:
+                self._show_line(rec)
         for fn in self.listeners:
             fn(rec)
         return rec
@@ -96,6 +105,25 @@ class Events:
         elif ev == "item_done":
             status = "ok" if rec.get("ok") else f"FAILED: {rec.get('message', '')}"
             self._line(f"  item {rec.get('item')}: {status}", final=True)
+
+    def _show_line(self, rec):
+        """No terminal: a line when a node starts a new stage of long work, when it finishes
+        after running, and for warnings and errors."""
+        ev, node = rec["event"], rec.get("node", "")
+        if ev == "progress":
+            what = rec.get("what", "")
+            if self._stage.get(node) != what:
+                self._stage[node] = what
+                total = f" ({rec['total']})" if rec.get("total") else ""
+                self.stream.write(f"  {node}: {what or 'working'}{total}...\n")
+                self.stream.flush()
+        elif ev == "node_done" and not rec.get("cached"):
+            self.stream.write(f"  {node:<20} {rec.get('type', ''):<24} "
+                              f"{rec.get('seconds', 0):.2f} s\n")
+            self.stream.flush()
+        elif ev in ("warning", "error"):
+            self.stream.write(f"  {ev}: {node}: {rec.get('message', '')}\n")
+            self.stream.flush()
 
     def count(self, name, **match):
         return sum(1 for r in self.log if r["event"] == name

@@ -8,14 +8,17 @@ from pathlib import Path
 import numpy as np
 
 from facegraph.nodes.aam.dense import DenseAAM
-from facegraph.nodes.io.media import read_video
+from facegraph.nodes.io.media import read_audio, read_video
 
 GRAPHS = Path(__file__).resolve().parents[1] / "graphs"
 
 
-def test_build_3d_graph(cli, tmp_path, grid_aam_folder, grid_aam):
+def test_build_3d_graph(cli, tmp_path, grid_aam_folder, grid_aam, capsys):
+    import json
+    assert json.loads((GRAPHS / "build_3d.json").read_text())["params"]["out"].startswith("out/")
     assert cli("run", GRAPHS / "build_3d.json", "--set", f"model={grid_aam_folder}",
                "--set", "n_modes=3", "--set", "max_frames=120", "--set", "out=out/dense") == 0
+    assert f"dense.path = {tmp_path / 'out' / 'dense'}" in capsys.readouterr().out  # says where
     dense = DenseAAM.load(tmp_path / "out" / "dense")
     assert dense.n_shape == grid_aam.n_shape and dense.modes3d.shape == (3, 468, 3)
     assert dense.info["nrsfm"]["fallback"] is None
@@ -30,6 +33,8 @@ def test_preview_graph_offscreen_streaming(cli, tmp_path, grid_aam_folder, grid_
                "--set", "preview.height=240") == 0
     frames, _, _ = read_video(tmp_path / "out" / "p.mp4")
     assert frames.shape == (75, 240, 320, 3)
+    sound = read_audio(tmp_path / "out" / "p.mp4")   # the clip's sound is in the MP4 too
+    assert abs(sound.duration_s - 3.0) < 0.1 and np.abs(sound.mono()).max() > 0.05
     # a face in the middle of every frame, moving (the mouth speaks)
     centre = frames[:, 60:180, 100:220].astype(float)
     assert (centre.mean(axis=(1, 2, 3)) > 60).all()

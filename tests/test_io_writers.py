@@ -10,6 +10,7 @@ import pytest
 from facegraph.nodes.common import Waveform
 from facegraph.nodes.io import draw, media
 from facegraph.nodes.io.corpus import read_clip_landmarks, read_grid_corpus
+from facegraph.nodes.io import writers as W
 from facegraph.nodes.io.writers import (Mp4Writer, plot_track, read_track, write_mp4,
                                         write_png, write_track, write_track_csv)
 from facegraph.runtime import InputError
@@ -171,7 +172,17 @@ def test_plot_track(tmp_path, track):
         return int(np.sum((r > 230) & (g < 225) & (g > 180) & (b > 180)))
 
     p = plot_track(tmp_path / "plot.png", track, title="bbaf2n")
-    assert media.read_image(p).shape == (500, 800, 3)  # two panels: params and mouth opening
+    # three panels: the similarity, the other AAM parameters (no layout given), mouth opening
+    assert media.read_image(p).shape == (720, 800, 3)
+    # with the layout: similarity, shape, appearance and mouth panels
+    laid = plot_track(tmp_path / "laid.png", dict(track, n_shape=np.int64(5)))
+    assert media.read_image(laid).shape == (940, 800, 3)
+    assert W._param_panels(12, 5) == [
+        ("similarity", [(0, "a"), (1, "b"), (2, "tx"), (3, "ty")]),
+        ("shape", [(4, "p1"), (5, "p2"), (6, "p3"), (7, "p4"), (8, "p5")]),
+        ("appearance", [(9, "lambda1"), (10, "lambda2"), (11, "lambda3")])]
+    one = plot_track(tmp_path / "one.png", track, columns=[4, 5])   # chosen columns: one panel
+    assert media.read_image(one).shape == (500, 800, 3)
     ok = plot_track(tmp_path / "ok.png", dict(track, converged=np.ones(5, bool)))
     assert pinkish(p) > pinkish(ok) + 200  # the lost frame is shaded
     with pytest.raises(InputError, match="columns \\[40\\]"):

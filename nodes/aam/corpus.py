@@ -10,6 +10,7 @@ names to ClipTracks.
 from __future__ import annotations
 
 import time
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -23,8 +24,9 @@ from facegraph.runtime.paths import data_root as _data_root
 from .fit import track
 from .model import AAM, DEFAULTS, build_aam
 
-__all__ = ["labelled_frames", "build_from_corpus", "track_clip", "track_corpus", "bootstrap",
-           "sample_model", "save_tracks", "load_tracks", "TRACKS_KIND"]
+__all__ = ["labelled_frames", "build_from_corpus", "track_clip", "track_corpus",
+           "track_corpus_parallel", "bootstrap", "sample_model", "save_tracks", "load_tracks",
+           "TRACKS_KIND"]
 
 TRACKS_KIND = "corpus_tracks"
 TRACKS_VERSION = 2  # 2: the runtime's model layer (one arrays.npz)
@@ -134,6 +136,51 @@ def track_corpus(aam, corpus, clips=None, progress=None, fitter=None):
         if progress is not None:
             progress(i + 1, len(chosen), clip.name)
     return out
+
+
+def _track_part(model_dir, root, names, out_dir):
+    """Worker task of :func:`track_corpus_parallel`: track ``names`` of the GRID folder
+    ``root`` with the model in ``model_dir``, write them to ``out_dir``."""
+    from facegraph.nodes.io.corpus import read_grid_corpus
+    aam = AAM.load(model_dir)
+    save_tracks(track_corpus(aam, read_grid_corpus(root, clips=names), names), out_dir)
+    return out_dir
+
+
+def track_corpus_parallel(aam, root, names, work_dir, *, progress=None, per_task=10):
+    """:func:`track_corpus` over the clips ``names`` of the GRID folder ``root``, spread over
+    the machine's cores (:func:`facegraph.runtime.parallel.process_map`): the model goes to the
+    workers as a model folder and their tracks come back as track folders under ``work_dir``.
+    The same numbers as :func:`track_corpus` (each clip is tracked on its own) up to float32
+    rounding (the workers' single BLAS thread sums in another order).
+
+    Returns
+    -------
+    (dict {clip name: ClipTrack}, list of str)
+        The tracks, and the warnings the workers raised (damaged frames), for the caller to
+        summarise once.
+    """
+    from facegraph.runtime.parallel import process_map
+    work = Path(work_dir)
+    aam.save(work / "model")
+    parts = [list(names[i:i + per_task]) for i in range(0, len(names), per_task)]
+    tasks = [(str(work / "model"), str(root), part, str(work / f"part{i:03d}"))
+             for i, part in enumerate(parts)]
+    tell = None if progress is None else (
+        lambda done, total: progress(sum(len(p) for p in parts[:done]), len(names), "tracking"))
+    dirs, messages = process_map(_track_part, tasks, progress=tell)
+    tracks = {}
+    for d in dirs:
+        tracks.update(load_tracks(d))
+    return {n: tracks[n] for n in names}, messages
+
+
+def summarise_warnings(messages, what):
+    """One line for many repeated warnings (``what``: what they were about), or ``None``."""
+    if not messages:
+        return None
+    shown = "; ".join(dict.fromkeys(messages))
+    return f"{what}: {len(messages)} warning(s): {shown}"
 
 
 class _TrackedFrames:
@@ -259,12 +306,19 @@ def _build_sample(root, n_train, bootstrap_model, progress, options):
     train, _ = split_clips(corpus.names())
     train = train[:n_train] if n_train else train
     t0 = time.perf_counter()
-    aam = build_from_corpus(corpus, train, **options)
+    aam = build_from_corpus(corpus, train, progress=report, **options)
     t_build = time.perf_counter() - t0
     if bootstrap_model:
         tr = track_corpus(aam, corpus, train, progress=lambda i, n, c: report(i, n, "bootstrap"))
         aam = bootstrap(aam, corpus, tr, train)
-    tracks = track_corpus(aam, corpus, progress=lambda i, n, c: report(i, n, "tracking"))
+    # the tracks of all clips, over every core; damaged-frame warnings summarised once
+    import tempfile
+    with tempfile.TemporaryDirectory(prefix="facegraph-tracking-") as work:
+        tracks, messages = track_corpus_parallel(aam, root, corpus.names(), work,
+                                                 progress=report)
+    note = summarise_warnings(messages, f"tracking the {len(tracks)} clips of {root.name}")
+    if note:
+        warnings.warn(note, stacklevel=2)
     conv = np.concatenate([t["converged"] for t in tracks.values()])
     aam.manifest["sample"] = {"data": str(root), "build_s": round(t_build, 2),
                               "total_s": round(time.perf_counter() - t0, 2),

@@ -161,12 +161,14 @@ class DenseModel(Node):
     in the AAM's reference frame. With ``path``, also written as a model folder."""
 
     type_name = "aam.dense_model"
-    version = "1"
+    version = "2"
     inputs = {
         "model": value("AAMModel", "the AAM"),
         "basis": value("Json", "aam.nrsfm's basis"),
     }
-    outputs = {"dense": value("Json", "DenseAAM.to_dict()")}
+    outputs = {"dense": value("Json", "DenseAAM.to_dict()"),
+               "path": value("File", "the model folder written (None without path)",
+                             optional=True)}
     params = {
         **node_params(RBFMeshFitter, width="RBF kernel width, relative to the face size",
                       reg="RBF regularisation (kernel diagonal is 1)"),
@@ -185,9 +187,11 @@ class DenseModel(Node):
         mesh = load_face_mesh(self.ctx.data_root or None, n_landmarks=aam.n_points)
         dense = DenseAAM.build(aam, basis, shape_params=p, coefs=c, mesh=mesh,
                                width=self.p["width"], reg=self.p["reg"])
+        path = None
         if self.p["path"]:
-            dense.save(self.p["path"])
-        return {"dense": dense.to_dict()}
+            path = str(self.p["path"])
+            dense.save(path)
+        return {"dense": dense.to_dict(), "path": path}
 
 
 class LoadDense(Node):

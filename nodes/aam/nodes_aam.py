@@ -154,7 +154,7 @@ class Sample(Node):
 
     def finish(self):
         aam, tracks = sample_model(self.ctx.data_root or None, self.ctx.cache_root or None,
-                                     n_train=self.p["n_train"])
+                                   n_train=self.p["n_train"], progress=self.ctx.progress)
         return {"aam": aam, "tracks": tracks}
 
 

@@ -158,7 +158,7 @@ class PlotTrack(_TrackSink):
     outputs = {"path": value("File", "the PNG written")}
     params = {
         "path": Param("outpath", doc="PNG file to write"),
-        "columns": Param(list, None, doc="parameter columns to draw (default: the first 8)"),
+        "columns": Param(list, None, doc="parameter columns to draw in one panel (default: similarity, shape and appearance panels)"),
         "title": Param(str, None, doc="plot title"),
     }
 

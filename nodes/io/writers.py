@@ -460,6 +460,9 @@ def write_pngs(folder, frames, start=0, pattern="{:06d}.png"):
 MOUTH_INNER = (62, 66)  # iBUG 68, 0-based: middle of the inner upper and lower lip
 
 
+SIMILARITY_NAMES = ("a", "b", "tx", "ty")  # AAMParams' first four: scale*cos, scale*sin, shift
+
+
 def plot_track(path, track, columns=None, title=None):
     """Plot a track over time as a PNG (atomic): parameters, mouth opening, convergence.
 
@@ -467,14 +470,19 @@ def plot_track(path, track, columns=None, title=None):
     ----------
     path : str or Path
     track : dict
-        As :func:`check_track` describes.
+        As :func:`check_track` describes; AAMParams columns are the similarity (4), then
+        ``n_shape`` shape parameters, then appearance (``n_shape`` from the track's layout
+        keys, as :func:`write_track` stores them).
     columns : list of int or None
-        Parameter columns to draw (default: the first 8).
+        Parameter columns to draw in one panel (default: the AAM layout's panels).
     title : str or None
 
-    Panels: the chosen ``params`` columns against time (s); for 68-point landmarks, the inner
-    mouth opening (pixels, points 62-66); frames not converged shaded red in every panel.
-    Uses matplotlib's object API (no pyplot state), so it is safe in worker threads.
+    Panels, against time (s): by default the similarity transform (a, b, tx, ty) in its own
+    panel, then the first 6 shape parameters p1.., then the first 4 appearance parameters
+    lambda1.. (without a layout, every column after the similarity in one panel); with
+    ``columns``, those columns; for 68-point landmarks, the inner mouth opening (pixels, points
+    62-66); frames not converged shaded red in every panel. Uses matplotlib's object API (no
+    pyplot state), so it is safe in worker threads.
     """
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
@@ -482,12 +490,15 @@ def plot_track(path, track, columns=None, title=None):
     t = track["timestamps_us"] / 1e6
     panels = []
     if "params" in track and track["params"].shape[1]:
-        cols = list(range(min(8, track["params"].shape[1]))) if columns is None else list(columns)
-        bad = [c for c in cols if not 0 <= c < track["params"].shape[1]]
-        if bad:
-            raise InputError(f"{path}: columns {bad} are not in the track's "
-                             f"{track['params'].shape[1]} parameters")
-        panels.append(("params", cols))
+        n = track["params"].shape[1]
+        if columns is not None:
+            cols = list(columns)
+            bad = [c for c in cols if not 0 <= c < n]
+            if bad:
+                raise InputError(f"{path}: columns {bad} are not in the track's {n} parameters")
+            panels.append(("parameter", [(c, f"col {c}") for c in cols]))
+        else:
+            panels += _param_panels(n, track.get("n_shape"))
     if "landmarks" in track and track["landmarks"].shape[1] == 68:
         panels.append(("mouth", None))
     if not panels:
@@ -496,10 +507,10 @@ def plot_track(path, track, columns=None, title=None):
     FigureCanvasAgg(fig)
     axes = fig.subplots(len(panels), 1, sharex=True, squeeze=False)[:, 0]
     for ax, (kind, cols) in zip(axes, panels):
-        if kind == "params":
-            for c in cols:
-                ax.plot(t, track["params"][:, c], lw=1, label=f"p{c}")
-            ax.set_ylabel("parameter")
+        if kind != "mouth":
+            for c, name in cols:
+                ax.plot(t, track["params"][:, c], lw=1, label=name)
+            ax.set_ylabel(kind)
             ax.legend(loc="upper right", fontsize=7, ncol=min(len(cols), 8))
         else:
             lm = track["landmarks"]
@@ -523,3 +534,21 @@ def plot_track(path, track, columns=None, title=None):
         _unlink(tmp)
         raise
     return Path(path)
+
+
+def _param_panels(n, n_shape=None):
+    """The default panels of AAMParams with ``n`` columns: ``[(label, [(column, name)])]``."""
+    if n <= 4:
+        return [("similarity", [(c, SIMILARITY_NAMES[c]) for c in range(n)])]
+    panels = [("similarity", [(c, SIMILARITY_NAMES[c]) for c in range(4)])]
+    n_shape = None if n_shape is None else int(np.asarray(n_shape).reshape(-1)[0])
+    if n_shape is None or not 0 <= n_shape <= n - 4:
+        panels.append(("AAM parameters", [(c, f"col {c}") for c in range(4, min(n, 14))]))
+        return panels
+    if n_shape:
+        panels.append(("shape", [(4 + i, f"p{i + 1}") for i in range(min(6, n_shape))]))
+    n_app = n - 4 - n_shape
+    if n_app:
+        panels.append(("appearance", [(4 + n_shape + i, f"lambda{i + 1}")
+                                      for i in range(min(4, n_app))]))
+    return panels

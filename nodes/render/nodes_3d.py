@@ -132,11 +132,14 @@ class Preview(_Mesh3DBase):
     """An interactive 3D preview of an AAMParams stream (rotate with the mouse; space or the
     button plays/pauses; sliders for the leading shape and appearance parameters; a frame
     scrubber), following the stream as it runs. Needs a display; with ``offscreen: true`` the
-    frames are written to the MP4 file ``out`` instead (the same rendering)."""
+    frames are written to the MP4 file ``out`` instead (the same rendering), with the
+    ``audio`` input's sound when it is connected."""
 
     type_name = "render.preview"
     version = "1"
-    inputs = dict(Mesh3D.inputs)
+    inputs = {**Mesh3D.inputs,
+              "audio": value("Audio", "sound for the offscreen MP4 (stream time 0 = sound "
+                             "time 0)", optional=True)}
     outputs = {"path": value("File", "the MP4 written when offscreen (else null)",
                              optional=True)}
     params = {
@@ -155,6 +158,7 @@ class Preview(_Mesh3DBase):
         self._start(values)
         self.window = None
         self.writer = None
+        self.audio = values.get("audio")
         if not self.p["offscreen"]:
             from .preview import PreviewWindow, check_display
 
@@ -179,7 +183,8 @@ class Preview(_Mesh3DBase):
 
         if self.writer is None:
             fps = self.p["fps"] or c.meta.get("fps") or 25.0
-            self.writer = Mp4Writer(Path(self.p["out"]).expanduser(), float(fps))
+            self.writer = Mp4Writer(Path(self.p["out"]).expanduser(), float(fps), self.audio,
+                                    t0_us=0 if self.audio is not None else None)
         self.writer.write(self._frames(c), c.t_us)
         return {}
 

@@ -19,6 +19,7 @@ but they need nothing but the audio.
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import re
@@ -306,7 +307,7 @@ def recognised_track(segments, n_frames):
 
 
 def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progress=None,
-                 min_score=0.05):
+                 min_score=0.05, workers=None):
     """Forced-align GRID clips to their ``.align`` transcripts.
 
     Parameters
@@ -323,6 +324,10 @@ def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progre
         ``progress(done, total)``.
     min_score : float
         Clips scoring lower are listed in ``failed`` instead of ``clips``.
+    workers : int, optional
+        Processes to spread the clips over (default: the cores available,
+        :func:`facegraph.runtime.parallel.process_map`); the result does not depend on it
+        (each clip is decoded on its own, ``cmn="batch"``).
 
     Returns
     -------
@@ -331,21 +336,53 @@ def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progre
         word], ...]}, "scores": {clip: score}, "failed": [clip, ...],
         "phone_set": "arpabet-nostress"}``.
     """
-    from facegraph.nodes.io.media import read_audio
     if corpus is not None:
-        items = [(c.name, Path(c.video), Path(c.align) if c.align else None)
+        items = [(c.name, str(c.video), str(c.align) if c.align else None)
                  for c in corpus.clips if clips is None or c.name in set(clips)]
     else:
         if root is None:
             raise InputError("text.align_corpus: give a corpus folder or a Corpus value")
         root = Path(root)
         names = grid_clips(root) if clips is None else list(clips)
-        items = [(n, root / "video" / f"{n}.mpg", root / "align" / f"{n}.align") for n in names]
+        items = [(n, str(root / "video" / f"{n}.mpg"), str(root / "align" / f"{n}.align"))
+                 for n in names]
+    from facegraph.runtime.parallel import cpu_workers, process_map
+    workers = cpu_workers() if workers is None else max(1, int(workers))
+    per_task = 10
+    parts = [items[i:i + per_task] for i in range(0, len(items), per_task)]
+    if workers <= 1 or len(parts) <= 1:
+        return _align_items(items, confidence, min_score, progress)
+    import tempfile
+    with tempfile.TemporaryDirectory(prefix="facegraph-align-") as tmp:
+        tasks = [(part, confidence, min_score, str(Path(tmp) / f"part{i:03d}.json"))
+                 for i, part in enumerate(parts)]
+        tell = None if progress is None else (
+            lambda done, total: progress(sum(len(p) for p in parts[:done]), len(items)))
+        paths, _ = process_map(_align_part, tasks, workers=workers, progress=tell)
+        pieces = [json.loads(Path(p).read_text()) for p in paths]
+    out = {"clips": {}, "grid_words": {}, "scores": {}, "failed": [],
+           "phone_set": "arpabet-nostress"}
+    for piece in pieces:   # in clip order
+        for key in ("clips", "grid_words", "scores"):
+            out[key].update(piece[key])
+        out["failed"].extend(piece["failed"])
+    return out
+
+
+def _align_part(items, confidence, min_score, out_path):
+    """Worker task of :func:`align_corpus`: align ``items``, write the result as JSON."""
+    Path(out_path).write_text(json.dumps(_align_items(items, confidence, min_score)))
+    return out_path
+
+
+def _align_items(items, confidence, min_score, progress=None):
+    """Align ``(name, video path, align path or None)`` items one after another."""
+    from facegraph.nodes.io.media import read_audio
     aligner = Aligner(confidence=confidence)
     out = {"clips": {}, "grid_words": {}, "scores": {}, "failed": [],
            "phone_set": "arpabet-nostress"}
     for i, (name, video, align_path) in enumerate(items):
-        if align_path is None or not align_path.exists():
+        if align_path is None or not Path(align_path).exists():
             out["failed"].append(name)
             continue
         rows = read_grid_align(align_path)
