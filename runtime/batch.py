@@ -181,8 +181,10 @@ class BatchScheduler:
                 state[nid] = "cached"
                 continue
             state[nid] = "run"
+            used = spec.cls.inputs_used(spec.params)
             for port, (src, sport) in spec.inputs.items():
-                need[src].add(sport)
+                if port in used:
+                    need[src].add(sport)
         return state, need
 
     def run(self, graph, targets=None, keep_streams=False, values_only=()) -> RunResult:
@@ -223,7 +225,10 @@ class BatchScheduler:
         def execute(nid):
             spec = graph.nodes[nid]
             inputs = {}
+            used = spec.cls.inputs_used(spec.params)
             for port, (src, sport) in spec.inputs.items():
+                if port not in used:
+                    continue
                 if spec.cls.inputs[port].kind == "value":
                     inputs[port] = value_of(src, sport)
                 else:

@@ -351,6 +351,14 @@ class Node:
 
     # --- introspection used by the registry, validation, schema and docs ------------------
     @classmethod
+    def inputs_used(cls, params):
+        """The input ports this node reads with these (resolved) parameters; default: all.
+        The schedulers compute nothing only an unread input would need, so a node that picks
+        one of two inputs by a parameter (``speech.map_voice``'s ``map``) does not cost the
+        other's training."""
+        return set(cls.inputs)
+
+    @classmethod
     def stream_inputs(cls):
         return [n for n, p in cls.inputs.items() if p.kind == "stream"]
 

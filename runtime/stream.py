@@ -163,8 +163,9 @@ class StreamScheduler:
         self._abort.clear()
         value_phase, live = self.partition(graph)
         targets = [n for n in value_phase
-                   if graph.nx.out_degree(n) == 0 or any(c not in value_phase
-                                                         for c, _, _ in graph.consumers(n))]
+                   if graph.nx.out_degree(n) == 0 or any(
+                       c not in value_phase and port in graph.nodes[c].cls.inputs_used(
+                           graph.nodes[c].params) for c, port, _ in graph.consumers(n))]
         # a node in both phases runs live for its streams; its values come from the batch phase
         targets = [n for n in targets if n not in live or any(
             p.kind == "value" for p in graph.nodes[n].cls.outputs.values())]
@@ -251,8 +252,9 @@ class StreamScheduler:
 
     def _values_for(self, n):
         spec, out = self._graph.nodes[n], {}
+        used = spec.cls.inputs_used(spec.params)
         for port, (src, sport) in spec.inputs.items():
-            if spec.cls.inputs[port].kind == "value":
+            if spec.cls.inputs[port].kind == "value" and port in used:
                 key = (src, sport)
                 if key not in self._result.values:
                     self._result.values[key] = self.batch.cache.load(

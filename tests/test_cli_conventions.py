@@ -114,3 +114,19 @@ def test_every_run_prints_its_output_paths(cli, tmp_path):
     assert rc == 0, out
     assert f"w.path = {tmp_path / 'out' / 'a.json'}" in out and "b.json" in out
     assert json.loads((tmp_path / "out" / "b.json").read_text()) == "hello"
+
+
+@pytest.mark.parametrize("chosen, other", [("network", "linear"), ("linear", "network")])
+def test_voice_to_face_trains_only_the_map_it_uses(chosen, other, tmp_path):
+    """speech.map_voice reads only the chosen map's input (Node.inputs_used), so the batch plan
+    skips the other map's training."""
+    from facegraph.runtime import load_environment
+    from facegraph.runtime.batch import BatchScheduler
+    from facegraph.runtime.cache import signatures
+    env = load_environment()
+    g = build_graph(load_graph_doc(ROOT / "graphs" / "voice_to_face.json",
+                                   sets=[f"map={chosen}"]), env)
+    sched = BatchScheduler(env, use_cache=False, cache_dir=tmp_path)
+    state, _ = sched.plan(g, signatures(g), g.sinks())
+    assert state[chosen] == "run" and state[other] == "skip"
+    assert state["sample"] == "run" and state["map"] == "run"

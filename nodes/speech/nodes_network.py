@@ -215,6 +215,12 @@ class MapVoice(VoiceMapNode):
     }
     context = (DEFAULT_CONTEXT, DEFAULT_CONTEXT)
 
+    @classmethod
+    def inputs_used(cls, params):
+        """Only the chosen map's input: the other map is not trained for nothing."""
+        other = "linear" if params.get("map", "network") == "network" else "network"
+        return set(cls.inputs) - {other}
+
     def __init__(self, params=None, ctx=None):
         super().__init__(params, ctx)
         c = self.context[0]
