@@ -303,6 +303,24 @@ class RBFMeshFitter:
         return np.einsum("vl,...ld->...vd", self.interp_, displacement)
 
 
+def _p_to_c_map(S, modes3, shape_params=None, coefs=None):
+    """The affine map (n_shape + 1, K) from AAM shape parameters to 3D coefficients, and how it
+    was found: least squares on the training frames' ``(shape_params, coefs)`` when given,
+    else the projection of the 2D shape modes ``S`` (n_shape, n, 2) on the 2D images of the 3D
+    modes ``modes3`` (K, n, 3)."""
+    K = len(modes3)
+    if K == 0:
+        return np.zeros((len(S) + 1, 0)), "no 3D modes"
+    if shape_params is not None and coefs is not None and len(shape_params) > len(S) + 1:
+        P = np.column_stack([np.asarray(shape_params, float), np.ones(len(shape_params))])
+        return (np.linalg.lstsq(P, np.asarray(coefs, float), rcond=None)[0],
+                f"least squares over {len(P)} training frames")
+    M2 = modes3[:, :, :2].reshape(K, -1)              # 2D image of each 3D mode
+    Sf = S.reshape(len(S), -1)
+    return (np.vstack([(Sf @ M2.T) @ np.linalg.pinv(M2 @ M2.T), np.zeros((1, K))]),
+            "projection of the 2D modes on the 3D modes' images")
+
+
 # --------------------------------------------------------------------------------------------
 # The dense 2D+3D AAM
 # --------------------------------------------------------------------------------------------
@@ -372,9 +390,9 @@ class DenseAAM(ModelFolder):
         ----------
         aam : facegraph.nodes.aam.AAM
             Uses ``shape_mean``, ``shape_modes``, ``ref_size``, ``n_points``.
-        basis : NRSfM or dict
-            A fitted :class:`facegraph.nodes.aam.nrsfm.NRSfM` (or its ``to_dict()``): ``mean_``
-            (n_points, 3), ``modes_`` (K, n_points, 3).
+        basis : NRSfM
+            A fitted :class:`facegraph.nodes.aam.nrsfm.NRSfM` (``NRSfM.from_dict`` reads its
+            ``to_dict()``): ``mean_`` (n_points, 3), ``modes_`` (K, n_points, 3).
         shape_params : np.ndarray [shape=(T, n_shape)] or None
             The AAM shape parameters of the frames NRSfM was fitted on, with ``coefs``
             (T, K) their 3D coefficients: used to fit the p -> c map. Without them, the map
@@ -384,10 +402,6 @@ class DenseAAM(ModelFolder):
         width, reg : float
             RBF kernel width and regularisation (:class:`RBFMeshFitter`).
         """
-        from .nrsfm import NRSfM  # local: nrsfm imports this module
-
-        if isinstance(basis, dict):
-            basis = NRSfM.from_dict(basis)
         n = int(aam.n_points)
         mesh = mesh or load_face_mesh(data_root, n_landmarks=n)
         check_landmark_map(mesh, n, where="dense model")
@@ -428,20 +442,7 @@ class DenseAAM(ModelFolder):
         modes3d = np.stack([sm * fitter.displace(m @ Rm / sm) @ Rm.T for m in modes3]) \
             if len(modes3) else np.zeros((0, mesh.n_vertices, 3))
 
-        # p -> c: least squares on the training frames when given, else by projection.
-        K = len(modes3)
-        if K == 0:
-            p_to_c = np.zeros((len(S) + 1, 0))
-            how = "no 3D modes"
-        elif shape_params is not None and coefs is not None and len(shape_params) > len(S) + 1:
-            P = np.column_stack([np.asarray(shape_params, float), np.ones(len(shape_params))])
-            p_to_c = np.linalg.lstsq(P, np.asarray(coefs, float), rcond=None)[0]
-            how = f"least squares over {len(P)} training frames"
-        else:
-            M2 = modes3[:, :, :2].reshape(K, -1)              # 2D image of each 3D mode
-            Sf = S.reshape(len(S), -1)
-            p_to_c = np.vstack([(Sf @ M2.T) @ np.linalg.pinv(M2 @ M2.T), np.zeros((1, K))])
-            how = "projection of the 2D modes on the 3D modes' images"
+        p_to_c, how = _p_to_c_map(S, modes3, shape_params, coefs)
         info = {"rbf_width": width, "rbf_reg": reg, "rbf_condition": fitter.condition_,
                 "p_to_c": how, "n_points": n, "mesh": mesh.source,
                 "nrsfm": dict(getattr(basis, "info_", {}) or {})}

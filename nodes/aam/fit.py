@@ -233,17 +233,8 @@ class Fitter:
             warm = False
         L = check_shapes(init, "init", self.aam.n_points)[0]
         levels = self.levels[-self.warm_levels:] if warm else self.levels
-        off = np.zeros(2)
-        image = frame
-        if warm:  # a warm start stays near its start: work on a crop around it
-            H, W = frame.shape[:2]
-            lo, hi = L.min(0), L.max(0)
-            pad = 0.5 * (hi - lo).max() + 8
-            x0, y0 = (int(max(np.floor(v - pad), 0)) for v in lo)
-            x1, y1 = int(min(np.ceil(hi[0] + pad), W)), int(min(np.ceil(hi[1] + pad), H))
-            if x1 - x0 > 16 and y1 - y0 > 16:
-                image = frame[y0:y1, x0:x1]
-                off = np.array([x0, y0], dtype=np.float64)
+        # a warm start stays near its start: work on a crop around it
+        image, off = _crop_around(frame, L) if warm else (frame, np.zeros(2))
         L, sim, p = self._constrain(L - off)
         pyr = grey_pyramid(image, max(lv.level.pyramid for lv in levels))
         total = 0
@@ -311,6 +302,20 @@ def _per_level(v, n, name):
     if len(v) != n:
         raise InputError(f"{name}: {len(v)} entries for {n} fitting levels")
     return v
+
+
+def _crop_around(frame, L):
+    """``(crop, offset)``: the part of ``frame`` around landmarks ``L`` (n, 2) with half the
+    face's size (+ 8 px) on every side, and its top-left corner x, y; the whole frame and
+    (0, 0) when the crop would be tiny."""
+    H, W = frame.shape[:2]
+    lo, hi = L.min(0), L.max(0)
+    pad = 0.5 * (hi - lo).max() + 8
+    x0, y0 = (int(max(np.floor(v - pad), 0)) for v in lo)
+    x1, y1 = int(min(np.ceil(hi[0] + pad), W)), int(min(np.ceil(hi[1] + pad), H))
+    if x1 - x0 > 16 and y1 - y0 > 16:
+        return frame[y0:y1, x0:x1], np.array([x0, y0], dtype=np.float64)
+    return frame, np.zeros(2)
 
 
 class Tracker:

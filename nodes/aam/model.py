@@ -379,77 +379,17 @@ def build_aam(landmarks, frames, *, progress=None, **options):
     -------
     AAM
     """
-    unknown = set(options) - set(DEFAULTS)
-    if unknown:
-        raise InputError(f"build_aam: unknown option(s) {sorted(unknown)}; known: {sorted(DEFAULTS)}")
-    opt = {**DEFAULTS, **options}
-    for name in ("shape_variance", "app_variance"):
-        if not 0 < float(opt[name]) <= 1:
-            raise InputError(f"build_aam: {name} must lie in (0, 1], got {opt[name]}")
-    scales = sorted(float(s) for s in opt["scales"])
-    if not scales or scales[0] <= 0 or scales[-1] > 1:
-        raise InputError(f"build_aam: scales must lie in (0, 1], got {opt['scales']}")
-    L = check_shapes(landmarks, "landmarks")
+    opt, L, frames = _check_build_inputs(landmarks, frames, options)
     N, n = L.shape[:2]
-    if N < 3:
-        raise InputError(f"build_aam: need at least 3 labelled frames, got {N}")
-    frames = _check_frames(frames, N)
     H, W = np.asarray(frames[0]).shape[:2]
-    slack = 0.1 * max(H, W)
-    outside = ((L[..., 0] < -slack) | (L[..., 0] > W + slack) | (L[..., 1] < -slack)
-               | (L[..., 1] > H + slack)).any(1)
-    if outside.any():
-        raise InputError(f"landmarks[{int(np.flatnonzero(outside)[0])}]: points lie outside the "
-                         f"{W}x{H} frame")
-    margin = int(opt["margin"])
     report = progress or (lambda *a: None)
-
-    # Shape: Procrustes, reference frame at the average face size, similarity-free PCA.
-    _, mean, gpa_sims = generalized_procrustes(L)
-    size_scale = float(np.mean(1.0 / np.hypot(gpa_sims[:, 0], gpa_sims[:, 1])))
-    s0_raw = mean * size_scale
-    s0_raw -= s0_raw.min(0)
-    s0 = s0_raw + margin
-    ref_size = (int(np.ceil(s0[:, 1].max())) + margin + 1, int(np.ceil(s0[:, 0].max())) + margin + 1)
-    sims = fit_similarity(s0, L)
-    ref_shapes = apply_similarity(invert_similarity(sims), L).reshape(N, -1)
-    Q = similarity_basis(s0)
-    D = ref_shapes - s0.ravel()
-    D -= (D @ Q.T) @ Q  # what a similarity explains is the global transform's job
-    _, modes, ev, _ = pca(D, variance=opt["shape_variance"],
-                          max_modes=opt["max_shape"], dtype=np.float64)
-    modes -= (modes @ Q.T) @ Q
-    qm, _ = np.linalg.qr(modes.T)
-    modes = np.sign(np.sum(qm.T * modes, axis=1, keepdims=True)) * qm.T
-    shape_sd = np.sqrt(np.maximum(ev, 0))
+    s0_raw, s0, ref_size, sims, modes, shape_sd = _shape_model(L, opt)
     triangles = delaunay(s0)
     ref = ReferenceFrame(s0, triangles, ref_size)
     report(1, 4, "shape model")
-
-    # Appearance (colour, at the reference frame) and grey models per fitting level.
+    levels = _fitting_levels(s0_raw, triangles, opt)
     subset = _even_subset(N, int(opt["max_app_frames"]))
-    levels = []
-    for s in scales:
-        pts = s0_raw * s + margin
-        size = (int(np.ceil(pts[:, 1].max())) + margin + 1, int(np.ceil(pts[:, 0].max())) + margin + 1)
-        dilate = int(round(opt["fit_margin"] * s)) if opt["fit_margin"] else 0
-        dilate = max(dilate, 1) if opt["fit_margin"] else 0
-        levels.append({"scale": s, "pyramid": _pyramid_level(s), "size": list(size),
-                       "dilate": dilate, "ref": ReferenceFrame(pts, triangles, size, dilate)})
-    n_pyr = max(lv["pyramid"] for lv in levels)
-    colour = np.empty((len(subset), ref.n_pixels * 3), np.float32)
-    grey = [np.empty((len(subset), lv["ref"].n_pixels), np.float32) for lv in levels]
-    for j, i in enumerate(subset):
-        frame = np.asarray(frames[i])
-        if frame.shape[:2] != (H, W) or frame.dtype != np.uint8:
-            raise InputError(f"frames[{i}]: expected ({H}, {W}, 3) uint8 like frames[0], "
-                             f"got {frame.shape} {frame.dtype}")
-        colour[j] = ref.sample(frame, L[i]).ravel()
-        pyr = grey_pyramid(frame, n_pyr)
-        for k, lv in enumerate(levels):
-            grey[k][j] = lv["ref"].sample(pyr[lv["pyramid"]], L[i], 0.5 ** lv["pyramid"])
-        if j % 100 == 0:
-            report(1 + j / len(subset), 4, "sampling appearance")
+    colour, grey = _sample_appearance(frames, L, subset, ref, levels, report)
     app_mean, app_modes, app_ev, _ = pca(colour, variance=opt["app_variance"],
                                          max_modes=opt["max_app"])
     del colour
@@ -461,17 +401,7 @@ def build_aam(landmarks, frames, *, progress=None, **options):
         "app_mean": app_mean.reshape(-1, 3), "app_modes": app_modes,
         "app_sd": np.sqrt(np.maximum(app_ev, 0)),
     }
-    residual = None
-    for k, lv in enumerate(levels):
-        m, md, _, _ = pca(grey[k], variance=opt["app_variance"], max_modes=opt["max_app_fit"])
-        arrays[f"level{k}_points"] = lv["ref"].points
-        arrays[f"level{k}_app_mean"] = m
-        arrays[f"level{k}_app_modes"] = md
-        if k == len(levels) - 1:  # training residual after project-out, for the lost test
-            e = grey[k] - m
-            e -= (e @ md.T) @ md
-            residual = np.sqrt((e ** 2).mean(1))
-    arrays["train_residual"] = np.percentile(residual, [50, 90, 99, 100])
+    arrays.update(_level_models(grey, levels, opt))
     arrays["detector_calibration"] = _calibrate_detector(frames, L, s0, _even_subset(N, 100))
     manifest = {
         "built_by": "facegraph.nodes.aam.build_aam",
@@ -491,6 +421,110 @@ def build_aam(landmarks, frames, *, progress=None, **options):
     }
     report(4, 4, "done")
     return AAM(arrays, manifest)
+
+
+def _check_build_inputs(landmarks, frames, options):
+    """``(options with defaults, landmarks (N, n, 2), frames)`` checked for :func:`build_aam`."""
+    unknown = set(options) - set(DEFAULTS)
+    if unknown:
+        raise InputError(f"build_aam: unknown option(s) {sorted(unknown)}; known: {sorted(DEFAULTS)}")
+    opt = {**DEFAULTS, **options}
+    for name in ("shape_variance", "app_variance"):
+        if not 0 < float(opt[name]) <= 1:
+            raise InputError(f"build_aam: {name} must lie in (0, 1], got {opt[name]}")
+    scales = sorted(float(s) for s in opt["scales"])
+    if not scales or scales[0] <= 0 or scales[-1] > 1:
+        raise InputError(f"build_aam: scales must lie in (0, 1], got {opt['scales']}")
+    L = check_shapes(landmarks, "landmarks")
+    N = len(L)
+    if N < 3:
+        raise InputError(f"build_aam: need at least 3 labelled frames, got {N}")
+    frames = _check_frames(frames, N)
+    H, W = np.asarray(frames[0]).shape[:2]
+    slack = 0.1 * max(H, W)
+    outside = ((L[..., 0] < -slack) | (L[..., 0] > W + slack) | (L[..., 1] < -slack)
+               | (L[..., 1] > H + slack)).any(1)
+    if outside.any():
+        raise InputError(f"landmarks[{int(np.flatnonzero(outside)[0])}]: points lie outside the "
+                         f"{W}x{H} frame")
+    return opt, L, frames
+
+
+def _shape_model(L, opt):
+    """Procrustes, the reference frame at the average face size, similarity-free PCA.
+
+    Returns ``(s0_raw, s0, ref_size, sims, modes, shape_sd)``: the mean shape at the origin
+    and with the margin, the reference frame's (h, w), each shape's similarity (N, 4) from the
+    reference frame, the orthonormal shape modes (k, 2n) and their standard deviations.
+    """
+    N, margin = len(L), int(opt["margin"])
+    _, mean, gpa_sims = generalized_procrustes(L)
+    size_scale = float(np.mean(1.0 / np.hypot(gpa_sims[:, 0], gpa_sims[:, 1])))
+    s0_raw = mean * size_scale
+    s0_raw -= s0_raw.min(0)
+    s0 = s0_raw + margin
+    ref_size = (int(np.ceil(s0[:, 1].max())) + margin + 1, int(np.ceil(s0[:, 0].max())) + margin + 1)
+    sims = fit_similarity(s0, L)
+    ref_shapes = apply_similarity(invert_similarity(sims), L).reshape(N, -1)
+    Q = similarity_basis(s0)
+    D = ref_shapes - s0.ravel()
+    D -= (D @ Q.T) @ Q  # what a similarity explains is the global transform's job
+    _, modes, ev, _ = pca(D, variance=opt["shape_variance"],
+                          max_modes=opt["max_shape"], dtype=np.float64)
+    modes -= (modes @ Q.T) @ Q
+    qm, _ = np.linalg.qr(modes.T)
+    modes = np.sign(np.sum(qm.T * modes, axis=1, keepdims=True)) * qm.T
+    return s0_raw, s0, ref_size, sims, modes, np.sqrt(np.maximum(ev, 0))
+
+
+def _fitting_levels(s0_raw, triangles, opt):
+    """One dict per fitting scale (coarse first): scale, pyramid level, size, dilation and its
+    :class:`ReferenceFrame`."""
+    margin, levels = int(opt["margin"]), []
+    for s in sorted(float(s) for s in opt["scales"]):
+        pts = s0_raw * s + margin
+        size = (int(np.ceil(pts[:, 1].max())) + margin + 1, int(np.ceil(pts[:, 0].max())) + margin + 1)
+        dilate = int(round(opt["fit_margin"] * s)) if opt["fit_margin"] else 0
+        dilate = max(dilate, 1) if opt["fit_margin"] else 0
+        levels.append({"scale": s, "pyramid": _pyramid_level(s), "size": list(size),
+                       "dilate": dilate, "ref": ReferenceFrame(pts, triangles, size, dilate)})
+    return levels
+
+
+def _sample_appearance(frames, L, subset, ref, levels, report):
+    """The colour samples (len(subset), 3 n_pixels) at the reference frame and the grey samples
+    of every fitting level, of the frames ``subset``."""
+    H, W = np.asarray(frames[0]).shape[:2]
+    n_pyr = max(lv["pyramid"] for lv in levels)
+    colour = np.empty((len(subset), ref.n_pixels * 3), np.float32)
+    grey = [np.empty((len(subset), lv["ref"].n_pixels), np.float32) for lv in levels]
+    for j, i in enumerate(subset):
+        frame = np.asarray(frames[i])
+        if frame.shape[:2] != (H, W) or frame.dtype != np.uint8:
+            raise InputError(f"frames[{i}]: expected ({H}, {W}, 3) uint8 like frames[0], "
+                             f"got {frame.shape} {frame.dtype}")
+        colour[j] = ref.sample(frame, L[i]).ravel()
+        pyr = grey_pyramid(frame, n_pyr)
+        for k, lv in enumerate(levels):
+            grey[k][j] = lv["ref"].sample(pyr[lv["pyramid"]], L[i], 0.5 ** lv["pyramid"])
+        if j % 100 == 0:
+            report(1 + j / len(subset), 4, "sampling appearance")
+    return colour, grey
+
+
+def _level_models(grey, levels, opt):
+    """The grey appearance model arrays of every fitting level and the training residual
+    percentiles after project-out at the finest level (the lost-track test's scale)."""
+    arrays = {}
+    for k, lv in enumerate(levels):
+        m, md, _, _ = pca(grey[k], variance=opt["app_variance"], max_modes=opt["max_app_fit"])
+        arrays[f"level{k}_points"] = lv["ref"].points
+        arrays[f"level{k}_app_mean"] = m
+        arrays[f"level{k}_app_modes"] = md
+    e = grey[-1] - m
+    e -= (e @ md.T) @ md
+    arrays["train_residual"] = np.percentile(np.sqrt((e ** 2).mean(1)), [50, 90, 99, 100])
+    return arrays
 
 
 _CASCADE = None

@@ -125,61 +125,85 @@ def iter_video_frames(path, start=0, stop=None, fps=None, warn=None):
             raise InputError(f"{path}: has no video stream")
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
-        rate = float(stream.average_rate or stream.guessed_rate or 25)
-        declared = int(stream.frames or 0)
-        state = {"i": 0, "t0": None, "damaged": 0}
-
-        def convert(frame):
-            i = state["i"]
-            t = (float(frame.pts * frame.time_base)
-                 if frame.pts is not None and frame.time_base is not None else i / rate)
-            state["t0"] = t if state["t0"] is None else state["t0"]
-            state["i"] = i + 1
-            return int(round((t - state["t0"]) * 1e6)), frame.to_ndarray(format="rgb24")
-
-        held = None  # the newest frame, held back until the next shows it was not the last
-        held_bad = False
+        decoder = _VideoDecoder(path, float(stream.average_rate or stream.guessed_rate or 25),
+                                warn)
         try:
-            for packet in container.demux(stream):
-                bad_packet = bool(packet.is_corrupt)
-                for frame in packet.decode():
-                    if held is not None:
-                        i = state["i"]
-                        if stop is not None and i >= stop:
-                            return
-                        t, rgb = convert(held)
-                        if held_bad:
-                            state["damaged"] += 1
-                            if state["damaged"] > max(2, 0.01 * state["i"]):
-                                raise InputError(
-                                    f"{path}: corrupt video: {state['damaged']} damaged frames "
-                                    f"in the first {state['i']}")
-                            warn(f"{path}: frame {i} is damaged (decoded with concealment)")
-                        if i >= start:
-                            yield t, rgb
-                    held, held_bad = frame, bool(frame.is_corrupt or bad_packet)
-            if held is not None:
-                if held_bad:
-                    raise InputError(f"{path}: truncated or corrupt video: the last frame read "
-                                     f"(frame {state['i']}) is damaged")
-                if stop is None or state["i"] < stop:
-                    i = state["i"]
-                    t, rgb = convert(held)
-                    if i >= start:
-                        yield t, rgb
+            yield from decoder.frames(container.demux(stream), start, stop)
         except InputError:
             raise
         except Exception as exc:
-            what = "truncated or corrupt video" if state["i"] else "video decoding failed"
-            raise InputError(f"{path}: {what} at frame {state['i']} ({exc})") from None
-        i = state["i"]
-        if i == 0:
-            raise InputError(f"{path}: video has no frames")
-        if declared and i < declared and (stop is None or i < stop):
-            raise InputError(f"{path}: truncated video: the container declares {declared} "
-                             f"frames but only {i} decode")
+            what = "truncated or corrupt video" if decoder.count else "video decoding failed"
+            raise InputError(f"{path}: {what} at frame {decoder.count} ({exc})") from None
+        if not decoder.stopped:
+            _check_complete(path, decoder.count, int(stream.frames or 0), stop)
     finally:
         container.close()
+
+
+class _VideoDecoder:
+    """The frames of one video stream with their timestamps, damage checked (module docstring).
+
+    The newest frame is held back until the next one shows it was not the last: only the last
+    frame's damage is fatal.
+    """
+
+    def __init__(self, path, rate, warn):
+        self.path, self.rate, self.warn = path, rate, warn
+        self.count = 0        # frames converted so far
+        self.damaged = 0
+        self.stopped = False  # ended at ``stop``, not at the end of the file
+        self._t0 = None
+
+    def _convert(self, frame):
+        i = self.count
+        t = (float(frame.pts * frame.time_base)
+             if frame.pts is not None and frame.time_base is not None else i / self.rate)
+        self._t0 = t if self._t0 is None else self._t0
+        self.count = i + 1
+        return int(round((t - self._t0) * 1e6)), frame.to_ndarray(format="rgb24")
+
+    def _damaged(self, i):
+        self.damaged += 1
+        if self.damaged > max(2, 0.01 * self.count):
+            raise InputError(f"{self.path}: corrupt video: {self.damaged} damaged frames in the "
+                             f"first {self.count}")
+        self.warn(f"{self.path}: frame {i} is damaged (decoded with concealment)")
+
+    def frames(self, packets, start, stop):
+        held, held_bad = None, False
+        for packet in packets:
+            bad_packet = bool(packet.is_corrupt)
+            for frame in packet.decode():
+                if held is not None:
+                    i = self.count
+                    if stop is not None and i >= stop:
+                        self.stopped = True
+                        return
+                    t, rgb = self._convert(held)
+                    if held_bad:
+                        self._damaged(i)
+                    if i >= start:
+                        yield t, rgb
+                held, held_bad = frame, bool(frame.is_corrupt or bad_packet)
+        if held is None:
+            return
+        if held_bad:
+            raise InputError(f"{self.path}: truncated or corrupt video: the last frame read "
+                             f"(frame {self.count}) is damaged")
+        if stop is None or self.count < stop:
+            i = self.count
+            t, rgb = self._convert(held)
+            if i >= start:
+                yield t, rgb
+
+
+def _check_complete(path, n, declared, stop):
+    """:class:`InputError` when no frame decoded, or fewer than the container declares."""
+    if n == 0:
+        raise InputError(f"{path}: video has no frames")
+    if declared and n < declared and (stop is None or n < stop):
+        raise InputError(f"{path}: truncated video: the container declares {declared} "
+                         f"frames but only {n} decode")
 
 
 def _start_s(stream):

@@ -54,7 +54,8 @@ from facegraph.runtime.models import ModelFolder, read_model, write_model
 
 from ..aam.shape import project_shape
 from ..constraints import Interval, Options, validate_params
-from ..geometry import reference_warp_matrix, signed_areas, similarity_matrix, umeyama
+from ..geometry import (apply_similarity, reference_warp_matrix, signed_areas,
+                        similarity_matrix, umeyama)
 
 __all__ = ["Retargeting", "shape_params_from_landmarks", "warp_appearance_basis",
            "FORMAT_VERSION"]
@@ -133,6 +134,27 @@ def _orthonormal_extras(directions, basis, sd, min_missing):
         if (r @ r) / (norm * norm) > min_missing:
             extras.append(r / np.linalg.norm(r))
     return np.array(extras).reshape(len(extras), directions.shape[1])
+
+
+def _common_frame(s0_s, s0_t, tri, sname, tname):
+    """The similarity aligning the source mean to the target mean (Procrustes), and how many of
+    the target's triangles fold over on the aligned source mean (count, fraction of the area).
+
+    Delaunay of a face has slivers (along the brows, the jaw) that may fold on another person's
+    mean without harm to the warp; a fold over more than 5% of the face is no common
+    triangulation (:class:`InputError`).
+    """
+    alignment = umeyama(s0_s, s0_t)
+    aligned = apply_similarity(alignment, s0_s)
+    area_t, area_s = signed_areas(s0_t, tri), signed_areas(aligned, tri)
+    flipped = np.flatnonzero(np.sign(area_t) != np.sign(area_s))
+    folded = float(np.abs(area_t[flipped]).sum() / max(np.abs(area_t).sum(), 1e-12))
+    if folded > 0.05:
+        raise InputError(
+            f"Retargeting: models {sname!r} and {tname!r} have no common triangulation: "
+            f"{len(flipped)} of {tname!r}'s triangles ({folded:.0%} of the face) fold over on "
+            f"{sname!r}'s mean shape (first: {tri[flipped[0]].tolist()})")
+    return alignment, (len(flipped), folded)
 
 
 # --------------------------------------------------------------------------------------------
@@ -263,6 +285,28 @@ class Retargeting(ModelFolder):
         validate_params(self)
         sname = _model_name(source, source_name, "source")
         tname = _model_name(target, target_name, "target")
+        tri = self._check_pair(source, target, sname, tname)
+        alignment, folds = _common_frame(np.asarray(source.shape_mean, float),
+                                         np.asarray(target.shape_mean, float), tri, sname, tname)
+        shape_captured, shape_scale = self._fit_shape(source, target, alignment)
+        app_captured, app_scale = self._fit_appearance(source, target, tri)
+        self.n_shape_source_, self.n_app_source_ = len(source.shape_modes), len(source.app_modes)
+        self.n_shape_target_, self.n_app_target_ = len(target.shape_modes), len(target.app_modes)
+        self.source_neutral_ = self._neutral(source, self.source_neutral, "source_neutral")
+        self.target_neutral_ = self._neutral(target, self.target_neutral, "target_neutral")
+        self.source_similarity_ = np.asarray(
+            getattr(source, "default_similarity", np.zeros(4)), float).copy()
+        self.target_similarity_ = np.asarray(
+            getattr(target, "default_similarity", np.zeros(4)), float).copy()
+        a, _, shift = alignment
+        self.alignment_ = {"scale": a, "rotation_deg": alignment.angle_deg,
+                           "shift": shift.tolist()}
+        self.report_ = self._report(sname, tname, source, shape_captured, app_captured,
+                                    shape_scale, app_scale, folds)
+        return self
+
+    def _check_pair(self, source, target, sname, tname):
+        """The target's triangles, once both models are AAM-like with one landmark scheme."""
         self._check_model(source, sname)
         self._check_model(target, tname)
         s0_s = np.asarray(source.shape_mean, float)
@@ -274,25 +318,16 @@ class Retargeting(ModelFolder):
         tri = np.asarray(target.triangles, int)
         if tri.ndim != 2 or tri.shape[1] != 3 or tri.min() < 0 or tri.max() >= len(s0_t):
             raise InputError(f"Retargeting: model {tname!r} has no valid triangulation")
+        return tri
 
-        # Shape: align the source mean to the target mean, rotate the source modes.
-        alignment = umeyama(s0_s, s0_t)
-        a, rot, shift = alignment
-        aligned = a * s0_s @ rot.T + shift
-        area_t, area_s = signed_areas(s0_t, tri), signed_areas(aligned, tri)
-        flipped = np.flatnonzero(np.sign(area_t) != np.sign(area_s))
-        # Delaunay of a face has slivers (along the brows, the jaw) that may fold on another
-        # person's mean without harm to the warp; a fold over more than 5% of the face is no
-        # common triangulation.
-        folded = float(np.abs(area_t[flipped]).sum() / max(np.abs(area_t).sum(), 1e-12))
-        if folded > 0.05:
-            raise InputError(
-                f"Retargeting: models {sname!r} and {tname!r} have no common triangulation: "
-                f"{len(flipped)} of {tname!r}'s triangles ({folded:.0%} of the face) fold over on "
-                f"{sname!r}'s mean shape (first: {tri[flipped[0]].tolist()})")
+    def _fit_shape(self, source, target, alignment):
+        """Shape: the source modes rotated into the target frame; sets ``shape_inner_``,
+        ``extra_shape_modes_``, ``shape_matrix_``, ``target_sd_shape_``. Returns the captured
+        fraction per source mode and the sd scaling."""
+        a, rot, _ = alignment
         S_s = np.asarray(source.shape_modes, float)
         S_t = np.asarray(target.shape_modes, float)
-        n_pts = len(s0_s)
+        n_pts = len(np.asarray(source.shape_mean))
         S_s_rot = (S_s.reshape(len(S_s), n_pts, 2) @ rot.T).reshape(len(S_s), -1)
         sd_s = np.asarray(source.shape_sd, float)
         sd_t = np.asarray(target.shape_sd, float)
@@ -302,64 +337,57 @@ class Retargeting(ModelFolder):
         self.extra_shape_modes_ = shape_extra
         self.shape_matrix_, self.target_sd_shape_, shape_scale = self._scaled(
             a * self.shape_inner_, a * (shape_extra @ S_s_rot.T), sd_s, sd_t)
-        shape_captured = (self.shape_inner_ ** 2).sum(0)
+        return (self.shape_inner_ ** 2).sum(0), shape_scale
 
-        # Appearance: warp the source basis into the target reference frame.
+    def _fit_appearance(self, source, target, tri):
+        """Appearance: the source basis warped into the target reference frame; sets
+        ``app_inner_``, ``extra_app_modes_``, ``app_matrix_``, ``target_sd_app_``. Returns the
+        captured fraction per source mode (NaN without appearance) and the sd scaling."""
         A_t = np.asarray(target.app_modes, float)
         sd_as = np.asarray(source.app_sd, float)
         sd_at = np.asarray(target.app_sd, float)
         n_app_s = len(source.app_modes)
-        if self.appearance and n_app_s and len(A_t):
-            warp = reference_warp_matrix(s0_s, source.ref_pixels, source.ref_size, s0_t,
-                                         target.ref_pixels, tri,
-                                         getattr(target, "reference", None))
-            _, A_s_w = warp_appearance_basis(warp, source.app_mean, source.app_modes)
-            norms = np.maximum(np.linalg.norm(A_s_w, axis=1), 1e-12)
-            geo = A_t @ A_s_w.T
-            self.app_inner_ = geo / norms
-            app_extra = (_orthonormal_extras(A_s_w, A_t, sd_as, self.min_missing)
-                         if self.append_missing else np.zeros((0, A_t.shape[1])))
-            self.app_matrix_, self.target_sd_app_, app_scale = self._scaled(
-                geo, app_extra @ A_s_w.T, sd_as, sd_at)
-            app_captured = (self.app_inner_ ** 2).sum(0)
-        else:
-            app_extra = np.zeros((0, A_t.shape[1] if A_t.ndim == 2 else 0))
+        if not (self.appearance and n_app_s and len(A_t)):
+            self.extra_app_modes_ = np.zeros((0, A_t.shape[1] if A_t.ndim == 2 else 0))
             self.app_inner_ = np.zeros((len(A_t), n_app_s))
             self.app_matrix_ = np.zeros((len(A_t), n_app_s))
             self.target_sd_app_ = sd_at.copy()
-            app_scale = np.ones(len(A_t))
-            app_captured = np.full(n_app_s, np.nan)
-        self.extra_app_modes_ = app_extra
+            return np.full(n_app_s, np.nan), np.ones(len(A_t))
+        warp = reference_warp_matrix(np.asarray(source.shape_mean, float), source.ref_pixels,
+                                     source.ref_size, np.asarray(target.shape_mean, float),
+                                     target.ref_pixels, tri, getattr(target, "reference", None))
+        _, A_s_w = warp_appearance_basis(warp, source.app_mean, source.app_modes)
+        norms = np.maximum(np.linalg.norm(A_s_w, axis=1), 1e-12)
+        geo = A_t @ A_s_w.T
+        self.app_inner_ = geo / norms
+        self.extra_app_modes_ = (_orthonormal_extras(A_s_w, A_t, sd_as, self.min_missing)
+                                 if self.append_missing else np.zeros((0, A_t.shape[1])))
+        self.app_matrix_, self.target_sd_app_, app_scale = self._scaled(
+            geo, self.extra_app_modes_ @ A_s_w.T, sd_as, sd_at)
+        return (self.app_inner_ ** 2).sum(0), app_scale
 
-        self.n_shape_source_, self.n_app_source_ = len(S_s), n_app_s
-        self.n_shape_target_, self.n_app_target_ = len(S_t), len(A_t)
-        self.source_neutral_ = self._neutral(source, self.source_neutral, "source_neutral")
-        self.target_neutral_ = self._neutral(target, self.target_neutral, "target_neutral")
-        self.source_similarity_ = np.asarray(
-            getattr(source, "default_similarity", np.zeros(4)), float).copy()
-        self.target_similarity_ = np.asarray(
-            getattr(target, "default_similarity", np.zeros(4)), float).copy()
-        self.alignment_ = {"scale": a, "rotation_deg": alignment.angle_deg,
-                           "shift": shift.tolist()}
-
+    def _report(self, sname, tname, source, shape_captured, app_captured, shape_scale,
+                app_scale, folds):
         def weighted(cap, sd):
             cap, w = np.nan_to_num(cap), np.asarray(sd, float) ** 2
             return float((cap * w).sum() / w.sum()) if w.sum() > 0 else float("nan")
 
-        self.report_ = {
+        n_shape_s, n_app_s = self.n_shape_source_, self.n_app_source_
+        n_shape_t, n_app_t = self.n_shape_target_, self.n_app_target_
+        return {
             "source": sname, "target": tname,
-            "n_shape": {"source": len(S_s), "target": len(S_t), "extra": len(shape_extra)},
-            "n_app": {"source": n_app_s, "target": len(A_t), "extra": len(app_extra)},
-            "target_fewer_modes": bool(len(S_t) < len(S_s) or len(A_t) < n_app_s),
+            "n_shape": {"source": n_shape_s, "target": n_shape_t,
+                        "extra": len(self.extra_shape_modes_)},
+            "n_app": {"source": n_app_s, "target": n_app_t, "extra": len(self.extra_app_modes_)},
+            "target_fewer_modes": bool(n_shape_t < n_shape_s or n_app_t < n_app_s),
             "shape_captured": shape_captured.tolist(),
             "app_captured": app_captured.tolist(),
-            "shape_captured_variance": weighted(shape_captured, sd_s),
-            "app_captured_variance": weighted(app_captured, sd_as),
+            "shape_captured_variance": weighted(shape_captured, source.shape_sd),
+            "app_captured_variance": weighted(app_captured, source.app_sd),
             "shape_scale": shape_scale.tolist(), "app_scale": app_scale.tolist(),
             "alignment": self.alignment_, "scaling": self.scaling,
-            "folded_triangles": len(flipped), "folded_area": folded,
+            "folded_triangles": folds[0], "folded_area": folds[1],
         }
-        return self
 
     def _scaled(self, geo, extra_geo, sd_s, sd_t):
         """``D R`` (stacked with the extras' rows) and the clamp sd's; see the module doc."""
