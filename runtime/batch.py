@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 
 from .cache import Cache, signatures
 from .errors import FacegraphError, NodeError
-from .events import NullEvents
+from .events import NullEvents, observed
 from .node import RunContext, run_node
 from .paths import cache_root, data_root
 
@@ -155,7 +155,7 @@ class BatchScheduler:
 
     def __init__(self, env, events=None, use_cache=True, cache_dir=None, workers=None):
         self.env = env
-        self.events = events if events is not None else NullEvents()
+        self.events = observed(events if events is not None else NullEvents(), env, "batch")
         self.use_cache = use_cache
         self.cache = Cache(cache_root(cache_dir), env.types)
         self.workers = workers or max(1, min(4, os.cpu_count() or 1))

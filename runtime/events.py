@@ -5,6 +5,10 @@ Event names: ``run_start``, ``node_start``, ``node_done`` (``cached``: true/fals
 ``progress`` (``done``, ``total``, ``what``; from ``ctx.progress``), ``warning``, ``drop``
 (streaming: a packet the flow limiter dropped), ``error``, ``item_done`` (mapped runs),
 ``run_done``. Each line also has ``event`` (the name) and ``t`` (seconds since the epoch).
+
+:func:`observed` wraps a scheduler's events so that plugins' lifecycle hooks
+(``facegraph_before_node_run``, ``facegraph_after_node_run``, ``facegraph_on_node_error``) see
+the same node events.
 """
 
 from __future__ import annotations
@@ -15,6 +19,8 @@ import threading
 import time
 
 import numpy as np
+
+from .errors import NodeError
 
 
 def _jsonable(v):
@@ -144,3 +150,56 @@ class NullEvents(Events):
 
     def __init__(self):
         super().__init__(path=None, stream=sys.stderr, tty=False, keep=True)
+
+
+# --- plugin observers ---------------------------------------------------------------------
+
+LIFECYCLE_HOOKS = ("facegraph_before_node_run", "facegraph_after_node_run",
+                   "facegraph_on_node_error")
+
+
+class ObservedEvents:
+    """An :class:`Events` that also calls the plugins' lifecycle hooks: ``node_start`` ->
+    ``facegraph_before_node_run``, ``node_done`` (not cached) -> ``facegraph_after_node_run``,
+    ``error`` (not a skipped packet) -> ``facegraph_on_node_error``. Everything else is the
+    wrapped object's. Both schedulers wrap their events with :func:`observed`."""
+
+    def __init__(self, events, hook, mode):
+        self._events, self._hook, self.mode = events, hook, mode
+        self._types = {}
+
+    def __getattr__(self, name):
+        return getattr(self._events, name)
+
+    def emit(self, name, **fields):
+        rec = self._events.emit(name, **fields)
+        node = fields.get("node")
+        call = None
+        if name == "node_start":
+            self._types[node] = fields.get("type")
+            call = ("facegraph_before_node_run", {})
+        elif name == "node_done" and not fields.get("cached"):
+            call = ("facegraph_after_node_run", {"seconds": fields.get("seconds")})
+        elif name == "error" and node is not None and not fields.get("skipped"):
+            call = ("facegraph_on_node_error",
+                    {"error": NodeError(fields.get("message", ""), node, fields.get("t_us"))})
+        if call is not None:
+            hook, extra = call
+            try:
+                getattr(self._hook, hook)(node_id=node, mode=self.mode, **extra,
+                                          node_type=fields.get("type") or self._types.get(node))
+            except Exception as exc:  # an observer must not break the run it observes
+                self._events.emit("warning", node=node,
+                                  message=f"a plugin's {hook} failed: {type(exc).__name__}: {exc}")
+        return rec
+
+
+def observed(events, env, mode):
+    """``events``, wrapped so that plugins' lifecycle hooks see the run (unchanged when no
+    plugin implements one, or when it is wrapped already)."""
+    hook = getattr(env, "hook", None)
+    if hook is None or isinstance(events, ObservedEvents):
+        return events
+    if not any(getattr(hook, name).get_hookimpls() for name in LIFECYCLE_HOOKS):
+        return events
+    return ObservedEvents(events, hook, mode)

@@ -18,9 +18,11 @@ from __future__ import annotations
 
 import difflib
 import importlib
+import inspect
 import os
 import traceback
 from dataclasses import dataclass, field
+from typing import Any
 from importlib.metadata import entry_points
 
 import pluggy
@@ -85,6 +87,19 @@ class NodeRegistry:
         self.provider[name] = self._current_plugin
         return node_cls
 
+    def add_module(self, *modules):
+        """Register every :class:`Node` subclass with a ``type_name`` that ``modules`` define
+        (not those they import); a class that fails to register is reported (through
+        ``report_problem``) and the others still register."""
+        for module in modules:
+            for _, obj in inspect.getmembers(module, inspect.isclass):
+                if (issubclass(obj, Node) and obj.__module__ == module.__name__
+                        and getattr(obj, "type_name", "")):
+                    try:
+                        self.add(obj)
+                    except Exception as exc:
+                        self.report_problem(f"{module.__name__}.{obj.__name__}", exc)
+
     def __contains__(self, name):
         return name in self._nodes
 
@@ -114,6 +129,7 @@ class Environment:
     extra: list = field(default_factory=list)  # (name, module name, folder) of direct plugins
 
     entry_points: bool = True  # whether the facegraph.plugins entry points were loaded
+    hook: Any = None  # pluggy's hook relay: ``env.hook.facegraph_<name>(**kwargs)``
 
     def spec(self):
         """What another process (a Dask worker) needs to load the same plugins."""
@@ -196,36 +212,43 @@ def load_environment(extra_plugins=(), use_entry_points=True) -> Environment:
     for name, dist, loader in candidates:
         try:
             plugin = loader()
-            pm.register(plugin, name=name)
+            pm.register(plugin, name=name)  # only @hookimpl-marked functions become hooks
             loaded.append((name, dist, plugin))
         except Exception as exc:  # a broken plugin must not take the others down
             _problem(env, name, dist, exc)
+    for name, dist, plugin in list(loaded):
+        unknown = _unknown_hooks(pm, plugin)
+        if unknown:
+            _problem(env, name, dist, PluginError(
+                f"@hookimpl on {unknown} but facegraph has no such hook(s); known: "
+                f"{sorted(h for h in dir(pm.hook) if h.startswith('facegraph_'))}"))
+            loaded.remove((name, dist, plugin))
+            pm.unregister(plugin)
 
-    # Types first, for every plugin, so nodes may use types from any plugin.
-    for stage in ("facegraph_register_types", "facegraph_register_nodes", "facegraph_migrations"):
+    # Each stage for every plugin before the next (types first, so nodes may use types from
+    # any plugin), and plugin by plugin, so one that raises is reported and unregistered.
+    for stage, kwargs in (("facegraph_register_types", {"types": types}),
+                          ("facegraph_register_nodes", {"registry": env.nodes}),
+                          ("facegraph_migrations", {"migrations": env.migrations})):
         for name, dist, plugin in list(loaded):
-            impl = getattr(plugin, stage, None)
-            if impl is None:
-                continue
             env.nodes._current_plugin = name
-            arg = {"facegraph_register_types": {"types": types},
-                   "facegraph_register_nodes": {"registry": env.nodes},
-                   "facegraph_migrations": {"migrations": env.migrations}}[stage]
+            others = [p for n, _, p in loaded if p is not plugin]
             try:
-                _call_impl(impl, arg)
+                pm.subset_hook_caller(stage, remove_plugins=others)(**kwargs)
             except Exception as exc:
                 _problem(env, name, dist, exc)
                 loaded.remove((name, dist, plugin))
                 pm.unregister(plugin)
     env.plugins = [n for n, _, _ in loaded]
     env.problems.extend(env.nodes.problems)
+    env.hook = pm.hook
     return env
 
 
-def _call_impl(impl, arg):
-    import inspect
-    wanted = inspect.signature(impl).parameters
-    impl(**{k: v for k, v in arg.items() if k in wanted})
+def _unknown_hooks(pm, plugin):
+    """Names of ``plugin``'s hook implementations that match no facegraph hook spec."""
+    return sorted(caller.name for caller in pm.get_hookcallers(plugin) or []
+                  if caller.spec is None)
 
 
 def _problem(env, name, dist, exc):

@@ -46,7 +46,7 @@ from collections import deque
 import numpy as np
 
 from .batch import BatchScheduler, RunResult, _wrap_error, check_outputs
-from .events import NullEvents
+from .events import NullEvents, observed
 from .node import Chunk, run_node
 
 _END = object()  # the end-of-stream marker on a port
@@ -118,7 +118,7 @@ class StreamScheduler:
     def __init__(self, env, events=None, use_cache=True, cache_dir=None, queue_size=8,
                  max_in_flight=1, drain_timeout=10.0):
         self.env = env
-        self.events = events if events is not None else NullEvents()
+        self.events = observed(events if events is not None else NullEvents(), env, "stream")
         self.batch = BatchScheduler(env, self.events, use_cache, cache_dir)
         self.queue_size = queue_size
         self.max_in_flight = max_in_flight

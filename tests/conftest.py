@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -77,3 +80,20 @@ def cli(monkeypatch, tmp_path):
     def call(*args):
         return main([str(a) for a in args] + ["--quiet"])
     return call
+
+
+# --- plugins: the example plugin package, really built and installed (docs/plugins.md) --------
+@pytest.fixture(scope="session")
+def plugin_site(tmp_path_factory):
+    """The example plugin package, pip-installed (built from a copy) into a private folder."""
+    tmp = tmp_path_factory.mktemp("plugin")
+    src = tmp / "src"
+    root = Path(__file__).resolve().parents[1]
+    shutil.copytree(root / "examples" / "facegraph-example-plugin", src,
+                    ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
+    site = tmp / "site"
+    r = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
+                        "--target", str(site), str(src)], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert list(site.glob("facegraph_example_plugin-*.dist-info"))
+    return site

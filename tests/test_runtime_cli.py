@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -37,21 +36,6 @@ def cli(env, monkeypatch, tmp_path, capsys):
         out, err = capsys.readouterr()
         return rc, out, err
     return call
-
-
-@pytest.fixture(scope="session")
-def plugin_site(tmp_path_factory):
-    """The example plugin package, pip-installed (built from a copy) into a private folder."""
-    tmp = tmp_path_factory.mktemp("plugin")
-    src = tmp / "src"
-    shutil.copytree(ROOT / "examples" / "facegraph-example-plugin", src,
-                    ignore=shutil.ignore_patterns("build", "*.egg-info", "__pycache__"))
-    site = tmp / "site"
-    r = subprocess.run([sys.executable, "-m", "pip", "install", "-q", "--no-deps",
-                        "--target", str(site), str(src)], capture_output=True, text=True)
-    assert r.returncode == 0, r.stderr
-    assert list(site.glob("facegraph_example_plugin-*.dist-info"))
-    return site
 
 
 def subprocess_env(site=None, **extra):

@@ -2,7 +2,7 @@
 
 from pathlib import Path
 
-from facegraph.nodes._discover import register_family
+from facegraph.nodes.aam import nodes_3d, nodes_aam
 from facegraph.nodes.common import register_face_types
 from facegraph.runtime import hookimpl
 
@@ -37,4 +37,4 @@ def facegraph_register_types(types):
 
 @hookimpl
 def facegraph_register_nodes(registry):
-    register_family(registry, "facegraph.nodes.aam")
+    registry.add_module(nodes_3d, nodes_aam)

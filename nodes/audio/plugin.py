@@ -1,6 +1,6 @@
 """Registers the ``audio`` family's port types and node types (entry point ``facegraph.plugins``)."""
 
-from facegraph.nodes._discover import register_family
+from facegraph.nodes.audio import nodes_cca, nodes_features
 from facegraph.nodes.common import register_face_types
 from facegraph.runtime import hookimpl
 
@@ -12,4 +12,4 @@ def facegraph_register_types(types):
 
 @hookimpl
 def facegraph_register_nodes(registry):
-    register_family(registry, "facegraph.nodes.audio")
+    registry.add_module(nodes_cca, nodes_features)

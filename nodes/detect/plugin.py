@@ -1,7 +1,7 @@
 """Registers the ``detect`` family's port types and node types (entry point ``facegraph.plugins``)."""
 
-from facegraph.nodes._discover import register_family
 from facegraph.nodes.common import register_face_types
+from facegraph.nodes.detect import nodes_detect
 from facegraph.runtime import hookimpl
 
 
@@ -15,4 +15,4 @@ def facegraph_register_types(types):
 
 @hookimpl
 def facegraph_register_nodes(registry):
-    register_family(registry, "facegraph.nodes.detect")
+    registry.add_module(nodes_detect)

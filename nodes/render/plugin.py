@@ -1,7 +1,7 @@
 """Registers the ``render`` family's port types and node types (entry point ``facegraph.plugins``)."""
 
-from facegraph.nodes._discover import register_family
 from facegraph.nodes.common import register_face_types
+from facegraph.nodes.render import nodes_3d, nodes_cartoon
 from facegraph.runtime import hookimpl
 
 
@@ -12,4 +12,4 @@ def facegraph_register_types(types):
 
 @hookimpl
 def facegraph_register_nodes(registry):
-    register_family(registry, "facegraph.nodes.render")
+    registry.add_module(nodes_3d, nodes_cartoon)

@@ -1,7 +1,7 @@
 """Registers the ``retarget`` family's port types and node types (entry point ``facegraph.plugins``)."""
 
-from facegraph.nodes._discover import register_family
 from facegraph.nodes.common import register_face_types
+from facegraph.nodes.retarget import nodes_retarget, nodes_sources
 from facegraph.runtime import hookimpl
 
 
@@ -25,4 +25,4 @@ def facegraph_register_types(types):
 
 @hookimpl
 def facegraph_register_nodes(registry):
-    register_family(registry, "facegraph.nodes.retarget")
+    registry.add_module(nodes_retarget, nodes_sources)

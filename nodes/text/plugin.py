@@ -1,7 +1,7 @@
 """Registers the ``text`` family's port types and node types (entry point ``facegraph.plugins``)."""
 
-from facegraph.nodes._discover import register_family
 from facegraph.nodes.common import register_face_types
+from facegraph.nodes.text import nodes_text
 from facegraph.runtime import hookimpl
 
 
@@ -24,4 +24,4 @@ def facegraph_register_types(types):
 
 @hookimpl
 def facegraph_register_nodes(registry):
-    register_family(registry, "facegraph.nodes.text")
+    registry.add_module(nodes_text)

@@ -13,19 +13,19 @@ def frames(data):
     return Chunk(data, np.arange(len(data)) * 40_000)
 
 
-def test_gain_function_and_node_agree():
-    x = np.arange(6.0).reshape(3, 2)
-    out = run_node(Gain, {"factor": 3.0, "offset": 1.0}, {"x": frames(x)})
-    np.testing.assert_allclose(out["y"].data, gain(x, factor=3.0, offset=1.0))
-    np.testing.assert_array_equal(out["y"].t_us, [0, 40_000, 80_000])
-
-
 def test_smooth_pads_the_ends_like_the_schedulers():
     x = np.array([[0.0], [3.0], [6.0], [9.0]])
     y = run_node(Smooth, {"radius": 1}, {"x": frames(x)})["y"]
     # the first and last packets are repeated past the ends (context padding)
     np.testing.assert_allclose(y.data[:, 0], [1.0, 3.0, 6.0, 8.0])
     assert len(y) == len(x)
+
+
+def test_gain_function_and_node_agree():
+    x = np.arange(6.0).reshape(3, 2)
+    out = run_node(Gain, {"factor": 3.0, "offset": 1.0}, {"x": frames(x)})
+    np.testing.assert_allclose(out["y"].data, gain(x, factor=3.0, offset=1.0))
+    np.testing.assert_array_equal(out["y"].t_us, [0, 40_000, 80_000])
 
 
 def test_stats_is_a_value_and_warns_on_constant_columns():
