@@ -11,9 +11,8 @@ from pathlib import Path
 
 import pytest
 
-import runtime_testnodes
-from facegraph.runtime import load_environment, plugins
-from facegraph.runtime.cli import main
+from test_runtime_cli import cli, env  # noqa: F401  (the in-process CLI with the test nodes)
+
 from facegraph.runtime.graphfile import load_graph_doc, parse_cli_value
 from facegraph.runtime.validate import build_graph, check_graph
 
@@ -24,28 +23,6 @@ GRAPH = {"facegraph": 1, "name": "note", "doc": "writes a note",
          "nodes": {"src": {"type": "test.const", "params": {"value": "$alias"}},
                    "w": {"type": "test.write", "in": {"value": "src.value"},
                          "params": {"path": "$out"}}}}
-
-
-@pytest.fixture(scope="module")
-def env():
-    return load_environment(extra_plugins=[("testnodes", runtime_testnodes)],
-                            use_entry_points=False)
-
-
-@pytest.fixture
-def cli(env, monkeypatch, tmp_path, capsys):
-    monkeypatch.setattr(plugins, "_default_env", env)
-    monkeypatch.setenv("FACEGRAPH_CACHE", str(tmp_path / "cache"))
-    monkeypatch.chdir(tmp_path)
-
-    def call(*args):
-        try:
-            rc = main([str(a) for a in args])
-        except SystemExit as exc:  # argparse's --help / --version
-            rc = exc.code
-        out, err = capsys.readouterr()
-        return rc, out, err
-    return call
 
 
 def graph_file(tmp_path, doc=GRAPH):
@@ -75,15 +52,18 @@ def test_version_and_graph_help_through_a_real_process():
     assert r.returncode == 0 and "--max-in-flight" in r.stdout
 
 
-def test_graph_help_in_process(cli, tmp_path):
+def test_graph_help_in_process(cli, tmp_path, capsys):
     p = graph_file(tmp_path)
-    rc, out, _ = cli("run", p, "--help")
-    assert rc == 0
+    with pytest.raises(SystemExit) as stop:   # argparse's help exits
+        cli("run", p, "--help")
+    out = capsys.readouterr().out
+    assert stop.value.code == 0
     assert out.splitlines()[0] == "note: writes a note"
     assert "sets src.value" in out and "sets w.path (outpath): output file" in out
     assert "(used inside other graph parameters)" in out  # text and name feed other params
-    rc, _, err = cli("run", tmp_path / "missing.json", "--help")
-    assert rc == 2 and "graph file not found" in err
+    with pytest.raises(SystemExit) as stop:
+        cli("run", tmp_path / "missing.json", "--help")
+    assert stop.value.code == 2 and "graph file not found" in capsys.readouterr().err
 
 
 def test_set_values_are_literal_unless_exactly_a_reference(env, tmp_path):

@@ -57,6 +57,16 @@ def to_pcm16(y, sr):
     return (np.clip(y, -1.0, 1.0) * 32767.0).astype(np.int16).tobytes()
 
 
+def decoder_input(y, sr, source="audio"):
+    """Mono samples ``y`` at ``sr`` -> (16 kHz int16 bytes, number of 10 ms frames); an
+    InputError naming ``source`` when shorter than 0.1 s or not finite."""
+    y = np.asarray(y, dtype=np.float32).reshape(-1)
+    if y.size < sr * 0.1 or not np.all(np.isfinite(y)):
+        raise InputError(f"text.align: {source} is shorter than 0.1 s or not finite")
+    pcm = to_pcm16(y, sr)
+    return pcm, len(pcm) // 2 // int(SR * FRAME_S)
+
+
 def normalise_transcript(text):
     """Lower-case words: punctuation dropped (apostrophes inside words kept)."""
     words = re.findall(r"[a-z0-9]+(?:'[a-z]+)?", text.lower())
@@ -118,11 +128,7 @@ class Aligner:
         words = normalise_transcript(transcript)
         if not words:
             raise InputError(f"text.align: the transcript for {source} has no words")
-        y = np.asarray(y, dtype=np.float32).reshape(-1)
-        if y.size < sr * 0.1 or not np.all(np.isfinite(y)):
-            raise InputError(f"text.align: {source} is shorter than 0.1 s or not finite")
-        pcm = to_pcm16(y, sr)
-        n_frames = len(pcm) // 2 // int(SR * FRAME_S)
+        pcm, n_frames = decoder_input(y, sr, source)
         with _LOCK:
             dec, loop = self._decoders()
             added = self._add_missing_words(words)
@@ -252,11 +258,7 @@ class PhoneRecogniser:
     def recognise(self, y, sr, source="audio"):
         """Recognise the phones of mono samples ``y`` (any rate ``sr``); returns a PhoneTrack."""
         from pocketsphinx import Decoder, get_model_path
-        y = np.asarray(y, dtype=np.float32).reshape(-1)
-        if y.size < sr * 0.1 or not np.all(np.isfinite(y)):
-            raise InputError(f"text.align: {source} is shorter than 0.1 s or not finite")
-        pcm = to_pcm16(y, sr)
-        n_frames = len(pcm) // 2 // int(SR * FRAME_S)
+        pcm, n_frames = decoder_input(y, sr, source)
         with _LOCK:
             if self._decoder is None:
                 lm = os.path.join(get_model_path(), "en-us", "en-us-phone.lm.bin")
