@@ -195,10 +195,13 @@ class BuildUnits(Node):
             # uses), not a re-split of whatever subset was aligned
             _, held = split_clips(sorted(self.tracks))
             names = [c for c in names if c not in set(held)]
+        what = f"indexing the phones of {len(names)} clips, their visual similarity"
+        self.ctx.progress(0, 1, what)   # one stage, so a first run says what it is doing
         units = build_units(self.model, self.tracks, self.alignment, names,
                             max_context=self.p["max_context"],
                             n_app_features=self.p["n_app_features"],
                             features=self.p["features"])
+        self.ctx.progress(1, 1, what)
         return {"units": units, "similarity": units.similarity_report(
             n_visemes=self.p["n_visemes"])}
 
