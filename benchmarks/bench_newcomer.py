@@ -8,7 +8,6 @@ cli_startup_s                  the slowest of ``facegraph validate GRAPH``, ``fa
 audio_only_lipsync_mouth_corr  held-out GRID s1 clips: unit selection driven by phones recognised
                                from the audio alone (pocketsphinx phone loop); Pearson r of the
                                synthesised vs the tracked mouth opening, averaged over clips
-lipsync_mouth_corr             the same with the transcript (forced alignment), for comparison
 phone_frame_agreement          recognised phones vs the forced alignment of GRID's transcripts,
                                10 ms frames with the same phone (pauses as one class)
 phone_viseme_agreement         the same over Rhubarb's mouth shapes (A-H, X)
@@ -28,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 FIGURES = ["quickstart_cold_s", "cli_startup_s", "audio_only_lipsync_mouth_corr",
-           "lipsync_mouth_corr", "phone_frame_agreement", "phone_viseme_agreement"]
+           "phone_frame_agreement", "phone_viseme_agreement"]
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -152,10 +151,7 @@ def run(quick=False):
         "value": float(np.mean(res["audio"])), "unit": "r", "aim": ">= 0.75",
         "note": f"{n} held-out GRID s1 clips, phones recognised from the audio alone "
                 "(pocketsphinx phone loop), unit selection defaults; mouth opening vs the "
-                "clip's AAM track"}
-    figs["lipsync_mouth_corr"] = {
-        "value": float(np.mean(res["transcript"])), "unit": "r",
-        "note": f"the same {n} clips with the transcript (forced alignment)"}
+                f"clip's AAM track (with the transcript: {np.mean(res['transcript']):.3f})"}
     figs["phone_frame_agreement"] = {
         "value": float(np.mean(res["frames"])), "unit": "fraction",
         "note": f"{n} held-out clips: recognised phone = forced-aligned phone per 10 ms frame "
