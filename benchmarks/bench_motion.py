@@ -25,7 +25,8 @@ import numpy as np
 
 FIGURES = ["text_head_motion_ratio", "text_eye_motion_ratio", "text_blinks_per_min",
            "mouth_articulation_ratio_text", "mouth_articulation_ratio_lipsync",
-           "lipsync_mouth_corr", "lipsync_closure_ratio", "resynth_face_ssim"]
+           "lipsync_mouth_corr", "lipsync_closure_ratio", "lipsync_silence_ratio",
+           "resynth_face_ssim"]
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "motion.json"
 
@@ -72,6 +73,7 @@ def run(quick=False):
     proj = M.region_weights(aam)
     real, text, lips, ssim = [], [], [], []
     closure = {"synth": [], "real": []}
+    silence = {"synth": [], "real": []}
     for i, c in enumerate(held):
         L = np.asarray(t[c]["landmarks"])
         real.append(_stats(L))
@@ -94,6 +96,10 @@ def run(quick=False):
                 if ph_ in ("P", "B", "M") and f < n:
                     closure["synth"].append(s["mouth"][f])
                     closure["real"].append(real[-1]["mouth"][f])
+                fr = np.arange(int(np.ceil(a * 25)), min(int(b * 25), n))
+                if ph_ == "SIL" and len(fr) > 2:
+                    silence["synth"].append(s["mouth"][fr].mean())
+                    silence["real"].append(real[-1]["mouth"][fr].mean())
         # resynthesis: the fitted parameters over the clip's own frames
         frames, _, _ = read_video(corpus[c].video)
         P = np.asarray(t[c]["params"])
@@ -138,10 +144,15 @@ def run(quick=False):
             "aim": "<= 1.2",
             "note": f"mouth opening at the centre of {len(closure['real'])} /p b m/, lip-sync "
                     "/ tracked (1: closes as much as the speaker)"},
+        "lipsync_silence_ratio": {
+            "value": float(np.mean(silence["synth"]) / np.mean(silence["real"])),
+            "unit": "ratio", "aim": "<= 1.2",
+            "note": f"mean mouth opening over {len(silence['real'])} silences (SIL, > 2 frames), "
+                    "lip-sync / tracked (<= 1: the mouth rests as the speaker's does)"},
         "resynth_face_ssim": {
             "value": float(np.mean(ssim)), "unit": "SSIM", "aim": ">= 0.75 (tests: >= 0.7)",
             "note": f"{n}: the sample AAM's fit rendered over the clip (feather 2), grey SSIM "
-                    f"in the face box, every 5th frame; worst clip {np.min(ssim):.3f}"},
+                    f"over the face hull, every 5th frame; worst clip {np.min(ssim):.3f}"},
     }
     if not quick:
         tmp = RESULTS.with_suffix(".tmp")

@@ -160,3 +160,28 @@ def test_lipsync_path_and_data_visemes(text_corpus, units, data_root, tmp_path):
     cues = json.loads(open(paths[0]).read())["mouthCues"]
     assert {c["value"] for c in cues} <= {f"V{i}" for i in range(1, 7)} | set(PHONES)
     assert cues[-1]["end"] == pytest.approx(ph["end_s"][-1], abs=1e-3)
+
+
+def test_articulation_gain_restores_the_mouth_range(text_corpus, units, tmp_path):
+    """Averaging k instances shrinks the mouth's movement; the gain fitted on the index's own
+    clips (each synthesised without its own instances) brings held-out clips' inner-lip range
+    back towards the tracked one without changing the correlation."""
+    from facegraph.nodes.retarget.measures import mouth_opening, pearson
+    aam, tracks, alignment, _, held = text_corpus
+    assert 1.0 < float(units.articulation_) <= 2.0
+    ratio, corr = {}, {}
+    for g in (1.0, None):
+        sd, r = [], []
+        for c in [c for c in held if c in alignment["clips"]]:
+            synth, _ = units.synthesize(alignment["clips"][c], articulation=g)
+            m = mouth_opening(aam.landmarks(synth))
+            real = mouth_opening(np.asarray(tracks[c]["landmarks"]))
+            n = min(len(m), len(real))
+            sd.append((m[:n].std(), real[:n].std()))
+            r.append(pearson(m[:n], real[:n]))
+        sd = np.asarray(sd)
+        ratio[g], corr[g] = sd[:, 0].mean() / sd[:, 1].mean(), np.mean(r)
+    assert abs(ratio[None] - 1) < abs(ratio[1.0] - 1), ratio
+    assert abs(corr[None] - corr[1.0]) < 0.02, corr
+    units.save(tmp_path / "u")
+    assert float(UnitIndex.load(tmp_path / "u").articulation_) == float(units.articulation_)

@@ -159,7 +159,7 @@ class BuildUnits(Node):
     trajectories), Table 1 and viseme clusters."""
 
     type_name = "text.build_units"
-    version = "3"
+    version = "4"
     inputs = {
         "model": value("AAMModel", "the AAM the tracks belong to"),
         "tracks": value("CorpusTracks", "{clip: {params, converged, ...}}"),
@@ -212,7 +212,7 @@ class UnitSelect(Node):
     from the index back off to the most similar present phone (reported)."""
 
     type_name = "text.unit_select"
-    version = "2"
+    version = "3"
     inputs = {
         "phones": value("PhoneTrack", "target phones with times"),
         "units": value("UnitIndex", "text.build_units output"),
@@ -231,6 +231,9 @@ class UnitSelect(Node):
         "duration_weight": Param(float, 0.2, range=(0.0, None),
                                  doc="weight of duration mismatch in the selection cost"),
         "piece_s": Param(float, 10.0, range=(0.5, None), doc="output chunk length, s"),
+        "articulation": Param(float, None, range=(0.0, 5.0),
+                              doc="scale of the mouth's deviations from the mean (default: the "
+                                  "index's, fitted on its own clips; 1: plain average)"),
     }
 
     def setup(self, values):
@@ -256,7 +259,8 @@ class UnitSelect(Node):
             params, rep = u.synthesize(self.phones, k=self.p["k"], context=self.p["context"],
                                        smoothing=self.p["smoothing"],
                                        duration_weight=self.p["duration_weight"],
-                                       frame_range=(f0, f1))
+                                       frame_range=(f0, f1),
+                                       articulation=self.p["articulation"])
             backoff.update(rep["backoff"])
             self.ctx.progress(f1, n, "unit selection (frames)")
             t_us = (np.arange(f0, f1) * (1e6 / fps)).round().astype(np.int64)
