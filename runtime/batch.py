@@ -61,12 +61,14 @@ class RunResult:
         return out
 
     def summary(self):
-        """A JSON-able digest: executed/cached nodes and the sinks' value outputs."""
+        """A JSON-able digest: executed/cached nodes and the sinks' value outputs (scalars,
+        and lists of strings such as the several files one sink writes)."""
         from .events import _jsonable
         sinks = {}
         for nid in self.graph.sinks():
             vals = {p: v for p, v in self.outputs(nid).items()
-                    if isinstance(v, (str, int, float, bool)) or v is None}
+                    if isinstance(v, (str, int, float, bool)) or v is None
+                    or (isinstance(v, list) and all(isinstance(x, str) for x in v))}
             if vals:
                 sinks[nid] = vals
         return _jsonable({"graph": self.graph.name, "executed": self.executed,

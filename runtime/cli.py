@@ -144,7 +144,10 @@ def _print_outputs(outputs):
     each; nothing for outputs that are off (None)."""
     for nid, outs in outputs.items():
         for port, v in outs.items():
-            if v is not None:
+            if isinstance(v, list):
+                for i, x in enumerate(v):
+                    print(f"  {nid}.{port}[{i}] = {x}")
+            elif v is not None:
                 print(f"  {nid}.{port} = {v}")
 
 

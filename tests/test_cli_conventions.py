@@ -110,3 +110,14 @@ def test_voice_to_face_trains_only_the_map_it_uses(chosen, other, tmp_path):
     state, _ = sched.plan(g, signatures(g), g.sinks())
     assert state[chosen] == "run" and state[other] == "skip"
     assert state["sample"] == "run" and state["map"] == "run"
+
+
+def test_sinks_that_write_several_files_print_each(cli, tmp_path):
+    doc = {"facegraph": 1, "name": "lists",
+           "nodes": {"src": {"type": "test.const", "params": {"value": ["a.json", "b.json"]}}}}
+    rc, out, _ = cli("run", graph_file(tmp_path, doc))
+    assert rc == 0 and "  src.value[0] = a.json" in out and "  src.value[1] = b.json" in out
+    doc["nodes"]["src"]["params"]["value"] = [1, 2]     # not a list of paths: not printed
+    rc, out, _ = cli("run", graph_file(tmp_path, doc))
+    assert rc == 0 and "src.value" not in out
+
