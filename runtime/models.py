@@ -401,11 +401,10 @@ def _read_files(folder, m):
 
 # --- generic nodes and codecs ---------------------------------------------------------------
 
-def model_codec(model_class, sub="model"):
-    """``{"save": ..., "load": ...}`` for ``types.add``: the batch cache stores a value of this
-    port type as a model folder ``<entry>/<port>/<sub>``."""
-    return {"save": lambda obj, folder: obj.save(Path(folder) / sub),
-            "load": lambda folder: model_class.load(Path(folder) / sub)}
+def model_codec(model_class):
+    """``{"save": ..., "load": ...}`` for ``types.add(name, parent, doc, **model_codec(cls))``:
+    the batch cache stores a value of this port type as its model folder."""
+    return {"save": lambda obj, folder: obj.save(folder), "load": model_class.load}
 
 
 def _only(ports, what, cls):
@@ -423,7 +422,10 @@ class LoadModel(Node):
 
     def finish(self):
         port = _only(self.outputs, "output", type(self))
-        return {port: self.model_class.load(self.input_path("path"))}
+        try:
+            return {port: self.model_class.load(self.input_path("path"))}
+        except InputError as exc:
+            raise InputError(f"{self.ctx.node_id}: {exc}") from None
 
     def input_path(self, name):
         """The resolved path of a ``Param("path")`` (``data:`` and ``~`` expanded)."""

@@ -2,16 +2,9 @@
 
 from facegraph.nodes.common import register_face_types
 from facegraph.nodes.retarget import nodes_retarget, nodes_sources
+from facegraph.nodes.retarget.mapping import Retargeting
 from facegraph.runtime import hookimpl
-
-
-def _save_retargeting(obj, folder):
-    obj.save(folder)
-
-
-def _load_retargeting(folder):
-    from facegraph.nodes.retarget.mapping import Retargeting
-    return Retargeting.load(folder)
+from facegraph.runtime.models import model_codec
 
 
 @hookimpl
@@ -20,7 +13,7 @@ def facegraph_register_types(types):
     types.add("Retargeting", parent="Model",
               doc="an expression-cloning map from a source AAM to a target AAM "
                   "(facegraph.nodes.retarget.Retargeting)",
-              save=_save_retargeting, load=_load_retargeting)
+              **model_codec(Retargeting))
 
 
 @hookimpl

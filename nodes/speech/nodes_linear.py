@@ -15,6 +15,7 @@ import numpy as np
 
 from facegraph.nodes.audio.features import KINDS
 from facegraph.runtime import InputError, Node, Param, Port, value
+from facegraph.runtime.models import LoadModel, model_codec
 
 from ._mapnode import VoiceMapNode
 from .common import (corpus_features, full_params, select_training_clips,
@@ -29,20 +30,11 @@ DEFAULT_CONTEXT = 4
 DEFAULT_COMPONENTS = 5
 
 
-def save_linear(model, folder):
-    """Codec of the ``LinearVoiceMap`` port type: the model folder."""
-    model.save(folder)
-
-
-def load_linear(folder):
-    return LinearVoiceMap.load(folder)
-
-
 def register_types(types):
     """Register ``LinearVoiceMap`` (called from the speech plugin's type hook)."""
     types.add("LinearVoiceMap", parent="Model",
               doc="the CCA-linear audio-to-AAM map (speech.train_linear)",
-              save=save_linear, load=load_linear)
+              **model_codec(LinearVoiceMap))
 
 
 def feature_options(kind, *, n_mfcc=13, order=12, deltas=False):
@@ -173,17 +165,11 @@ class MapLinear(VoiceMapNode):
         return self._outputs(full_params(Y, self.similarity), core.t_us, meta)
 
 
-class LoadLinear(Node):
+class LoadLinear(LoadModel):
     """Load a fitted linear voice map from its model folder (written by speech.train_linear's
     ``out`` or ``LinearVoiceMap.save``)."""
 
     type_name = "speech.load_linear"
     version = "1"
+    model_class = LinearVoiceMap
     outputs = {"linear": value("LinearVoiceMap", "the map")}
-    params = {"path": Param("path", doc="the model folder (manifest.json + arrays.npz)")}
-
-    def finish(self):
-        try:
-            return {"linear": LinearVoiceMap.load(self.p["path"])}
-        except InputError as exc:
-            raise InputError(f"{self.ctx.node_id}: {exc}") from None

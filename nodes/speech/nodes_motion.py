@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
+from facegraph.runtime.models import model_codec
 
 from .common import select_training_clips
 from .motion import MotionIndex, apply_motion, prosody, region_weights
@@ -20,7 +21,7 @@ def register_types(types):
     """Register ``MotionIndex`` (called from the speech plugin's type hook)."""
     types.add("MotionIndex", parent="Model",
               doc="whole-face trajectories and prosody of a corpus (speech.build_motion)",
-              save=lambda m, folder: m.save(folder), load=MotionIndex.load)
+              **model_codec(MotionIndex))
 
 
 class BuildMotion(Node):

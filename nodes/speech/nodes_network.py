@@ -15,6 +15,7 @@ from pathlib import Path
 import numpy as np
 
 from facegraph.runtime import InputError, Node, Param, Port, value
+from facegraph.runtime.models import LoadModel, SaveModel, model_codec
 
 from ._mapnode import VoiceMapNode
 from .common import corpus_features, select_training_clips
@@ -26,19 +27,10 @@ DEFAULT_ALPHA = 100.0
 MAX_CONTEXT = 12
 
 
-def save_network(net, folder):
-    """Codec of the ``VoiceNetwork`` port type: the model folder."""
-    net.save(folder)
-
-
-def load_network(folder):
-    return VoiceNetwork.load(folder)
-
-
 def register_types(types):
     """Register ``VoiceNetwork`` (called from the speech plugin's type hook)."""
     types.add("VoiceNetwork", parent="Model", doc="the MFCC-to-AAM network (speech.train_network)",
-              save=save_network, load=load_network)
+              **model_codec(VoiceNetwork))
 
 
 class TrainNetwork(Node):
@@ -179,20 +171,14 @@ class MapNetwork(VoiceMapNode):
         return self._outputs(params, core.t_us, meta)
 
 
-class LoadNetwork(Node):
+class LoadNetwork(LoadModel):
     """Load a trained voice network from its model folder (written by speech.train_network's
     ``out`` or ``VoiceNetwork.save``)."""
 
     type_name = "speech.load_network"
     version = "1"
+    model_class = VoiceNetwork
     outputs = {"network": value("VoiceNetwork", "the network")}
-    params = {"path": Param("path", doc="the model folder (manifest.json + arrays.npz)")}
-
-    def finish(self):
-        try:
-            return {"network": VoiceNetwork.load(self.p["path"])}
-        except InputError as exc:
-            raise InputError(f"{self.ctx.node_id}: {exc}") from None
 
 
 class MapVoice(VoiceMapNode):
@@ -242,20 +228,9 @@ class MapVoice(VoiceMapNode):
         self.inner.close()
 
 
-class SaveNetwork(Node):
+class SaveNetwork(SaveModel):
     """Write a voice network as a model folder (atomic; overwrites)."""
 
     type_name = "speech.save_network"
     version = "1"
     inputs = {"network": value("VoiceNetwork", "the network")}
-    outputs = {"path": value("File", "the folder written")}
-    params = {"path": Param("outpath", doc="model folder to write")}
-
-    def setup(self, values):
-        net = values.get("network")
-        if net is None:
-            raise InputError(f"{self.ctx.node_id}: input 'network' is not connected")
-        net.save(Path(self.p["path"]))
-
-    def finish(self):
-        return {"path": str(self.p["path"])}

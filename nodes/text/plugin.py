@@ -2,16 +2,9 @@
 
 from facegraph.nodes.common import register_face_types
 from facegraph.nodes.text import nodes_text
+from facegraph.nodes.text.unitsel import UnitIndex
 from facegraph.runtime import hookimpl
-
-
-def _save_units(units, folder):
-    units.save(folder)
-
-
-def _load_units(folder):
-    from facegraph.nodes.text.unitsel import UnitIndex
-    return UnitIndex.load(folder)
+from facegraph.runtime.models import model_codec
 
 
 @hookimpl
@@ -19,7 +12,7 @@ def facegraph_register_types(types):
     register_face_types(types)
     types.add("UnitIndex", parent="Model",
               doc="unit-selection index: phone instances with contexts, visual similarity",
-              save=_save_units, load=_load_units)
+              **model_codec(UnitIndex))
 
 
 @hookimpl
