@@ -16,7 +16,7 @@ import numpy as np
 
 from facegraph.runtime import InputError
 
-from ..geometry import apply_similarity, delaunay, fit_similarity, render_into
+from ..geometry import apply_similarity, delaunay, fit_similarity, triangle_affines
 
 __all__ = ["StillFollower", "colour_offset", "face_ssim"]
 
@@ -33,6 +33,9 @@ class StillFollower:
         half-heights (the hair reaches above the brows, the neck below the chin).
     n_ring : int          points on the ring
     edge : int            fixed points along each side of the frame
+    map_scale : float     the warp's map is computed at this fraction of the frame size and
+                          interpolated up (the displacement is smooth: piecewise affine, and
+                          the face itself is drawn over it); 0.5 makes a frame about 4x faster
 
     Attributes
     ----------
@@ -40,7 +43,7 @@ class StillFollower:
     triangles_ : np.ndarray [shape=(n_tri, 3)]
     """
 
-    def __init__(self, still, landmarks, *, ring=(1.6, 1.9), n_ring=16, edge=5):
+    def __init__(self, still, landmarks, *, ring=(1.6, 1.9), n_ring=16, edge=5, map_scale=0.5):
         still = np.asarray(still)
         if still.ndim != 3 or still.shape[2] != 3 or still.dtype != np.uint8:
             raise InputError(f"still: expected a uint8 (H, W, 3) RGB image, got {still.dtype} "
@@ -69,6 +72,7 @@ class StillFollower:
         self.border_ = border
         self.points_ = np.concatenate([L, ringp, border])
         self.triangles_ = delaunay(self.points_)
+        self.map_scale = float(map_scale)
 
     def target_points(self, landmarks):
         """Where the still's mesh points go for a face at ``landmarks`` (n_points, 2)."""
@@ -79,9 +83,32 @@ class StillFollower:
 
     def warp(self, landmarks):
         """The still with its face moved to ``landmarks`` (n_points, 2): (H, W, 3) uint8."""
-        out = self.still.copy()
-        render_into(out, self.still, self.points_, self.target_points(landmarks),
-                    self.triangles_)
+        import cv2
+        H, W = self.still.shape[:2]
+        s = self.map_scale
+        h, w = int(np.ceil(H * s)), int(np.ceil(W * s))
+        target = self.target_points(landmarks)
+        # which triangle covers each map pixel (OpenCV rasterises), then its affine back into
+        # the still: one remap, no per-pixel tests
+        index = np.zeros((h, w), np.uint16)
+        pts = np.round(target * s * 16).astype(np.int32)[self.triangles_]
+        for t, tri in enumerate(pts):
+            cv2.fillConvexPoly(index, tri, t + 1, lineType=cv2.LINE_8, shift=4)
+        coef = np.empty((len(self.triangles_) + 1, 6), np.float32)
+        coef[0] = (1, 0, 0, 0, 1, 0)                       # uncovered (edge rounding): identity
+        coef[1:] = triangle_affines(target, self.points_, self.triangles_).reshape(-1, 6)
+        c = coef[index]                                    # (h, w, 6)
+        xs = ((np.arange(w) + 0.5) / s - 0.5).astype(np.float32)[None, :]   # full-frame x, y
+        ys = ((np.arange(h) + 0.5) / s - 0.5).astype(np.float32)[:, None]   # of map pixels
+        mx = c[..., 0] * xs + c[..., 1] * ys + c[..., 2]
+        my = c[..., 3] * xs + c[..., 4] * ys + c[..., 5]
+        if (h, w) != (H, W):
+            mx = cv2.resize(mx, (W, H), interpolation=cv2.INTER_LINEAR)
+            my = cv2.resize(my, (W, H), interpolation=cv2.INTER_LINEAR)
+        out = cv2.remap(self.still, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        e = int(np.ceil(1 / s))   # the interpolated map is half a map pixel off at the edge,
+        out[:e], out[-e:] = self.still[:e], self.still[-e:]    # which does not move anyway
+        out[:, :e], out[:, -e:] = self.still[:, :e], self.still[:, -e:]
         return out
 
     def warp_many(self, landmarks):
