@@ -3,6 +3,8 @@ follows the face (nodes/aam/blend.py), on real GRID s1 clips and their AAM track
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 
@@ -180,3 +182,25 @@ def test_add_motion_node(grid_aam, motion_setup, grid_s1):
     assert 0.3 < np.std(calm[:, 2]) / np.std(p[:, 2]) < 0.7
     with pytest.raises(InputError, match="connect"):
         run_node(AddMotion, {}, dict(values, motion=None))
+
+
+@pytest.mark.parametrize("graph", ["text_to_face", "lipsync", "voice_to_face",
+                                   "voice_to_face_linear"])
+def test_graphs_wire_the_motion_controls(graph):
+    """Every speaking-face graph passes motion, blinks and seed to speech.add_motion, whose
+    output is what is rendered; an out-of-range gain is a validation problem."""
+    from pathlib import Path
+
+    from facegraph.runtime import default_environment
+    from facegraph.runtime.graphfile import load_graph_doc
+    from facegraph.runtime.validate import build_graph
+    path = Path(__file__).resolve().parents[1] / "graphs" / f"{graph}.json"
+    g = build_graph(load_graph_doc(path, sets=["motion=0.5", "blinks=false", "seed=7"]),
+                    default_environment())
+    move = g.nodes["move"]
+    assert move.cls.type_name == "speech.add_motion"
+    assert (move.params["motion"], move.params["blinks"], move.params["seed"]) == (0.5, False, 7)
+    raw = json.loads(path.read_text())["nodes"]
+    assert "move.params" in [v for n in raw.values() for v in (n.get("in") or {}).values()]
+    with pytest.raises(Exception, match="motion"):
+        build_graph(load_graph_doc(path, sets=["motion=9"]), default_environment())
