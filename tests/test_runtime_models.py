@@ -12,11 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from facegraph.runtime import InputError, RunContext, run_node, value
+from facegraph.runtime import (InputError, Node, Param, RunContext, hookimpl, load_environment,
+                               run_node, value)
+from facegraph.runtime.batch import BatchScheduler
 from facegraph.runtime.cache import memo
+from facegraph.runtime.graphfile import load_graph_doc
 from facegraph.runtime.models import (LoadModel, ModelFolder, SaveModel, manifest_checksum,
                                       read_model, write_model)
 from facegraph.runtime.paths import cache_root, project_root
+from facegraph.runtime.validate import build_graph
 
 
 class Toy(ModelFolder):
@@ -305,3 +309,35 @@ def test_generic_load_and_save_nodes(tmp_path):
         run_node(SaveToy, {"path": str(tmp_path / "c")}, {"toy": None})
     with pytest.raises(InputError, match="no model folder"):
         run_node(LoadToy, {"path": str(tmp_path / "missing")})
+
+
+class MemoNode(Node):  # computes its value once through ctx.memo
+    """Outputs ``n * 2``, kept in the run's cache."""
+    type_name = "test.memo_double"
+    outputs = {"y": value("Json", "n * 2")}
+    params = {"n": Param(int, 3, doc="input")}
+    calls = []
+
+    def finish(self):
+        def compute():
+            MemoNode.calls.append(self.p["n"])
+            return {"y": self.p["n"] * 2}
+        return {"y": self.ctx.memo({"what": "test.memo_double", "n": self.p["n"]}, compute)["y"]}
+
+
+def test_scheduler_runs_memo_in_the_cache_it_was_given(tmp_path, monkeypatch):
+    class Plugin:
+        @hookimpl
+        def facegraph_register_nodes(self, registry):
+            registry.add(MemoNode)
+
+    monkeypatch.setenv("FACEGRAPH_CACHE", str(tmp_path / "env_cache"))  # not this one
+    env = load_environment(extra_plugins=[("memo", Plugin())], use_entry_points=False)
+    doc = {"facegraph": 1, "name": "memo", "nodes": {"m": {"type": "test.memo_double"}}}
+    for _ in range(2):  # the second run: the node runs again (no output cache), memo hits
+        res = BatchScheduler(env, cache_dir=tmp_path / "flag_cache", use_cache=False).run(
+            build_graph(load_graph_doc(doc), env))
+        assert res.values[("m", "y")] == 6
+    assert MemoNode.calls == [3]
+    assert list((tmp_path / "flag_cache" / "memo").rglob("key.json"))
+    assert not (tmp_path / "env_cache").exists()
