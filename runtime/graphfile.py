@@ -57,24 +57,70 @@ class JsonObject(dict):
             self[k] = v
 
 
+#: Graph files are small (the largest shipped one is a few KiB); anything bigger is refused
+#: unread rather than loaded into memory (``/dev/zero`` as a graph file).
+MAX_GRAPH_BYTES = 4 << 20
+#: Deepest nesting a graph needs is about 6 (nodes.<id>.params.<name>.[list]...); a parameter
+#: may hold a small nested structure, so allow some room, but refuse pathological depth before
+#: anything recurses over it (reference substitution, validation, the cache signature).
+MAX_DEPTH = 32
+
+
+def _depth_exceeded(doc, limit):
+    """The JSON path of the first container nested deeper than ``limit``, else None
+    (iterative: a deep document must not exhaust Python's stack here either)."""
+    stack = [(doc, 1, "")]
+    while stack:
+        value, depth, path = stack.pop()
+        items = (value.items() if isinstance(value, dict) else enumerate(value)
+                 if isinstance(value, list) else ())
+        for k, v in items:
+            if isinstance(v, (dict, list)):
+                sub = f"{path}.{k}" if path else str(k)
+                if depth + 1 > limit:
+                    return sub
+                stack.append((v, depth + 1, sub))
+    return None
+
+
 def parse_json_text(text, source="<string>"):
-    """Parse JSON; a syntax error becomes an :class:`InputError` naming file, line and column."""
+    """Parse JSON; a syntax error becomes an :class:`InputError` naming file, line and column,
+    and nesting deeper than :data:`MAX_DEPTH` one clear InputError (never a RecursionError)."""
     try:
-        return json.loads(text, object_pairs_hook=JsonObject)
+        doc = json.loads(text, object_pairs_hook=JsonObject)
     except json.JSONDecodeError as exc:
         lines = text.splitlines()
         line = lines[exc.lineno - 1] if 0 < exc.lineno <= len(lines) else ""
         raise InputError(f"{source}:{exc.lineno}:{exc.colno}: malformed JSON: {exc.msg}\n"
                          f"    {line}\n    {' ' * (exc.colno - 1)}^") from None
+    except RecursionError:
+        raise InputError(f"{source}: JSON nested too deeply (a graph needs at most "
+                         f"{MAX_DEPTH} levels)") from None
+    check_depth(doc, source)
+    return doc
+
+
+def check_depth(doc, source="graph"):
+    """InputError when ``doc`` nests deeper than :data:`MAX_DEPTH` (naming the JSON path)."""
+    where = _depth_exceeded(doc, MAX_DEPTH)
+    if where is not None:
+        raise InputError(f"{source}: JSON nested deeper than {MAX_DEPTH} levels at "
+                         f"{where[:200]} (a graph needs far fewer)")
 
 
 def read_graph_file(path):
     """The JSON document of a graph file (not yet migrated or validated)."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with open(path, "rb") as f:
+            data = f.read(MAX_GRAPH_BYTES + 1)  # never more: /dev/zero, a video given by mistake
+        if len(data) > MAX_GRAPH_BYTES:
+            raise InputError(f"{path}: not a graph file: larger than {MAX_GRAPH_BYTES >> 20} MiB")
+        text = data.decode("utf-8")
     except FileNotFoundError:
         raise InputError(f"graph file not found: {path}") from None
+    except IsADirectoryError:
+        raise InputError(f"{path} is a folder, not a graph file") from None
     except (OSError, UnicodeDecodeError) as exc:
         raise InputError(f"cannot read graph file {path}: {exc}") from None
     doc = parse_json_text(text, str(path))
@@ -150,7 +196,12 @@ def parse_cli_value(text):
         value = json.loads(text)
     except ValueError:
         value = text
-    return _literal(value)
+    except RecursionError:
+        raise InputError(f"--set value nested too deeply ({text[:40]}...)") from None
+    try:
+        return _literal(value)
+    except RecursionError:
+        raise InputError(f"--set value nested too deeply ({text[:40]}...)") from None
 
 
 def _literal(value):
@@ -325,9 +376,12 @@ def load_graph_doc(path_or_doc, sets=(), data=None, migrations=None) -> GraphDoc
     ``sets`` holds ``(key, value)`` pairs or ``"key=value"`` strings.
     """
     sets = [parse_set(s) if isinstance(s, str) else tuple(s) for s in sets]
+    for key, value in sets:
+        check_depth([value], f"--set {key}")
     if isinstance(path_or_doc, dict):
         doc, path = JsonObject(path_or_doc.items()), None
         source = "graph"
+        check_depth(doc, source)
     else:
         path = Path(path_or_doc)
         doc, source = read_graph_file(path), str(path)

@@ -5,6 +5,8 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
+from .errors import InputError
+
 _HERE = Path(__file__).resolve().parent
 
 
@@ -48,8 +50,23 @@ def resolve_input_path(value: str, base_dir=None, data=None) -> Path:
     relative path is under ``base_dir`` (the graph file's folder; the working directory for
     values given on the command line); ``~`` is expanded."""
     if value.startswith("data:"):
-        return data_root(data) / value[len("data:"):].lstrip("/")
+        return data_path(value[len("data:"):], data)
     p = Path(value).expanduser()
     if p.is_absolute():
         return p
     return (Path(base_dir) if base_dir else Path.cwd()) / p
+
+
+def data_path(relative: str, data=None) -> Path:
+    """``relative`` under the data root, refused (InputError naming the root) when it leaves it.
+
+    The check is on the path as written (``..`` segments folded), not on where symlinks inside
+    the root point: a data root may well be a tree of links to elsewhere, but a graph file must
+    not reach ``data:../../etc/hostname``.
+    """
+    root = data_root(data)
+    full = Path(os.path.normpath(root / relative.lstrip("/")))
+    if full != root and root not in full.parents:
+        raise InputError(f"data:{relative} leaves the data root {root}; data: paths must stay "
+                         "inside it (--data DIR or FACEGRAPH_DATA moves the root)")
+    return full

@@ -6,7 +6,8 @@ graph file (``nodes.fit.in.frames``), a message and a hint. Codes:
 ``unknown_key``, ``bad_graph`` (top-level shape), ``unknown_type``, ``unknown_node``,
 ``unknown_port``, ``type_mismatch``, ``kind_mismatch``, ``missing_input``, ``two_producers``,
 ``cycle``, ``unknown_param``, ``missing_param``, ``bad_param``, ``malformed_reference``,
-``unknown_reference``, ``missing_file``, ``unknown_set``, ``bad_map``.
+``unknown_reference``, ``missing_file``, ``bad_path`` (a ``data:`` path leaving the data root),
+``unknown_set``, ``bad_map``.
 
 No cascades: a node of unknown type yields one problem; edges to and from it are not checked
 (its ports are unknown), and a node whose parameters fail is still wired and checked.
@@ -19,7 +20,7 @@ from dataclasses import asdict, dataclass
 
 import networkx as nx
 
-from .errors import GraphError
+from .errors import GraphError, InputError
 from .graph import Graph, NodeSpec
 from .graphfile import GraphDoc, RefError, apply_sets, substitute
 from .paths import resolve_input_path
@@ -68,6 +69,31 @@ def check_graph(gdoc: GraphDoc, env):
     def add(code, node, where, path, message, hint=""):
         problems.append(Problem(code, node, where, path, message, hint))
 
+    mode, nodes_doc = _check_top(doc, add)
+    if nodes_doc is None:
+        return None, problems
+    resolved_params, lookup, node_sets = _graph_params(doc, gdoc, add)
+    _check_map(doc, lookup.gparams, add)
+    specs = {}
+    for nid, ndoc in nodes_doc.items():
+        spec = _check_node(nid, ndoc, env, node_sets, lookup, gdoc, add)
+        if spec is not None:
+            specs[nid] = spec
+    g, missing = _wire(nodes_doc, specs, env, add)
+    for nid, port, p in missing:  # hints once the wiring is known (no self or cycle hints)
+        add("missing_input", nid, port, f"nodes.{nid}.in.{port}",
+            f"{specs[nid].cls.type_name} needs input {port!r} ({p.type} {p.kind})",
+            _producers_hint(env, specs, p, nid, g))
+    _check_cycles(g, add)
+    if problems:
+        return None, problems
+    graph = Graph(name=gdoc.name, nodes=specs, nx=g, doc=doc.get("doc", ""), mode=mode,
+                  params=resolved_params, path=gdoc.path, data=gdoc.data)
+    return graph, []
+
+
+def _check_top(doc, add):
+    """Top-level keys, mode, the shape of ``nodes`` and ``params``: ``(mode, nodes or None)``."""
     for key in doc:
         if key not in TOP_KEYS:
             add("unknown_key", None, key, key, f"unknown top-level key {key!r}",
@@ -81,18 +107,34 @@ def check_graph(gdoc: GraphDoc, env):
     if not isinstance(nodes_doc, dict) or not nodes_doc:
         add("bad_graph", None, "nodes", "nodes",
             "'nodes' must be a non-empty object of node id -> node", "see docs: graph files")
-        return None, problems
+        return mode, None
     if doc.get("params") is not None and not isinstance(doc.get("params"), dict):
         add("bad_graph", None, "params", "params", "'params' must be an object of name -> value")
     for nid in getattr(nodes_doc, "duplicates", {}):
         add("bad_graph", nid, None, f"nodes.{nid}", f"node id {nid!r} is used more than once",
             "node ids must be unique")
+    return mode, nodes_doc
 
+
+class _Lookup:
+    """Graph-parameter lookup for node parameters: a parameter that failed to resolve was
+    reported once already, so references to it raise a silent ``reported`` RefError."""
+
+    def __init__(self, gparams, bad):
+        self.gparams, self.bad = gparams, bad
+
+    def __call__(self, name):
+        if name in self.bad:
+            raise RefError("reported", "")
+        return self.gparams.lookup(name)
+
+
+def _graph_params(doc, gdoc, add):
+    """``--set`` items and graph parameters: every one must resolve (unknown references, loops).
+    Returns ``(resolved values, lookup, node_sets)``."""
     gparams, node_sets, set_problems = apply_sets(doc, gdoc.sets)
     for code, key, message, hint in set_problems:
         add(code, None, key, f"--set {key}", message, hint)
-
-    # Graph parameters: every one must resolve (references to unknown ones, loops).
     resolved_params, bad = {}, set()
     for name in gparams.raw:
         try:
@@ -100,125 +142,134 @@ def check_graph(gdoc: GraphDoc, env):
         except RefError as e:
             bad.add(name)
             add(e.code, None, name, f"params.{name}", e.message, e.hint)
+    return resolved_params, _Lookup(gparams, bad), node_sets
 
-    def lookup(name):  # no cascade: a broken graph parameter is reported once, above
-        if name in bad:
-            raise RefError("reported", "")
-        return gparams.lookup(name)
 
-    _check_map(doc, gparams, add)
+def _unknown_type_hint(tname, env):
+    hint = _did_you_mean(tname, env.nodes.names(), "registered types")
+    prefix = tname.split(".")[0]
+    broken = [p for p in env.problems if p.plugin.startswith(prefix)
+              or prefix in p.distribution.replace("-", "_").replace(".", "_").split("_")]
+    if broken:
+        hint += "; it may come from a plugin that failed to load: " + "; ".join(
+            str(p) for p in broken)
+    elif env.problems:
+        hint += f"; {len(env.problems)} plugin problem(s): see `facegraph plugins`"
+    return hint
 
-    registry = env.nodes
-    specs, good = {}, set()
-    for nid, ndoc in nodes_doc.items():
-        npath = f"nodes.{nid}"
-        if "." in nid or not nid:
-            add("bad_graph", nid, None, npath, f"node id {nid!r} must be non-empty without '.'",
-                "ports are referred to as node.port")
-        if not isinstance(ndoc, dict):
-            add("bad_graph", nid, None, npath, "a node is an object with a 'type'")
-            continue
-        for key in ndoc:
-            if key not in NODE_KEYS:
-                add("unknown_key", nid, key, f"{npath}.{key}", f"unknown node key {key!r}",
-                    _did_you_mean(key, NODE_KEYS, "node keys"))
-        tname = ndoc.get("type")
-        if not isinstance(tname, str):
-            add("bad_graph", nid, "type", f"{npath}.type", "the node has no 'type' string")
-            continue
-        cls = registry.get(tname)
-        if cls is None:
-            hint = _did_you_mean(tname, registry.names(), "registered types")
-            prefix = tname.split(".")[0]
-            broken = [p for p in env.problems if p.plugin.startswith(prefix)
-                      or prefix in p.distribution.replace("-", "_").replace(".", "_").split("_")]
-            if broken:
-                hint += "; it may come from a plugin that failed to load: " + "; ".join(
-                    str(p) for p in broken)
-            elif env.problems:
-                hint += f"; {len(env.problems)} plugin problem(s): see `facegraph plugins`"
-            add("unknown_type", nid, "type", f"{npath}.type", f"unknown node type {tname!r}", hint)
-            continue
-        on_error = ndoc.get("on_error", "fail")
-        if on_error not in ON_ERROR:
-            add("bad_param", nid, "on_error", f"{npath}.on_error",
-                f"on_error must be one of {list(ON_ERROR)}, not {on_error!r}")
-        params, input_paths, output_paths = _check_params(
-            nid, cls, ndoc.get("params", {}), node_sets, lookup, gdoc, add)
-        specs[nid] = NodeSpec(nid, tname, cls, params, {}, on_error, input_paths, output_paths)
-        good.add(nid)
 
-    # Wiring.
+def _check_node(nid, ndoc, env, node_sets, lookup, gdoc, add):
+    """One node's id, keys, type and parameters: its NodeSpec (inputs not wired yet), or None
+    when its type is unknown (then nothing about its ports is checked: no cascade)."""
+    npath = f"nodes.{nid}"
+    if "." in nid or not nid:
+        add("bad_graph", nid, None, npath, f"node id {nid!r} must be non-empty without '.'",
+            "ports are referred to as node.port")
+    if not isinstance(ndoc, dict):
+        add("bad_graph", nid, None, npath, "a node is an object with a 'type'")
+        return None
+    for key in ndoc:
+        if key not in NODE_KEYS:
+            add("unknown_key", nid, key, f"{npath}.{key}", f"unknown node key {key!r}",
+                _did_you_mean(key, NODE_KEYS, "node keys"))
+    tname = ndoc.get("type")
+    if not isinstance(tname, str):
+        add("bad_graph", nid, "type", f"{npath}.type", "the node has no 'type' string")
+        return None
+    cls = env.nodes.get(tname)
+    if cls is None:
+        add("unknown_type", nid, "type", f"{npath}.type", f"unknown node type {tname!r}",
+            _unknown_type_hint(tname, env))
+        return None
+    on_error = ndoc.get("on_error", "fail")
+    if on_error not in ON_ERROR:
+        add("bad_param", nid, "on_error", f"{npath}.on_error",
+            f"on_error must be one of {list(ON_ERROR)}, not {on_error!r}")
+    params, input_paths, output_paths = _check_params(
+        nid, cls, ndoc.get("params", {}), node_sets, lookup, gdoc, add)
+    return NodeSpec(nid, tname, cls, params, {}, on_error, input_paths, output_paths)
+
+
+def _wire(nodes_doc, specs, env, add):
+    """Connect the nodes' ``in`` references: ``(networkx graph, missing inputs)`` where missing
+    inputs are ``(node, port, Port)`` of required inputs nothing connects."""
     g = nx.DiGraph()
     g.add_nodes_from(specs)
-    for nid, ndoc in nodes_doc.items():
-        if nid not in good:
-            continue
-        cls = specs[nid].cls
-        ins = ndoc.get("in", {})
+    missing = []
+    for nid, spec in specs.items():
+        ins = nodes_doc[nid].get("in", {})
         ipath = f"nodes.{nid}.in"
-        if not isinstance(ins, dict):
+        if not isinstance(ins, dict):  # one problem: not also "missing input" for each port
             add("bad_graph", nid, "in", ipath, "'in' must be an object of port -> \"node.port\"")
-            ins = {}
+            continue
         for port, dups in getattr(ins, "duplicates", {}).items():
             add("two_producers", nid, port, f"{ipath}.{port}",
                 f"input {port!r} is given {len(dups)} producers: {', '.join(map(str, dups))}",
                 "an input takes exactly one producer; add a node that merges them")
         for port, ref in ins.items():
-            ppath = f"{ipath}.{port}"
-            if port not in cls.inputs:
-                add("unknown_port", nid, port, ppath,
-                    f"{cls.type_name} has no input {port!r}",
-                    _did_you_mean(port, cls.inputs, "its inputs"))
+            edge = _check_edge(nid, spec.cls, port, ref, ins, nodes_doc, specs, env, add)
+            if edge is None:
                 continue
-            if isinstance(ref, list):
-                if len(ref) > 1:
-                    if port not in getattr(ins, "duplicates", {}):
-                        add("two_producers", nid, port, ppath,
-                            f"input {port!r} is given {len(ref)} producers: {', '.join(map(str, ref))}",
-                            "an input takes exactly one producer; add a node that merges them")
-                    continue
-                ref = ref[0] if ref else None
-            if not isinstance(ref, str) or ref.count(".") != 1 or not all(ref.split(".")):
-                add("malformed_reference", nid, port, ppath,
-                    f"input {port!r}: expected \"node.port\", got {ref!r}")
-                continue
-            src, sport = ref.split(".")
-            if src not in nodes_doc:
-                add("unknown_node", nid, port, ppath, f"input {port!r} refers to node {src!r}, "
-                    "which is not in the graph", _did_you_mean(src, nodes_doc, "nodes"))
-                continue
-            if src not in good:
-                continue  # that node's own problem is reported already
-            scls = specs[src].cls
-            if sport not in scls.outputs:
-                add("unknown_port", nid, port, ppath,
-                    f"node {src!r} ({scls.type_name}) has no output {sport!r}",
-                    _did_you_mean(sport, scls.outputs, "its outputs"))
-                continue
-            out_p, in_p = scls.outputs[sport], cls.inputs[port]
-            if not env.types.is_subtype(out_p.type, in_p.type):
-                add("type_mismatch", nid, port, ppath,
-                    f"{src}.{sport} produces {out_p.type} but {nid}.{port} takes {in_p.type}",
-                    f"{out_p.type} is below {' < '.join(env.types.ancestors(out_p.type)[1:]) or 'nothing'}"
-                    f"; {in_p.type} takes {in_p.type} or its subtypes")
-                continue
-            if out_p.kind != in_p.kind:
-                add("kind_mismatch", nid, port, ppath,
-                    f"{src}.{sport} is a {out_p.kind} but {nid}.{port} takes a {in_p.kind}",
-                    "streams carry one packet per timestamp, values are computed once per run")
-                continue
-            specs[nid].inputs[port] = (src, sport)
+            src, sport = edge
+            spec.inputs[port] = edge
             if g.has_edge(src, nid):
                 g[src][nid]["ports"].append((sport, port))
             else:
                 g.add_edge(src, nid, ports=[(sport, port)])
-        for port, p in cls.inputs.items():
-            if not p.optional and port not in ins:
-                add("missing_input", nid, port, f"{ipath}.{port}",
-                    f"{cls.type_name} needs input {port!r} ({p.type} {p.kind})",
-                    _producers_hint(env, specs, p))
+        missing += [(nid, port, p) for port, p in spec.cls.inputs.items()
+                    if not p.optional and port not in ins]
+    return g, missing
 
+
+def _check_edge(nid, cls, port, ref, ins, nodes_doc, specs, env, add):
+    """One ``in`` entry: ``(source node, source port)`` when it is a valid connection, else
+    None (with its problem reported, or none when the source's own problem is reported)."""
+    ppath = f"nodes.{nid}.in.{port}"
+    if port not in cls.inputs:
+        add("unknown_port", nid, port, ppath, f"{cls.type_name} has no input {port!r}",
+            _did_you_mean(port, cls.inputs, "its inputs"))
+        return None
+    if isinstance(ref, list):
+        if len(ref) > 1:
+            if port not in getattr(ins, "duplicates", {}):
+                add("two_producers", nid, port, ppath,
+                    f"input {port!r} is given {len(ref)} producers: {', '.join(map(str, ref))}",
+                    "an input takes exactly one producer; add a node that merges them")
+            return None
+        ref = ref[0] if ref else None
+    if not isinstance(ref, str) or ref.count(".") != 1 or not all(ref.split(".")):
+        add("malformed_reference", nid, port, ppath,
+            f"input {port!r}: expected \"node.port\", got {ref!r}")
+        return None
+    src, sport = ref.split(".")
+    if src not in nodes_doc:
+        add("unknown_node", nid, port, ppath, f"input {port!r} refers to node {src!r}, "
+            "which is not in the graph", _did_you_mean(src, nodes_doc, "nodes"))
+        return None
+    if src not in specs:
+        return None  # that node's own problem is reported already
+    scls = specs[src].cls
+    if sport not in scls.outputs:
+        add("unknown_port", nid, port, ppath,
+            f"node {src!r} ({scls.type_name}) has no output {sport!r}",
+            _did_you_mean(sport, scls.outputs, "its outputs"))
+        return None
+    out_p, in_p = scls.outputs[sport], cls.inputs[port]
+    if not env.types.is_subtype(out_p.type, in_p.type):
+        add("type_mismatch", nid, port, ppath,
+            f"{src}.{sport} produces {out_p.type} but {nid}.{port} takes {in_p.type}",
+            f"{out_p.type} is below {' < '.join(env.types.ancestors(out_p.type)[1:]) or 'nothing'}"
+            f"; {in_p.type} takes {in_p.type} or its subtypes")
+        return None
+    if out_p.kind != in_p.kind:
+        add("kind_mismatch", nid, port, ppath,
+            f"{src}.{sport} is a {out_p.kind} but {nid}.{port} takes a {in_p.kind}",
+            "streams carry one packet per timestamp, values are computed once per run")
+        return None
+    return src, sport
+
+
+def _check_cycles(g, add):
     for comp in nx.strongly_connected_components(g):
         if len(comp) > 1 or any(g.has_edge(n, n) for n in comp):
             try:
@@ -231,15 +282,13 @@ def check_graph(gdoc: GraphDoc, env):
             add("cycle", cyc[0], None, f"nodes.{cyc[0]}.in",
                 f"the graph has a cycle: {names}", "a graph must be acyclic; break one connection")
 
-    if problems:
-        return None, problems
-    graph = Graph(name=gdoc.name, nodes=specs, nx=g, doc=doc.get("doc", ""), mode=mode,
-                  params=resolved_params, path=gdoc.path, data=gdoc.data)
-    return graph, []
 
-
-def _producers_hint(env, specs, port):
-    fits = [f"{nid}.{o}" for nid, s in specs.items() for o, op in s.cls.outputs.items()
+def _producers_hint(env, specs, port, node, g):
+    """Outputs that could feed ``node``'s unconnected ``port``: of the right kind and type, and
+    neither the node itself nor anything downstream of it (that would make a cycle)."""
+    below = {node} | (nx.descendants(g, node) if node in g else set())
+    fits = [f"{nid}.{o}" for nid, s in specs.items() if nid not in below
+            for o, op in s.cls.outputs.items()
             if op.kind == port.kind and env.types.is_subtype(op.type, port.type)]
     if fits:
         return "connect it, e.g. to " + ", ".join(fits[:4])
@@ -249,7 +298,8 @@ def _producers_hint(env, specs, port):
 def _check_params(nid, cls, pdoc, node_sets, lookup, gdoc, add):
     """Resolve, type-check and range-check one node's parameters."""
     base = f"nodes.{nid}.params"
-    if not isinstance(pdoc, dict):
+    params_ok = isinstance(pdoc, dict)
+    if not params_ok:  # one problem: not also "missing parameter" for each required one
         add("bad_graph", nid, "params", base, "'params' must be an object of name -> value")
         pdoc = {}
     given = {k: (v, False) for k, v in pdoc.items()}
@@ -278,8 +328,13 @@ def _check_params(nid, cls, pdoc, node_sets, lookup, gdoc, add):
         if spec.type in ("path", "outpath") and isinstance(value, str):
             from_cli = cli or r.from_cli
             if spec.type == "path":
-                p = resolve_input_path(value, gdoc.work_dir if from_cli else gdoc.base_dir,
-                                       gdoc.data)
+                try:
+                    p = resolve_input_path(value, gdoc.work_dir if from_cli else gdoc.base_dir,
+                                           gdoc.data)
+                except InputError as exc:  # data: outside the data root
+                    add("bad_path", nid, name, path, f"parameter {name!r}: {exc}",
+                        "data: paths are relative to the data root and stay inside it")
+                    continue
                 if not p.exists():
                     add("missing_file", nid, name, path, f"parameter {name!r}: input "
                         f"{value!r} does not exist (looked for {p})",
@@ -288,13 +343,17 @@ def _check_params(nid, cls, pdoc, node_sets, lookup, gdoc, add):
                     continue
                 input_paths[name] = str(p)
             else:
-                p = resolve_input_path(value, gdoc.work_dir, gdoc.data)
+                try:
+                    p = resolve_input_path(value, gdoc.work_dir, gdoc.data)
+                except InputError as exc:
+                    add("bad_path", nid, name, path, f"parameter {name!r}: {exc}")
+                    continue
                 output_paths[name] = str(p)
             value = str(p)
         params[name] = value
     for name, spec in cls.params.items():
         if name not in given:
-            if spec.required:
+            if spec.required and params_ok:
                 add("missing_param", nid, name, f"{base}.{name}",
                     f"{cls.type_name} needs parameter {name!r}", spec.doc or "")
             else:
