@@ -38,8 +38,10 @@ def test_data_paths_stay_inside_the_data_root(tmp_path, env):
         assert str(root) in problems[0].message and problems[0].path == "nodes.r.params.path"
 
 
-def test_data_path_escape_is_refused_by_the_cli(cli, tmp_path, capsys):
+def test_data_path_escape_is_refused_by_the_cli(cli, tmp_path, capsys, monkeypatch):
     (tmp_path / "data").mkdir()
+    # --data sets FACEGRAPH_DATA for the process (node code, Dask workers): restore it after
+    monkeypatch.setenv("FACEGRAPH_DATA", str(tmp_path / "data"))
     g = tmp_path / "g.json"
     g.write_text(json.dumps({"facegraph": 1, "nodes": {"a": {
         "type": "io.read_audio", "params": {"path": "data:../../../../../../../../etc/hostname"}}}}))
