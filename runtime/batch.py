@@ -23,7 +23,8 @@ from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 
 from .cache import Cache, signatures
-from .errors import FacegraphError, NodeError
+from .cancel import Cancellation
+from .errors import Cancelled, FacegraphError, NodeError
 from .events import NullEvents, observed
 from .node import RunContext, run_node
 from .paths import cache_root, data_root
@@ -129,8 +130,9 @@ def check_outputs(spec, out, stream_only=False, connected=None, emit=None):
 
 
 def _wrap_error(spec, exc, t_us=None):
-    """A :class:`NodeError` naming the node for any exception a node raised."""
-    if isinstance(exc, NodeError) and exc.node_id == spec.id:
+    """A :class:`NodeError` naming the node for any exception a node raised (a cancellation
+    stays a :class:`Cancelled`)."""
+    if isinstance(exc, Cancelled) or (isinstance(exc, NodeError) and exc.node_id == spec.id):
         return exc
     what = str(exc) if isinstance(exc, FacegraphError) else f"{type(exc).__name__}: {exc}"
     at = f" at packet t={t_us} us" if t_us is not None else ""
@@ -161,12 +163,13 @@ class BatchScheduler:
         self.use_cache = use_cache
         self.cache = Cache(cache_root(cache_dir), env.types)
         self.workers = workers or max(1, min(4, os.cpu_count() or 1))
+        self.cancellation = Cancellation()  # shared by every node context of a run
 
     def context(self, spec, graph, mode="batch"):
         work = self.cache.root / "work" / spec.type
         return RunContext(node_id=spec.id, mode=mode, data_root=str(data_root(graph.data)),
                           cache_dir=str(work), cache_root=str(self.cache.root),
-                          emit=self.events.emit)
+                          emit=self.events.emit, cancellation=self.cancellation)
 
     def plan(self, graph, sigs, targets):
         """``{node id: "run" | "cached" | "skip"}`` and the ports each node must provide."""
@@ -190,127 +193,163 @@ class BatchScheduler:
         return state, need
 
     def run(self, graph, targets=None, keep_streams=False, values_only=()) -> RunResult:
-        """Run ``graph`` (or only what ``targets`` need); raises NodeError on a node failure.
+        """Run ``graph`` (or only what ``targets`` need); raises NodeError on a node failure and
+        :class:`Cancelled` after Ctrl-C / SIGTERM (the first one reaches running nodes through
+        ``ctx.cancelled``; a second one raises KeyboardInterrupt at once).
 
         ``values_only``: sources whose value outputs are computed by ``setup`` + ``finish``
         alone, without generating their stream, when nothing here needs that stream (the
         streaming scheduler's value phase: a live camera or file replay is not drained twice).
         """
-        targets = list(targets) if targets is not None else graph.sinks()
-        sigs = signatures(graph)
-        state, need = self.plan(graph, sigs, targets)
-        values_only = {n for n in values_only if graph.nodes[n].cls.is_source() and not any(
-            graph.nodes[n].cls.outputs[p].kind == "stream" for p in need[n])}
-        result = RunResult(graph, signatures=sigs)
-        run_nodes = [n for n in graph.order() if state[n] == "run"]
-        load_lock = threading.Lock()
-        stream_refs = {}  # (nid, port) -> number of running consumers still to read it
-        for n in run_nodes:
-            for port, (src, sport) in graph.nodes[n].inputs.items():
-                if graph.nodes[src].cls.outputs[sport].kind == "stream":
-                    stream_refs[(src, sport)] = stream_refs.get((src, sport), 0) + 1
-
-        def value_of(src, sport):
-            key = (src, sport)
-            with load_lock:
-                if key not in result.values:
-                    result.values[key] = self.cache.load(sigs[src], graph.nodes[src], sport)
-                return result.values[key]
-
-        for nid in graph.order():
-            if state[nid] == "cached":
-                result.cached.append(nid)
-                result.seconds[nid] = 0.0
-                self.events.emit("node_done", node=nid, type=graph.nodes[nid].type,
-                                 cached=True, seconds=0.0)
-
-        def execute(nid):
-            spec = graph.nodes[nid]
-            inputs = {}
-            used = spec.cls.inputs_used(spec.params)
-            for port, (src, sport) in spec.inputs.items():
-                if port not in used:
-                    continue
-                if spec.cls.inputs[port].kind == "value":
-                    inputs[port] = value_of(src, sport)
-                else:
-                    inputs[port] = result.streams.get((src, sport))
-            self.events.emit("node_start", node=nid, type=spec.type)
-            t0 = time.perf_counter()
-            try:
-                if nid in values_only:
-                    out = source_values(spec.cls, unpaced(spec), inputs,
-                                        self.context(spec, graph))
-                else:
-                    out = run_node(spec.cls, unpaced(spec), inputs, self.context(spec, graph))
-            except Exception as exc:
-                raise _wrap_error(spec, exc) from exc
-            seconds = time.perf_counter() - t0
-            check_outputs(spec, out, connected={sp for _, _, sp in graph.consumers(nid)},
-                          emit=self.events.emit)
-            values = {p: out.get(p) for p, port in spec.cls.outputs.items()
-                      if port.kind == "value" and (p in out or port.optional)}
-            streams = {p: out[p] for p, port in spec.cls.outputs.items()
-                       if port.kind == "stream" and p in out}
-            # stream-only nodes that feed others have nothing worth storing
-            if self.use_cache and (values or graph.nx.out_degree(nid) == 0):
-                why = self.cache.save(sigs[nid], spec, values, seconds)
-                if why:
-                    self.events.emit("warning", node=nid, message=f"not cached: {why}")
-            with load_lock:
-                result.values.update({(nid, p): v for p, v in values.items()})
-                result.streams.update({(nid, p): c for p, c in streams.items()})
-                for port, (src, sport) in spec.inputs.items():
-                    key = (src, sport)
-                    if key in stream_refs:
-                        stream_refs[key] -= 1
-                        if stream_refs[key] == 0 and not keep_streams and src not in targets:
-                            result.streams.pop(key, None)
-            self.events.emit("node_done", node=nid, type=spec.type, cached=False,
-                             seconds=round(seconds, 6))
-            return seconds
-
-        deps = {n: {src for src, _ in graph.nodes[n].inputs.values() if state[src] == "run"}
-                for n in run_nodes}
-        ready = [n for n in run_nodes if not deps[n]]
-        futures, error = {}, None
-        with ThreadPoolExecutor(max_workers=self.workers, thread_name_prefix="facegraph") as pool:
-            while (ready and error is None) or futures:
-                while ready and error is None:
-                    n = ready.pop(0)
-                    futures[pool.submit(execute, n)] = n
-                try:
-                    done, _ = wait(list(futures), return_when=FIRST_COMPLETED)
-                except KeyboardInterrupt:  # Ctrl-C: start nothing more; running nodes finish
-                    for f in futures:
-                        f.cancel()
-                    self.events.emit("warning", node=None, message="interrupted: stopping")
-                    raise
-                for f in done:
-                    n = futures.pop(f)
-                    exc = f.exception()
-                    if exc is not None:
-                        if error is None:
-                            error = exc
-                            self.events.emit("error", node=n, message=str(exc))
-                        continue
-                    result.executed.append(n)
-                    result.seconds[n] = f.result()
-                    for m in run_nodes:
-                        if n in deps[m]:
-                            deps[m].discard(n)
-                            if not deps[m]:
-                                ready.append(m)
-        if error is not None:
-            raise error
+        self.cancellation.clear()
+        run = _BatchRun(self, graph, targets, keep_streams, values_only)
+        with self.cancellation.signals(self._on_signal):
+            run.drive()
         # targets' cached values are part of the result (small: paths, numbers, models)
-        for nid in targets:
-            if state.get(nid) == "cached":
+        for nid in run.targets:
+            if run.state.get(nid) == "cached":
                 for p, port in graph.nodes[nid].cls.outputs.items():
                     if port.kind == "value":
-                        value_of(nid, p)
-        result.executed.sort(key=graph.order().index)
-        return result
+                        run.value_of(nid, p)
+        run.result.executed.sort(key=graph.order().index)
+        return run.result
+
+    def _on_signal(self, count):
+        if count >= 2:  # a second Ctrl-C: do not wait for nodes to notice
+            raise KeyboardInterrupt
+        self.cancellation.cancel.set()
+        self.events.emit("warning", node=None, message="interrupted: cancelling the running "
+                         "nodes (Ctrl-C again to leave at once)")
+
+
+class _BatchRun:
+    """One batch run: the plan, the values and streams held, and the thread pool loop."""
+
+    def __init__(self, sched, graph, targets, keep_streams, values_only):
+        self.sched, self.graph, self.keep_streams = sched, graph, keep_streams
+        self.targets = list(targets) if targets is not None else graph.sinks()
+        sigs = signatures(graph)
+        self.state, need = sched.plan(graph, sigs, self.targets)
+        self.values_only = {n for n in values_only if graph.nodes[n].cls.is_source() and not any(
+            graph.nodes[n].cls.outputs[p].kind == "stream" for p in need[n])}
+        self.result = RunResult(graph, signatures=sigs)
+        self.run_nodes = [n for n in graph.order() if self.state[n] == "run"]
+        self.lock = threading.Lock()
+        self.stream_refs = {}  # (nid, port) -> number of running consumers still to read it
+        for n in self.run_nodes:
+            for port, (src, sport) in graph.nodes[n].inputs.items():
+                if graph.nodes[src].cls.outputs[sport].kind == "stream":
+                    self.stream_refs[(src, sport)] = self.stream_refs.get((src, sport), 0) + 1
+        for nid in graph.order():
+            if self.state[nid] == "cached":
+                self.result.cached.append(nid)
+                self.result.seconds[nid] = 0.0
+                sched.events.emit("node_done", node=nid, type=graph.nodes[nid].type,
+                                  cached=True, seconds=0.0)
+
+    def value_of(self, src, sport):
+        key = (src, sport)
+        with self.lock:
+            if key not in self.result.values:
+                self.result.values[key] = self.sched.cache.load(
+                    self.result.signatures[src], self.graph.nodes[src], sport)
+            return self.result.values[key]
+
+    def execute(self, nid):
+        """Run one node (in a pool thread); returns its seconds."""
+        sched, graph, spec = self.sched, self.graph, self.graph.nodes[nid]
+        sched.cancellation.check()
+        used = spec.cls.inputs_used(spec.params)  # an input the node does not read stays unset
+        inputs = {port: (self.value_of(src, sport) if spec.cls.inputs[port].kind == "value"
+                         else self.result.streams.get((src, sport)))
+                  for port, (src, sport) in spec.inputs.items() if port in used}
+        sched.events.emit("node_start", node=nid, type=spec.type)
+        t0 = time.perf_counter()
+        ctx = sched.context(spec, graph)
+        try:
+            if nid in self.values_only:
+                out = source_values(spec.cls, unpaced(spec), inputs, ctx)
+            else:
+                out = run_node(spec.cls, unpaced(spec), inputs, ctx)
+        except Cancelled:
+            raise
+        except Exception as exc:
+            raise _wrap_error(spec, exc) from exc
+        seconds = time.perf_counter() - t0
+        check_outputs(spec, out, connected={sp for _, _, sp in graph.consumers(nid)},
+                      emit=sched.events.emit)
+        self.store(nid, spec, out, seconds)
+        sched.events.emit("node_done", node=nid, type=spec.type, cached=False,
+                          seconds=round(seconds, 6))
+        return seconds
+
+    def store(self, nid, spec, out, seconds):
+        """Keep a node's outputs (values cached on disk), release streams no one still needs."""
+        values = {p: out.get(p) for p, port in spec.cls.outputs.items()
+                  if port.kind == "value" and (p in out or port.optional)}
+        streams = {p: out[p] for p, port in spec.cls.outputs.items()
+                   if port.kind == "stream" and p in out}
+        # stream-only nodes that feed others have nothing worth storing
+        if self.sched.use_cache and (values or self.graph.nx.out_degree(nid) == 0):
+            why = self.sched.cache.save(self.result.signatures[nid], spec, values, seconds)
+            if why:
+                self.sched.events.emit("warning", node=nid, message=f"not cached: {why}")
+        with self.lock:
+            self.result.values.update({(nid, p): v for p, v in values.items()})
+            self.result.streams.update({(nid, p): c for p, c in streams.items()})
+            for port, key in spec.inputs.items():
+                if key in self.stream_refs:
+                    self.stream_refs[key] -= 1
+                    if (self.stream_refs[key] == 0 and not self.keep_streams
+                            and key[0] not in self.targets):
+                        self.result.streams.pop(key, None)
+
+    def drive(self, grace=3.0):
+        """Run the nodes in dependency order on the pool, independent branches in parallel.
+        On cancellation: start nothing more, give running nodes ``grace`` seconds to notice
+        ``ctx.cancelled``, then raise Cancelled (a node still busy is left to the process exit)."""
+        cancel = self.sched.cancellation.cancel
+        deps = {n: {src for src, _ in self.graph.nodes[n].inputs.values()
+                    if self.state[src] == "run"} for n in self.run_nodes}
+        ready = [n for n in self.run_nodes if not deps[n]]
+        futures, error = {}, None
+        pool = ThreadPoolExecutor(max_workers=self.sched.workers, thread_name_prefix="facegraph")
+        try:
+            while (ready and error is None and not cancel.is_set()) or futures:
+                while ready and error is None and not cancel.is_set():
+                    n = ready.pop(0)
+                    futures[pool.submit(self.execute, n)] = n
+                done, _ = wait(list(futures), timeout=0.1, return_when=FIRST_COMPLETED)
+                if cancel.is_set():
+                    break
+                for f in done:
+                    error = self._collect(futures.pop(f), f, error, deps, ready)
+            if cancel.is_set():
+                for f in futures:
+                    f.cancel()
+                wait(list(futures), timeout=grace)
+                raise Cancelled("interrupted: the run was cancelled; no partial output written")
+        finally:
+            pool.shutdown(wait=not cancel.is_set(), cancel_futures=True)
+        if error is not None:
+            raise error
+
+    def _collect(self, n, f, error, deps, ready):
+        """A finished future: the first error, or the node's dependants made ready."""
+        exc = f.exception()
+        if exc is not None:
+            if error is None:
+                self.sched.events.emit("error", node=n, message=str(exc))
+                return exc
+            return error
+        self.result.executed.append(n)
+        self.result.seconds[n] = f.result()
+        for m in self.run_nodes:
+            if n in deps[m]:
+                deps[m].discard(n)
+                if not deps[m]:
+                    ready.append(m)
+        return error
 
 
 def run_graph(graph, env, **options):

@@ -30,7 +30,7 @@ import traceback
 import warnings
 from pathlib import Path
 
-from .errors import FacegraphError, GraphError, InputError, NodeError
+from .errors import Cancelled, FacegraphError, GraphError, InputError, NodeError
 
 
 def _env():
@@ -399,11 +399,35 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
 
 
 def main(argv=None):
+    code = _main(argv)
+    if code == 130 and argv is None:
+        _exit_now_if_busy()
+    return code
+
+
+def _exit_now_if_busy():
+    """After a cancellation, a node that did not check ``ctx.cancelled`` may still be running
+    in a worker thread, and Python's exit would wait for it: leave at once instead (its output
+    is written aside and never renamed into place; stale temporary files are swept by the next
+    writer of the same file)."""
+    import threading
+    busy = [t for t in threading.enumerate()
+            if t is not threading.main_thread() and t.is_alive() and not t.daemon]
+    if busy:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os._exit(130)
+
+
+def _main(argv=None):
     args = build_parser().parse_args(argv)
     if not os.environ.get("FACEGRAPH_DEBUG"):
         warnings.showwarning = _show_warning
     try:
         return args.fn(args)
+    except Cancelled:
+        print("facegraph: interrupted (cancelled; nothing partial was written)", file=sys.stderr)
+        return 130
     except GraphError as exc:
         print(f"facegraph: {exc}", file=sys.stderr)
         return 1

@@ -31,3 +31,8 @@ class NodeError(FacegraphError):
         super().__init__(message)
         self.node_id = node_id
         self.t_us = t_us
+
+
+class Cancelled(FacegraphError):
+    """The run was cancelled (Ctrl-C, SIGTERM): raised inside a node by ``ctx.progress`` or
+    ``ctx.check_cancelled()``, and by the schedulers. The command line exits 130."""

@@ -25,7 +25,7 @@ import time
 import uuid
 from pathlib import Path
 
-from .errors import FacegraphError, InputError
+from .errors import Cancelled, FacegraphError, InputError
 from .graphfile import GraphDoc, JsonObject, parse_cli_value
 from .paths import resolve_input_path
 
@@ -99,6 +99,8 @@ def run_item(gdoc, env, events, use_cache=True, cache_dir=None, workers=None, mo
             res = BatchScheduler(env, events=events, use_cache=use_cache, cache_dir=cache_dir,
                                  workers=workers).run(graph)
         out = {"ok": True, "message": "", **res.summary()}
+    except Cancelled:  # Ctrl-C ends the whole mapped run, not just this item
+        raise
     except FacegraphError as exc:
         out = {"ok": False, "message": str(exc), "error": type(exc).__name__}
     except Exception as exc:  # a runtime bug in one item must not stop the others

@@ -280,6 +280,9 @@ class RunContext:
         :meth:`memo` stores there. Empty: :func:`facegraph.runtime.paths.cache_root`.
     emit : callable
         ``emit(event_name, **fields)`` reports progress and other events.
+    cancellation : Cancellation or None
+        The run's stop and cancel flags (:mod:`facegraph.runtime.cancel`): read them through
+        :attr:`cancelled` and :attr:`stopping`.
     """
 
     node_id: str = "node"
@@ -288,6 +291,25 @@ class RunContext:
     cache_dir: str = ""
     emit: Any = None
     cache_root: str = ""
+    cancellation: Any = None
+
+    @property
+    def cancelled(self):
+        """True once the run is cancelled (Ctrl-C, SIGTERM): long loops stop and write nothing
+        (raise via :meth:`check_cancelled`)."""
+        return self.cancellation is not None and self.cancellation.cancel.is_set()
+
+    @property
+    def stopping(self):
+        """True when the run is asked to end early but gracefully (a streaming run's first
+        Ctrl-C): sinks finish their files with what arrived (an MP4 cut to its last frame)."""
+        c = self.cancellation
+        return c is not None and (c.stop.is_set() or c.cancel.is_set())
+
+    def check_cancelled(self):
+        """Raise :class:`facegraph.runtime.errors.Cancelled` when the run is cancelled."""
+        if self.cancelled:
+            self.cancellation.check(f"node {self.node_id!r}")
 
     def memo(self, key, fn, save=None, load=None):
         """``fn()``, computed once per ``key`` and kept in the run's cache (across runs and
@@ -295,7 +317,9 @@ class RunContext:
         return memo(key, fn, root=self.cache_root or None, save=save, load=load)
 
     def progress(self, done, total, what=""):
-        """Report progress on long work (``done`` of ``total`` units)."""
+        """Report progress on long work (``done`` of ``total`` units). Raises Cancelled once
+        the run is cancelled, so every loop that reports progress also stops promptly."""
+        self.check_cancelled()
         if self.emit is not None:
             self.emit("progress", node=self.node_id, done=done, total=total, what=what)
 

@@ -38,7 +38,6 @@
 from __future__ import annotations
 
 import queue
-import signal
 import threading
 import time
 from collections import deque
@@ -46,6 +45,7 @@ from collections import deque
 import numpy as np
 
 from .batch import BatchScheduler, RunResult, _wrap_error, check_outputs
+from .errors import Cancelled
 from .events import NullEvents, observed
 from .node import Chunk, run_node
 
@@ -123,8 +123,9 @@ class StreamScheduler:
         self.queue_size = queue_size
         self.max_in_flight = max_in_flight
         self.drain_timeout = drain_timeout
-        self._stopping = threading.Event()  # graceful: sources end, the graph drains
-        self._abort = threading.Event()  # hard: every thread leaves at once
+        # the run's flags, shared with every node's context (ctx.stopping, ctx.cancelled)
+        self._stopping = self.batch.cancellation.stop  # graceful: sources end, the graph drains
+        self._abort = self.batch.cancellation.cancel  # hard: every thread leaves at once
 
     def stop(self):
         """Ask a running graph to stop: sources end, the rest drains and finishes."""
@@ -263,22 +264,15 @@ class StreamScheduler:
         return out
 
     def _join_with_sigint(self, threads):
-        """Wait for the node threads. Ctrl-C (SIGINT) only bumps a counter that the wait loop
-        reads, so no KeyboardInterrupt is raised half-way through the scheduler's own code."""
+        """Wait for the node threads. Ctrl-C (SIGINT) and SIGTERM only bump a counter that the
+        wait loop reads, so no KeyboardInterrupt is raised half-way through the scheduler's own
+        code: the first stops the sources (the graph drains), the second aborts."""
         self._sigints = 0
-        previous = None
-        if threading.current_thread() is threading.main_thread():
-            def on_sigint(signum, frame):
-                self._sigints += 1
-            try:
-                previous = signal.signal(signal.SIGINT, on_sigint)
-            except ValueError:  # not the main interpreter
-                previous = None
-        try:
+
+        def on_signal(count):
+            self._sigints = count
+        with self.batch.cancellation.signals(on_signal):
             self._join(threads)
-        finally:
-            if previous is not None:
-                signal.signal(signal.SIGINT, previous)
 
     def _join(self, threads, abort_grace=5.0):
         drain_deadline = abort_deadline = None
@@ -318,7 +312,7 @@ class StreamScheduler:
             target(n, node, spec)
             if not self._abort.is_set():
                 self._finish(n, node, spec)
-        except _Abort:
+        except (_Abort, Cancelled):  # the run is aborted; a long node noticed ctx.cancelled
             pass
         except Exception as exc:  # fail policy, or a setup/finish error
             err = exc if getattr(exc, "node_id", None) == n else _wrap_error(spec, exc)

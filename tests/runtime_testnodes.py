@@ -311,8 +311,24 @@ class Optional_(Node):
         return {"calls": self.calls}
 
 
+class Busy(Node):
+    """A long value computation (``seconds`` of 10 ms steps) that reports progress each step,
+    the way building and training nodes do: the run's cancellation reaches it there."""
+
+    type_name = "test.busy"
+    outputs = {"value": value("Number")}
+    params = {"seconds": Param(float, 60.0, range=(0, None))}
+
+    def finish(self):
+        steps = int(self.p["seconds"] * 100)
+        for i in range(steps):
+            time.sleep(0.01)
+            self.ctx.progress(i + 1, steps, "steps")
+        return {"value": float(steps)}
+
+
 NODES = [Optional_, BadOutput, Counter_, WithValue, Scale, Add, Smooth, Sum, Const, Offset, Collect, WriteJson, ReadText, Fail,
-         Slow, Frames, Opaque]
+         Slow, Frames, Opaque, Busy]
 
 
 @hookimpl

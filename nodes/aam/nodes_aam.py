@@ -201,6 +201,7 @@ class Fit(Node):
                 starts[int(t)] = np.asarray(lm.data[i])
         P, L, C = [], [], []
         for frame, t in zip(fr.data, fr.t_us):
+            self.ctx.check_cancelled()
             res = self.tracker.step(frame, starts.get(int(t)) if self.tracker.previous is None
                                     else None)
             P.append(res["params"])

@@ -56,14 +56,16 @@ class WriteVideo(Node):
                                       t0_us=0 if self.audio is not None else None,
                                       crf=self.p["crf"], preset=self.p["preset"],
                                       tune=self.p["tune"])
-        self.writer.write(c.data, c.t_us)
+        self.writer.write(c.data, c.t_us, check=self.ctx.check_cancelled)
         return {}
 
     def finish(self):
         if self.writer is None:
             raise InputError(f"{self.ctx.node_id}: no frames arrived, nothing to write to "
                              f"{self.p['path']}")
-        path = self.writer.close()
+        self.ctx.check_cancelled()
+        # a stream stopped early (Ctrl-C) keeps the frames that arrived and their sound only
+        path = self.writer.close(cut=self.ctx.stopping)
         self.writer = None
         return {"path": str(path)}
 

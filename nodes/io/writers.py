@@ -153,8 +153,9 @@ class Mp4Writer:
         self._container = c
         self._size = (h, w)
 
-    def write(self, frames, t_us=None):
-        """Append frames: uint8 RGB (T, H, W, 3) or one (H, W, 3); ``t_us`` (T,) optional."""
+    def write(self, frames, t_us=None, check=None):
+        """Append frames: uint8 RGB (T, H, W, 3) or one (H, W, 3); ``t_us`` (T,) optional.
+        ``check()`` is called before each frame and may raise to stop (cancellation)."""
         import av
         frames = _check_frames(frames, self.path)
         if self._container is None:
@@ -172,6 +173,8 @@ class Mp4Writer:
             if self._t0 is None:
                 self._t0 = int(t_us[0])
         for k, f in enumerate(frames):
+            if check is not None:
+                check()
             if t_us is None:
                 pts = self._last_pts + 1
             else:
@@ -217,8 +220,11 @@ class Mp4Writer:
         for p in packets:
             self._container.mux(p)
 
-    def close(self):
-        """Flush the encoders, finish the file and move it into place. Returns the path."""
+    def close(self, cut=False):
+        """Flush the encoders, finish the file and move it into place. Returns the path.
+
+        ``cut``: end the sound with the last frame instead of writing all of it (a stream
+        stopped early: its file holds what was rendered, with its sound, and no more)."""
         if self._container is None:
             if self._tmp is None and self.n_frames == 0:
                 raise InputError(f"{self.path}: no frames were written")
@@ -226,7 +232,8 @@ class Mp4Writer:
         try:
             self._mux(self._vs.encode(None))
             if self._as is not None:
-                self._pump_audio(None)
+                self._pump_audio((self._last_pts + 1) / self.fps if cut else None)
+                self._pending = self._pending[:0]
                 self._mux(self._as.encode(None))
             self._container.close()
         except Exception as exc:
