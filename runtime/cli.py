@@ -78,7 +78,9 @@ def cmd_run(args):
     from .validate import build_graph
     env = _env()
     gdoc = _load(args, env)
-    events = Events(path=args.events, tty=None if not args.quiet else False)
+    # keep=False: events go to the file and the terminal only, so a long stream's drops and
+    # progress do not pile up in memory
+    events = Events(path=args.events, tty=None if not args.quiet else False, keep=False)
     t0 = time.perf_counter()
     mode = args.mode or gdoc.doc.get("mode") or "batch"
     events.emit("run_start", graph=str(args.graph), mode=mode, executor=args.executor,
@@ -90,7 +92,8 @@ def cmd_run(args):
             name, items, from_cli = request
             results = run_mapped(gdoc, env, name, items, from_cli, executor=args.executor,
                                  scheduler=args.scheduler, events=events,
-                                 use_cache=not args.no_cache, cache_dir=args.cache, mode=mode)
+                                 use_cache=not args.no_cache, cache_dir=args.cache, mode=mode,
+                                 dashboard=args.dashboard)
             failed = [r for r in results if not r["ok"]]
             ok = not failed
             if args.json:
@@ -329,6 +332,9 @@ def build_parser():
     p.add_argument("--executor", choices=["local", "dask"], default="local",
                    help="mapped runs: item by item here, or one Dask task per item")
     p.add_argument("--scheduler", metavar="ADDR", help="join this Dask scheduler (tcp://...)")
+    p.add_argument("--dashboard", action="store_true",
+                   help="--executor dask: serve the embedded cluster's dashboard on "
+                        "http://127.0.0.1:8787 (off by default: then nothing listens for HTTP)")
     p.add_argument("--map", metavar="NAME=ITEMS",
                    help="run once per item: name=a,b,c | name=@file | name=stem:PATTERN")
     p.add_argument("--max-in-flight", type=int, default=None, metavar="N",

@@ -6,6 +6,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import errno
+import glob
 import hashlib
 import os
 import shutil
@@ -90,7 +91,8 @@ def atomic_folder(folder):
     """
     folder = Path(folder).absolute()
     folder.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.new.", dir=folder.parent))
+    sweep_stale_temps(folder)
+    tmp = Path(tempfile.mkdtemp(prefix=temp_prefix(folder) + "new.", dir=folder.parent))
     try:
         yield tmp
         old = _swap_in(tmp, folder)
@@ -99,6 +101,53 @@ def atomic_folder(folder):
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+# --- temporary files of writers that died -------------------------------------------------
+# A process killed while writing (SIGKILL, a Dask worker's death, os._exit after Ctrl-C) cannot
+# remove its temporary file. Temporary names carry the writer's pid, ``.NAME.PID.xxxx``, so the
+# next writer of the same target, or the process that ran the killed ones, removes those whose
+# process is gone. (A pid is only meaningful on this machine: on a cluster sharing a file system,
+# run the sweep where the writers ran.)
+
+def temp_prefix(path):
+    """The prefix of this process's temporary files for ``path``: ``.NAME.PID.``."""
+    return f".{Path(path).name}.{os.getpid()}."
+
+
+def _pid_alive(pid):
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def sweep_stale_temps(path):
+    """Remove the temporary files and folders beside ``path`` (``.NAME.PID.*``) whose writing
+    process no longer exists. Returns the paths removed."""
+    path = Path(path)
+    removed = []
+    head = f".{path.name}."
+    try:
+        siblings = list(path.parent.glob(glob.escape(head) + "*"))
+    except OSError:
+        return removed
+    for p in siblings:
+        pid = p.name[len(head):].split(".", 1)[0]
+        if not pid.isdigit() or int(pid) == os.getpid() or _pid_alive(int(pid)):
+            continue
+        try:
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+            removed.append(p)
+        except OSError:
+            pass  # another sweeper got there first
+    return removed
 
 
 def sha256_file(path):

@@ -137,17 +137,72 @@ def _check_reachable(address):
         raise InputError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
 
 
-def local_cluster(n_workers=2):
-    """An embedded Dask cluster on the loopback interface only, dashboard off."""
+def local_cluster(n_workers=2, dashboard=False):
+    """An embedded Dask cluster on the loopback interface only. ``dashboard``: the scheduler's
+    dashboard at http://127.0.0.1:8787 (or the next free port); otherwise no HTTP server
+    listens at all (distributed starts one on the scheduler and each worker even without a
+    dashboard: they are stopped), and worker log noise at shutdown is silenced."""
     from distributed import LocalCluster
-    return LocalCluster(host="127.0.0.1", dashboard_address=None, processes=True,
-                        n_workers=n_workers, threads_per_worker=1, scheduler_port=0,
-                        silence_logs=40)
+    cluster = LocalCluster(host="127.0.0.1", processes=True, n_workers=n_workers,
+                           threads_per_worker=1, scheduler_port=0, silence_logs=40,
+                           dashboard_address="127.0.0.1:8787" if dashboard else "127.0.0.1:0",
+                           worker_dashboard_address=None)
+    if not dashboard:
+        _stop_http(cluster.scheduler)
+    return cluster
+
+
+def _stop_http(server):
+    http = getattr(server, "http_server", None)
+    if http is not None:
+        http.stop()
+
+
+def _quiet_worker_plugin():
+    """A worker plugin: no HTTP server on the worker (nothing asked for one), and no tracebacks
+    from its heartbeat when the cluster shuts down under it (``CommClosedError``)."""
+    from distributed.diagnostics.plugin import WorkerPlugin
+
+    class QuietWorker(WorkerPlugin):
+        name = "facegraph-quiet-worker"
+
+        def setup(self, worker):
+            import logging
+            _stop_http(worker)
+            logging.getLogger("distributed").setLevel(logging.CRITICAL)
+    return QuietWorker()
+
+
+def _output_paths(docs, env):
+    """Every output path of the items' graphs (for sweeping writers' leftovers)."""
+    from .validate import check_graph
+    paths = set()
+    for d in docs:
+        try:
+            graph, _ = check_graph(d, env)
+        except FacegraphError:
+            continue
+        for spec in (graph.nodes.values() if graph is not None else ()):
+            paths.update(spec.output_paths.values())
+    return paths
+
+
+def sweep_outputs(paths):
+    """Remove the temporary files killed writers left beside ``paths`` (see
+    :func:`facegraph.runtime.files.sweep_stale_temps`)."""
+    from .files import sweep_stale_temps
+    for p in paths:
+        for q in (Path(p), Path(p).with_suffix(".csv")):
+            sweep_stale_temps(q)
 
 
 def run_mapped(gdoc, env, name, items, from_cli=False, executor="local", scheduler=None,
-               events=None, use_cache=True, cache_dir=None, workers=None, mode="batch"):
-    """Run the graph once per item; returns a list of per-item summaries (with ``item``)."""
+               events=None, use_cache=True, cache_dir=None, workers=None, mode="batch",
+               dashboard=False):
+    """Run the graph once per item; returns a list of per-item summaries (with ``item``).
+
+    On Dask, every exit path (success, a worker killed, Ctrl-C) ends by removing the
+    temporary files that killed writers left beside the items' outputs."""
     from .events import NullEvents
     events = events if events is not None else NullEvents()
     docs = [item_doc(gdoc, name, item, from_cli) for item in items]
@@ -161,7 +216,7 @@ def run_mapped(gdoc, env, name, items, from_cli=False, executor="local", schedul
         return results
     if executor not in ("dask", "local"):
         raise InputError(f"unknown executor {executor!r}: use local or dask")
-    from distributed import Client, as_completed
+    from distributed import Client
     cluster = None
     try:
         if scheduler:
@@ -171,35 +226,57 @@ def run_mapped(gdoc, env, name, items, from_cli=False, executor="local", schedul
             except OSError as exc:
                 raise InputError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
         else:
-            cluster = local_cluster()
+            cluster = local_cluster(dashboard=dashboard)
             client = Client(cluster)
+            client.register_plugin(_quiet_worker_plugin())
         try:
-            tag = uuid.uuid4().hex[:8]
-            futures = {}
-            for i, (item, d) in enumerate(zip(items, docs)):
-                f = client.submit(_dask_task, dict(d.doc), str(d.path) if d.path else None,
-                                  d.sets, d.data, env.spec(), use_cache,
-                                  str(cache_dir) if cache_dir else None, os.getcwd(), mode,
-                                  key=f"facegraph-{tag}-{i}", pure=False)
-                futures[f] = (i, item)
-            by_index = {}
-            for f in as_completed(list(futures)):
-                i, item = futures[f]
-                try:
-                    out = f.result()
-                except Exception as exc:  # the worker died or the task could not run
-                    out = {"ok": False, "message": f"{type(exc).__name__}: {exc}",
-                           "error": type(exc).__name__, "events": []}
-                for rec in out.pop("events", []):
-                    fields = {k: v for k, v in rec.items() if k not in ("event", "t")}
-                    events.emit(rec["event"], item=item, **fields)
-                out["item"] = item
-                events.emit("item_done", item=item, ok=out["ok"], message=out["message"])
-                by_index[i] = out
-            results = [by_index[i] for i in sorted(by_index)]
+            results = _run_on_dask(client, items, docs, env, events, use_cache, cache_dir, mode)
         finally:
             client.close()
     finally:
         if cluster is not None:
-            cluster.close()
+            _close_quietly(cluster)
+        # workers killed (by Dask, by the OS, by the cluster closing after Ctrl-C) leave their
+        # temporary files; their processes are gone now, so those files can go too
+        sweep_outputs(_output_paths(docs, env))
     return results
+
+
+def _close_quietly(cluster):
+    """Close an embedded cluster without shutdown tracebacks from its own loggers."""
+    import logging
+    log = logging.getLogger("distributed")
+    level = log.level
+    log.setLevel(logging.CRITICAL)
+    try:
+        cluster.close()
+    finally:
+        log.setLevel(level)
+
+
+def _run_on_dask(client, items, docs, env, events, use_cache, cache_dir, mode):
+    """One Dask task per item; per-item summaries in item order, worker events re-emitted."""
+    from distributed import as_completed
+    tag = uuid.uuid4().hex[:8]
+    futures = {}
+    for i, (item, d) in enumerate(zip(items, docs)):
+        f = client.submit(_dask_task, dict(d.doc), str(d.path) if d.path else None,
+                          d.sets, d.data, env.spec(), use_cache,
+                          str(cache_dir) if cache_dir else None, os.getcwd(), mode,
+                          key=f"facegraph-{tag}-{i}", pure=False)
+        futures[f] = (i, item)
+    by_index = {}
+    for f in as_completed(list(futures)):
+        i, item = futures[f]
+        try:
+            out = f.result()
+        except Exception as exc:  # the worker died or the task could not run
+            out = {"ok": False, "message": f"{type(exc).__name__}: {exc}",
+                   "error": type(exc).__name__, "events": []}
+        for rec in out.pop("events", []):
+            fields = {k: v for k, v in rec.items() if k not in ("event", "t")}
+            events.emit(rec["event"], item=item, **fields)
+        out["item"] = item
+        events.emit("item_done", item=item, ok=out["ok"], message=out["message"])
+        by_index[i] = out
+    return [by_index[i] for i in sorted(by_index)]

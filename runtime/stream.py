@@ -37,6 +37,7 @@
 
 from __future__ import annotations
 
+import math
 import queue
 import threading
 import time
@@ -83,20 +84,59 @@ def _split(chunk):
     return [Chunk([data[i]], t[i:i + 1], chunk.meta) for i in range(n)]
 
 
+class LatencySummary:
+    """Latencies of any number of packets in constant memory: count, mean, max and a
+    logarithmic histogram (40 bins per decade, 1 us .. 1000 s) for percentiles, so a run of
+    millions of packets holds a few KiB, not a list that grows (a percentile is within one
+    bin: 6%).
+
+    Written by hand: numpy's histogram wants the samples at once, and a streaming quantile
+    sketch from a library would be a new dependency for one number."""
+
+    BINS_PER_DECADE = 40
+    LO = 1e-6  # seconds
+    N_BINS = 9 * BINS_PER_DECADE + 1  # the last bin holds everything above 1000 s
+
+    __slots__ = ("n", "total", "max", "counts")
+
+    def __init__(self):
+        self.n, self.total, self.max = 0, 0.0, 0.0
+        self.counts = np.zeros(self.N_BINS, np.int64)
+
+    def add(self, seconds):
+        self.n += 1
+        self.total += seconds
+        if seconds > self.max:
+            self.max = seconds
+        k = 0 if seconds <= self.LO else int(math.log10(seconds / self.LO) * self.BINS_PER_DECADE)
+        self.counts[min(k, self.N_BINS - 1)] += 1
+
+    def percentile(self, q):
+        """The ``q``-th percentile in seconds (the upper edge of its bin, at most the max)."""
+        if not self.n:
+            return 0.0
+        k = int(np.searchsorted(np.cumsum(self.counts), q / 100.0 * self.n))
+        edge = self.LO * 10 ** ((k + 1) / self.BINS_PER_DECADE)
+        return min(edge, self.max)
+
+    def mean(self):
+        return self.total / self.n if self.n else 0.0
+
+
 class _Stats:
     __slots__ = ("packets", "out", "drops", "errors", "latency")
 
     def __init__(self):
         self.packets = self.out = self.drops = self.errors = 0
-        self.latency = []
+        self.latency = LatencySummary()
 
     def as_dict(self):
-        lat = np.asarray(self.latency) * 1000.0
+        lat = self.latency
         return {"packets": self.packets, "out": self.out, "drops": self.drops,
                 "errors": self.errors,
-                "latency_mean_ms": float(lat.mean()) if lat.size else 0.0,
-                "latency_p95_ms": float(np.percentile(lat, 95)) if lat.size else 0.0,
-                "latency_max_ms": float(lat.max()) if lat.size else 0.0}
+                "latency_mean_ms": lat.mean() * 1000.0,
+                "latency_p95_ms": lat.percentile(95) * 1000.0,
+                "latency_max_ms": lat.max * 1000.0}
 
 
 class StreamScheduler:
@@ -459,7 +499,7 @@ class StreamScheduler:
                     if origins and not sent:  # admitted, but nothing downstream took it
                         with self._lock:
                             self._in_flight[n] -= 1
-                    st.latency.append(time.perf_counter() - born)
+                    st.latency.add(time.perf_counter() - born)
         finally:
             gen.close()
 
@@ -508,7 +548,7 @@ class StreamScheduler:
                 push_window({p: k.chunk for p, k in pkts.items()}, born, origins, t_us)
             if self._track and origins:
                 self._release(origins)
-            st.latency.append(time.perf_counter() - born)
+            st.latency.add(time.perf_counter() - born)
 
         def push_window(chunks, born, origins, t_us):
             # entries: (chunks, anchor t_us, k): the packet's timestamp is anchor + k * step,

@@ -327,7 +327,26 @@ class Busy(Node):
         return {"value": float(steps)}
 
 
-NODES = [Optional_, BadOutput, Counter_, WithValue, Scale, Add, Smooth, Sum, Const, Offset, Collect, WriteJson, ReadText, Fail,
+class SlowFile(Node):
+    """Sink: writes ``text`` to ``path`` the way the io writers do (a temporary file beside it,
+    renamed into place), taking ``seconds`` in between: a writer to kill mid-write."""
+
+    type_name = "test.slowfile"
+    outputs = {"path": value("File")}
+    params = {"path": Param("outpath"), "text": Param(str, "done"),
+              "seconds": Param(float, 3.0, range=(0, None))}
+
+    def finish(self):
+        from facegraph.nodes.io.pts import temp_beside
+        fd, tmp = temp_beside(self.p["path"], ".part")
+        with os.fdopen(fd, "w") as f:
+            f.write(self.p["text"])
+        time.sleep(self.p["seconds"])
+        os.replace(tmp, self.p["path"])
+        return {"path": self.p["path"]}
+
+
+NODES = [SlowFile, Optional_, BadOutput, Counter_, WithValue, Scale, Add, Smooth, Sum, Const, Offset, Collect, WriteJson, ReadText, Fail,
          Slow, Frames, Opaque, Busy]
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from facegraph.runtime import InputError
+from facegraph.runtime.files import sweep_stale_temps, temp_prefix
 
 
 def read_pts(path, n_points=68, image_size=None):
@@ -91,7 +92,8 @@ def temp_beside(path, suffix=""):
     permissions a plain ``open`` would give (``mkstemp`` alone makes it private, 0600)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    sweep_stale_temps(path)  # left by a writer that was killed (the name carries its pid)
+    fd, tmp = tempfile.mkstemp(prefix=temp_prefix(path), suffix=suffix, dir=path.parent)
     os.chmod(tmp, 0o666 & ~_UMASK)
     return fd, tmp
 
