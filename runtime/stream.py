@@ -203,16 +203,7 @@ class StreamScheduler:
         self._stopping.clear()
         self._abort.clear()
         value_phase, live = self.partition(graph)
-        targets = [n for n in value_phase
-                   if graph.nx.out_degree(n) == 0 or any(
-                       c not in value_phase and port in graph.nodes[c].cls.inputs_used(
-                           graph.nodes[c].params) for c, port, _ in graph.consumers(n))]
-        # a node in both phases runs live for its streams; its values come from the batch phase
-        targets = [n for n in targets if n not in live or any(
-            p.kind == "value" for p in graph.nodes[n].cls.outputs.values())]
-        both = [n for n in live if n in value_phase]  # live sources that also yield values
-        result = (self.batch.run(graph, targets=targets, values_only=both) if value_phase
-                  else RunResult(graph))
+        result = self._value_phase(graph, value_phase, live)
         result.interrupted = False
         if not live:
             return result
@@ -221,45 +212,13 @@ class StreamScheduler:
         self._errors = []  # (node id, NodeError)
         self._lock = threading.Lock()
         self._refs, self._in_flight = {}, {}
-        live_set = set(live)
         streaming = [n for n in live if graph.nodes[n].cls.stream_inputs()
                      or graph.nodes[n].cls.stream_outputs()]
-        self._inbox = {n: _Inbox(self.queue_size * max(1, len(graph.nodes[n].cls.stream_inputs())))
-                       for n in streaming}
-        # stream consumers of each (node, port): [(consumer id, consumer port)]
-        self._fanout = {}
-        for n in streaming:
-            for c, cport, sport in graph.consumers(n):
-                if c in live_set and graph.nodes[n].cls.outputs[sport].kind == "stream":
-                    self._fanout.setdefault((n, sport), []).append((c, cport))
-        self._paced = set()
-        self._t0 = None
+        self._wire(graph, streaming, set(live))
         nodes = {}
         try:
-            for n in streaming:  # instantiate and set up every node before any packet flows
-                spec = graph.nodes[n]
-                node = spec.cls(spec.params, self.batch.context(spec, graph, mode="stream"))
-                nodes[n] = node
-                self.events.emit("node_start", node=n, type=spec.type)
-                try:
-                    node.setup(self._values_for(n))
-                except Exception as exc:
-                    raise _wrap_error(spec, exc) from exc
-                if spec.cls.is_source() and node.paced():
-                    self._paced.add(n)
-                    self._in_flight[n] = 0
-            self._track = bool(self._paced)
-            threads = []
-            self._t0 = time.perf_counter()
-            self._started = {}
-            for n in streaming:
-                target = self._source if graph.nodes[n].cls.is_source() else self._worker
-                t = threading.Thread(target=self._guard, args=(target, n, nodes[n]),
-                                     name=f"facegraph:{n}", daemon=True)
-                threads.append(t)
-                self._started[n] = time.perf_counter()
-                t.start()
-            self._join_with_sigint(threads)
+            self._setup_nodes(graph, streaming, nodes)
+            self._run_threads(graph, streaming, nodes)
         finally:
             for n, node in nodes.items():
                 if getattr(node, "_fg_closed", False):
@@ -270,26 +229,81 @@ class StreamScheduler:
                     self.events.emit("warning", node=n, message=f"close failed: {exc}")
         if self._errors:
             raise self._errors[0][1]
-        # value nodes downstream of stream nodes (e.g. writing a trained model)
-        for n in live:
-            if n in self._inbox:
-                continue
-            spec = graph.nodes[n]
-            self.events.emit("node_start", node=n, type=spec.type)
-            t0 = time.perf_counter()
-            try:
-                out = run_node(spec.cls, spec.params, self._values_for(n),
-                               self.batch.context(spec, graph, mode="stream"))
-            except Exception as exc:
-                raise _wrap_error(spec, exc) from exc
-            result.values.update({(n, p): v for p, v in out.items()})
-            result.seconds[n] = time.perf_counter() - t0
-            result.executed.append(n)
-            self.events.emit("node_done", node=n, type=spec.type, cached=False,
-                             seconds=round(result.seconds[n], 6))
+        for n in live:  # value nodes downstream of stream nodes (e.g. writing a trained model)
+            if n not in self._inbox:
+                self._run_value_node(graph, n)
         result.stats = {n: s.as_dict() for n, s in self._stats.items() if n in self._inbox}
         result.interrupted = self._stopping.is_set()
         return result
+
+    def _value_phase(self, graph, value_phase, live):
+        """The batch run of the value phase (from the cache when present)."""
+        if not value_phase:
+            return RunResult(graph)
+        targets = [n for n in value_phase
+                   if graph.nx.out_degree(n) == 0 or any(
+                       c not in value_phase and port in graph.nodes[c].cls.inputs_used(
+                           graph.nodes[c].params) for c, port, _ in graph.consumers(n))]
+        # a node in both phases runs live for its streams; its values come from the batch phase
+        targets = [n for n in targets if n not in live or any(
+            p.kind == "value" for p in graph.nodes[n].cls.outputs.values())]
+        both = [n for n in live if n in value_phase]  # live sources that also yield values
+        return self.batch.run(graph, targets=targets, values_only=both)
+
+    def _wire(self, graph, streaming, live_set):
+        """Inboxes for the stream nodes and, per (node, port), its live stream consumers."""
+        self._inbox = {n: _Inbox(self.queue_size * max(1, len(graph.nodes[n].cls.stream_inputs())))
+                       for n in streaming}
+        self._fanout = {}  # (node, port) -> [(consumer id, consumer port)]
+        for n in streaming:
+            for c, cport, sport in graph.consumers(n):
+                if c in live_set and graph.nodes[n].cls.outputs[sport].kind == "stream":
+                    self._fanout.setdefault((n, sport), []).append((c, cport))
+
+    def _setup_nodes(self, graph, streaming, nodes):
+        """Instantiate and set up every stream node before any packet flows (into ``nodes``)."""
+        self._paced = set()
+        for n in streaming:
+            spec = graph.nodes[n]
+            node = spec.cls(spec.params, self.batch.context(spec, graph, mode="stream"))
+            nodes[n] = node
+            self.events.emit("node_start", node=n, type=spec.type)
+            try:
+                node.setup(self._values_for(n))
+            except Exception as exc:
+                raise _wrap_error(spec, exc) from exc
+            if spec.cls.is_source() and node.paced():
+                self._paced.add(n)
+                self._in_flight[n] = 0
+        self._track = bool(self._paced)
+
+    def _run_threads(self, graph, streaming, nodes):
+        threads = []
+        self._t0 = time.perf_counter()
+        self._started = {}
+        for n in streaming:
+            target = self._source if graph.nodes[n].cls.is_source() else self._worker
+            t = threading.Thread(target=self._guard, args=(target, n, nodes[n]),
+                                 name=f"facegraph:{n}", daemon=True)
+            threads.append(t)
+            self._started[n] = time.perf_counter()
+            t.start()
+        self._join_with_sigint(threads)
+
+    def _run_value_node(self, graph, n):
+        spec, result = graph.nodes[n], self._result
+        self.events.emit("node_start", node=n, type=spec.type)
+        t0 = time.perf_counter()
+        try:
+            out = run_node(spec.cls, spec.params, self._values_for(n),
+                           self.batch.context(spec, graph, mode="stream"))
+        except Exception as exc:
+            raise _wrap_error(spec, exc) from exc
+        result.values.update({(n, p): v for p, v in out.items()})
+        result.seconds[n] = time.perf_counter() - t0
+        result.executed.append(n)
+        self.events.emit("node_done", node=n, type=spec.type, cached=False,
+                         seconds=round(result.seconds[n], 6))
 
     def _values_for(self, n):
         spec, out = self._graph.nodes[n], {}
@@ -510,121 +524,139 @@ class StreamScheduler:
         self.events.emit("error", node=n, t_us=t_us, message=str(err), skipped=True)
 
     def _worker(self, n, node, spec):
-        st = self._stats[n]
-        inbox = self._inbox[n]
-        ports = [p for p in spec.cls.stream_inputs() if p in spec.inputs]
-        missing = {p: None for p in spec.cls.stream_inputs() if p not in spec.inputs}
-        before, after = node.context  # the instance's (it may depend on its parameters)
-        window = deque() if (before or after) else None
-        step = [None]
-        buffers = {p: deque() for p in ports}
-        ended = set()
-        single = len(ports) == 1
-        get = inbox.q.get
+        _Worker(self, n, node, spec).run()
 
-        def run(chunks, born, origins, t_us):
-            try:
-                out = node.process(chunks) or {}
-            except Exception as exc:
-                if spec.on_error != "skip":
-                    raise _wrap_error(spec, exc, t_us) from exc
-                self._skipped(n, st, exc, t_us)
-                out = {}
-            check_outputs(spec, out, stream_only=True)
-            self._emit(n, out, born, origins)
 
-        def feed(pkts):
-            """One joined set of input packets (port -> _Packet)."""
-            st.packets += 1
-            born = min(p.born for p in pkts.values())
-            origins = tuple(o for p in pkts.values() for o in p.origins) if self._track else ()
-            t_us = int(next(iter(pkts.values())).chunk.t_us[0])
-            if window is None:
-                chunks = {p: k.chunk for p, k in pkts.items()}
-                if missing:
-                    chunks.update(missing)
-                run(chunks, born, origins, t_us)
-            else:
-                push_window({p: k.chunk for p, k in pkts.items()}, born, origins, t_us)
-            if self._track and origins:
-                self._release(origins)
-            st.latency.add(time.perf_counter() - born)
+class _Worker:
+    """One stream node's thread: read its inbox, join its inputs by timestamp, keep its context
+    window, process, send the outputs on."""
 
-        def push_window(chunks, born, origins, t_us):
-            # entries: (chunks, anchor t_us, k): the packet's timestamp is anchor + k * step,
-            # k = 0 for real packets, -before..-1 for front padding, 1..after for the tail
-            if not window:  # the stream's first packet: pad the front like pad_edges
-                for k in range(before, 0, -1):
-                    window.append((chunks, t_us, -k))
-            elif step[0] is None:
-                step[0] = t_us - window[-1][1]
-            window.append((chunks, t_us, 0))
-            if len(window) == before + 1 + after:
-                process_window(born, origins)
+    def __init__(self, sched, n, node, spec):
+        self.sched, self.n, self.node, self.spec = sched, n, node, spec
+        self.st = sched._stats[n]
+        self.inbox = sched._inbox[n]
+        self.ports = [p for p in spec.cls.stream_inputs() if p in spec.inputs]
+        self.missing = {p: None for p in spec.cls.stream_inputs() if p not in spec.inputs}
+        self.before, self.after = node.context  # the instance's (it may depend on its params)
+        self.window = deque() if (self.before or self.after) else None
+        self.step = None
+        self.buffers = {p: deque() for p in self.ports}
+        self.ended = set()
 
-        def process_window(born, origins):
-            frames = list(window)
-            first = frames[0][0]
-            s = step[0] or int(next(iter(first.values())).meta.get("period_us", 40000))
-            ts = np.array([t + k * s for _, t, k in frames], np.int64)
-            chunks = {}
-            for p in first:
-                c = Chunk.concat([f[0][p] for f in frames])
-                chunks[p] = Chunk(c.data, ts, c.meta, pad=(before, after))
-            if missing:
-                chunks.update(missing)
-            run(chunks, born, origins, int(ts[before]))
-            window.popleft()
+    def process(self, chunks, born, origins, t_us):
+        sched, spec = self.sched, self.spec
+        try:
+            out = self.node.process(chunks) or {}
+        except Exception as exc:
+            if spec.on_error != "skip":
+                raise _wrap_error(spec, exc, t_us) from exc
+            sched._skipped(self.n, self.st, exc, t_us)
+            out = {}
+        check_outputs(spec, out, stream_only=True)
+        sched._emit(self.n, out, born, origins)
 
-        def flush_window():
-            if not window:
-                return
-            last, t_last, _ = window[-1]
-            for j in range(1, after + 1):
-                window.append((last, t_last, j))
-                if len(window) == before + 1 + after:
-                    process_window(time.perf_counter(), ())
+    def feed(self, pkts):
+        """One joined set of input packets (port -> _Packet)."""
+        sched, st = self.sched, self.st
+        st.packets += 1
+        born = min(p.born for p in pkts.values())
+        origins = tuple(o for p in pkts.values() for o in p.origins) if sched._track else ()
+        t_us = int(next(iter(pkts.values())).chunk.t_us[0])
+        chunks = {p: k.chunk for p, k in pkts.items()}
+        if self.window is None:
+            if self.missing:
+                chunks.update(self.missing)
+            self.process(chunks, born, origins, t_us)
+        else:
+            self.push_window(chunks, born, origins, t_us)
+        if sched._track and origins:
+            sched._release(origins)
+        st.latency.add(time.perf_counter() - born)
 
-        if not ports:  # every stream input is optional and unconnected: nothing to process
+    def push_window(self, chunks, born, origins, t_us):
+        # entries: (chunks, anchor t_us, k): the packet's timestamp is anchor + k * step,
+        # k = 0 for real packets, -before..-1 for front padding, 1..after for the tail
+        window = self.window
+        if not window:  # the stream's first packet: pad the front like pad_edges
+            for k in range(self.before, 0, -1):
+                window.append((chunks, t_us, -k))
+        elif self.step is None:
+            self.step = t_us - window[-1][1]
+        window.append((chunks, t_us, 0))
+        if len(window) == self.before + 1 + self.after:
+            self.process_window(born, origins)
+
+    def process_window(self, born, origins):
+        frames = list(self.window)
+        first = frames[0][0]
+        s = self.step or int(next(iter(first.values())).meta.get("period_us", 40000))
+        ts = np.array([t + k * s for _, t, k in frames], np.int64)
+        chunks = {}
+        for p in first:
+            c = Chunk.concat([f[0][p] for f in frames])
+            chunks[p] = Chunk(c.data, ts, c.meta, pad=(self.before, self.after))
+        if self.missing:
+            chunks.update(self.missing)
+        self.process(chunks, born, origins, int(ts[self.before]))
+        self.window.popleft()
+
+    def flush_window(self):
+        if not self.window:
             return
+        last, t_last, _ = self.window[-1]
+        for j in range(1, self.after + 1):
+            self.window.append((last, t_last, j))
+            if len(self.window) == self.before + 1 + self.after:
+                self.process_window(time.perf_counter(), ())
+
+    def run(self):
+        sched, inbox = self.sched, self.inbox
+        if not self.ports:  # every stream input is optional and unconnected: nothing to do
+            return
+        single = len(self.ports) == 1
         while True:
-            if self._abort.is_set():
+            if sched._abort.is_set():
                 raise _Abort()
             try:
-                port, pkt = get(True, _TIMEOUT)
+                port, pkt = inbox.q.get(True, _TIMEOUT)
             except queue.Empty:
                 continue
             if single:
                 if pkt is _END:
                     break
-                feed({port: pkt})
+                self.feed({port: pkt})
                 continue
             if pkt is _END:
-                ended.add(port)
+                self.ended.add(port)
             else:
-                buffers[port].append(pkt)
-            # join by timestamp
-            while all(buffers[p] for p in ports):
-                heads = {p: int(buffers[p][0].chunk.t_us[0]) for p in ports}
-                t_max = max(heads.values())
-                if all(t == t_max for t in heads.values()):
-                    feed({p: buffers[p].popleft() for p in ports})
-                    continue
-                for p in ports:  # these can never be matched: the others have moved past
-                    while buffers[p] and int(buffers[p][0].chunk.t_us[0]) < t_max:
-                        dropped = buffers[p].popleft()
-                        st.drops += 1
-                        self.events.emit("drop", node=n, port=p,
-                                         t_us=int(dropped.chunk.t_us[0]), reason="unmatched")
-                        if self._track:
-                            self._release(dropped.origins)
-            if any(p in ended and not buffers[p] for p in ports):
+                self.buffers[port].append(pkt)
+            self.join()
+            if any(p in self.ended and not self.buffers[p] for p in self.ports):
                 break  # no further joined packet is possible
-        if window is not None:
-            flush_window()
+        if self.window is not None:
+            self.flush_window()
         inbox.closed = True
-        self._drain(inbox)
-        if self._track:  # packets left waiting for a partner that will never come
+        sched._drain(inbox)
+        if sched._track:  # packets left waiting for a partner that will never come
+            for p in self.ports:
+                for pkt in self.buffers[p]:
+                    sched._release(pkt.origins)
+
+    def join(self):
+        """Feed every set of packets with one timestamp on all inputs; drop the ones that can
+        never be matched (the other inputs have moved past them)."""
+        sched, buffers, ports = self.sched, self.buffers, self.ports
+        while all(buffers[p] for p in ports):
+            heads = {p: int(buffers[p][0].chunk.t_us[0]) for p in ports}
+            t_max = max(heads.values())
+            if all(t == t_max for t in heads.values()):
+                self.feed({p: buffers[p].popleft() for p in ports})
+                continue
             for p in ports:
-                for pkt in buffers[p]:
-                    self._release(pkt.origins)
+                while buffers[p] and int(buffers[p][0].chunk.t_us[0]) < t_max:
+                    dropped = buffers[p].popleft()
+                    self.st.drops += 1
+                    sched.events.emit("drop", node=self.n, port=p,
+                                      t_us=int(dropped.chunk.t_us[0]), reason="unmatched")
+                    if sched._track:
+                        sched._release(dropped.origins)

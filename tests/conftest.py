@@ -97,3 +97,14 @@ def plugin_site(tmp_path_factory):
     assert r.returncode == 0, r.stderr
     assert list(site.glob("facegraph_example_plugin-*.dist-info"))
     return site
+
+
+@pytest.fixture
+def procs():
+    """The subprocesses a test starts (append them): killed at the end whatever happened."""
+    started = []
+    yield started
+    for proc in started:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate(timeout=60)

@@ -17,17 +17,6 @@ import pytest
 TESTS = Path(__file__).resolve().parent
 
 
-@pytest.fixture
-def procs():
-    """The subprocesses a test starts; killed at the end whatever happened."""
-    started = []
-    yield started
-    for proc in started:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate(timeout=30)
-
-
 def start(args, cwd, plugins="test", **env):
     e = dict(os.environ)
     e.update(env)

@@ -104,16 +104,6 @@ def wait_for_temp(folder, proc, timeout=120):
     raise AssertionError(f"no temporary file appeared (exit {proc.poll()})")
 
 
-@pytest.fixture
-def procs():
-    started = []
-    yield started
-    for p in started:
-        if p.poll() is None:
-            p.kill()
-            p.communicate(timeout=60)
-
-
 @pytest.mark.slow
 def test_sigkill_of_a_dask_worker_mid_write_leaves_no_temporary_file(tmp_path, procs):
     proc = run_cli(["run", map_graph(tmp_path, 3.0), "--map", "item=a,b", "--executor", "dask",

@@ -1,0 +1,208 @@
+"""Engine figures at scale and under faults (issue 12): batch peak memory against the input's
+length, streaming memory growth per packet, Ctrl-C latency, Dask speed-up over 2 workers.
+
+Every figure runs real `facegraph run` subprocesses (peak RSS from ``os.wait4``, so it is that
+process's own peak). Long inputs are made in a temporary folder by looping a real GRID s1 clip
+with PyAV; nothing is written into the repository. ``FACEGRAPH_CACHE`` is passed on, so the GRID s1
+sample model comes from the cache when it is there.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+FIGURES = ["batch_peak_rss_mb_75_frames", "batch_peak_rss_mb_4800_frames",
+           "stream_peak_rss_mb_4800_frames", "stream_rss_growth_bytes_per_packet",
+           "cancel_latency_s", "dask_speedup_2_workers"]
+
+
+def _env(bench_only=False):
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(ROOT / "tests"),
+                                         env.get("PYTHONPATH", "")])
+    if bench_only:  # the runtime's own test nodes (tests/runtime_testnodes.py): no face families
+        env["FACEGRAPH_PLUGINS"] = "testnodes=runtime_testnodes"
+        env["FACEGRAPH_DISABLE_PLUGINS"] = "facegraph"
+    return env
+
+
+def _run(args, cwd, bench_only=False, timeout=3600):
+    """``(exit code, peak RSS bytes, seconds, stderr)`` of one `facegraph` subprocess."""
+    t0 = time.perf_counter()
+    proc = subprocess.Popen([sys.executable, "-m", "facegraph", *map(str, args)], cwd=cwd,
+                            env=_env(bench_only), stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        _, status, usage = os.wait4(proc.pid, 0)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return (proc.returncode, usage.ru_maxrss * 1024, time.perf_counter() - t0,
+            proc.stderr.read()[-2000:])
+
+
+# --- long inputs ------------------------------------------------------------------------------
+def looped_video(path, n_frames, clip="bbaf2n"):
+    """An MP4 of ``n_frames`` 360x288 frames at 25 fps (with sound) looping a GRID s1 clip."""
+    from facegraph.nodes.io.media import read_audio, read_video
+    from facegraph.nodes.io.writers import Mp4Writer
+    from facegraph.runtime.paths import data_root
+    src = data_root() / "grid_s1" / "video" / f"{clip}.mpg"
+    frames, _, fps = read_video(src)
+    wave = read_audio(src)
+    reps = -(-n_frames // len(frames))
+    per = int(round(len(frames) / fps * wave.sr))
+    one = np.asarray(wave.samples)[:per]
+    samples = np.tile(one, (reps,) + (1,) * (one.ndim - 1))[:int(n_frames / fps * wave.sr)]
+    from facegraph.nodes.common import Waveform
+    w = Mp4Writer(path, fps, Waveform(samples, wave.sr, source=str(src)), preset="ultrafast")
+    for start in range(0, n_frames, len(frames)):
+        w.write(frames[:min(len(frames), n_frames - start)])
+    w.close()
+    return path
+
+
+def track_peak_mb(folder, video, mode):
+    code, rss, secs, err = _run(["run", ROOT / "graphs" / "track_video.json", "--set",
+                                 f"video={video}", "--set", f"out={folder}/track_{mode}",
+                                 "--mode", mode, "--no-cache", "--quiet"], folder)
+    if code != 0:
+        raise RuntimeError(f"track_video ({mode}) failed: {err}")
+    return rss / 2**20, secs
+
+
+def batch_memory(quick, folder):
+    long_n = 1500 if quick else 4800
+    out = {}
+    short = looped_video(folder / "v75.mp4", 75)
+    mb, secs = track_peak_mb(folder, short, "batch")
+    out["batch_peak_rss_mb_75_frames"] = {
+        "value": round(mb, 1), "unit": "MiB", "aim": "flat in the input length",
+        "note": f"track_video.json, batch, 75 frames of GRID s1 (3 s), {secs:.0f} s"}
+    longv = looped_video(folder / "vlong.mp4", long_n)
+    mb_long, secs = track_peak_mb(folder, longv, "batch")
+    out[f"batch_peak_rss_mb_{long_n}_frames" if quick else "batch_peak_rss_mb_4800_frames"] = {
+        "value": round(mb_long, 1), "unit": "MiB", "aim": "<= 1.5x the 75-frame run",
+        "note": f"the same on {long_n} frames ({long_n / 25:.0f} s, a looped GRID s1 clip): "
+                f"{mb_long / mb:.1f}x the 75-frame run, {secs:.0f} s; batch still holds whole "
+                "streams, so it grows with the input"}
+    mb_stream, secs = track_peak_mb(folder, longv, "stream")
+    out["stream_peak_rss_mb_4800_frames"] = {
+        "value": round(mb_stream, 1), "unit": "MiB", "aim": "flat",
+        "note": f"the same {long_n} frames with --mode stream, {secs:.0f} s"}
+    return out
+
+
+def stream_growth(quick, folder):
+    small, large = (20_000, 200_000) if quick else (50_000, 1_000_000)
+    rss = {}
+    for n in (small, large):
+        g = folder / f"chain{n}.json"
+        g.write_text(json.dumps({"facegraph": 1, "nodes": {
+            "src": {"type": "test.counter", "params": {"n": n}},
+            "scale": {"type": "test.scale", "in": {"x": "src.x"}},
+            "sum": {"type": "test.sum", "in": {"x": "scale.y"}},
+            "w": {"type": "test.write", "in": {"value": "sum.total"},
+                  "params": {"path": f"out/{n}.json"}}}}))
+        code, rss[n], secs, err = _run(["run", g, "--mode", "stream", "--no-cache", "--quiet"],
+                                       folder, bench_only=True)
+        if code != 0:
+            raise RuntimeError(err)
+    growth = (rss[large] - rss[small]) / (large - small)
+    return {"stream_rss_growth_bytes_per_packet": {
+        "value": round(growth, 2), "unit": "bytes", "aim": "< 1",
+        "note": f"peak RSS of a 3-node stream (progress event per packet), {large:,} vs "
+                f"{small:,} packets: {rss[small] / 2**20:.0f} -> {rss[large] / 2**20:.0f} MiB"}}
+
+
+def cancel_latency(quick, folder):
+    g = folder / "busy.json"
+    g.write_text(json.dumps({"facegraph": 1, "nodes": {
+        "busy": {"type": "test.busy", "params": {"seconds": 120}},
+        "w": {"type": "test.write", "in": {"value": "busy.value"},
+              "params": {"path": "out/busy.json"}}}}))
+    latencies = []
+    for k in range(2 if quick else 5):
+        ev = folder / f"ev{k}.jsonl"
+        proc = subprocess.Popen([sys.executable, "-m", "facegraph", "run", str(g), "--events",
+                                 str(ev), "--no-cache", "--quiet"], cwd=folder,
+                                env=_env(True), stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL)
+        try:
+            deadline = time.time() + 120
+            while time.time() < deadline and not (ev.exists() and '"progress"' in ev.read_text()):
+                time.sleep(0.05)
+            time.sleep(0.5)
+            t0 = time.perf_counter()
+            proc.send_signal(signal.SIGINT)
+            proc.wait(timeout=60)
+            latencies.append(time.perf_counter() - t0)
+            assert proc.returncode == 130, proc.returncode
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+    return {"cancel_latency_s": {
+        "value": round(max(latencies), 3), "unit": "s", "aim": "<= 3",
+        "note": f"one SIGINT to `facegraph run` in a long batch node until exit 130: worst of "
+                f"{len(latencies)}, median {statistics.median(latencies):.3f} s"}}
+
+
+def dask_speedup(quick, folder):
+    """The same mapped graph (tracking GRID s1 clips with the sample model) on an embedded
+    cluster of 1 and of 2 worker processes; model loading is part of each item, as in real use."""
+    from facegraph.runtime.paths import data_root
+    clips = sorted(p.stem for p in (data_root() / "grid_s1" / "video").glob("*.mpg"))
+    clips = clips[:6 if quick else 16]
+    (folder / "clips.txt").write_text("\n".join(clips))
+    g = folder / "track_map.json"
+    doc = json.loads((ROOT / "graphs" / "track_video.json").read_text())
+    doc["params"].update({"clip": clips[0], "video": "data:grid_s1/video/${clip}.mpg",
+                          "out": str(folder / "map" / "${clip}")})
+    g.write_text(json.dumps(doc))
+    secs = {}
+    for workers in (1, 2):
+        code, _, secs[workers], err = _run(
+            ["run", g, "--map", "clip=@clips.txt", "--executor", "dask", "--no-cache",
+             "--quiet"], folder, timeout=3600) if workers == 2 else _run_one_worker(g, folder)
+        if code != 0:
+            raise RuntimeError(err)
+    return {"dask_speedup_2_workers": {
+        "value": round(secs[1] / secs[2], 2), "unit": "x", "aim": ">= 1.7",
+        "note": f"--map over {len(clips)} GRID s1 clips (track_video), 2 workers "
+                f"{secs[2]:.1f} s vs 1 worker {secs[1]:.1f} s, wall time incl. cluster start"}}
+
+
+def _run_one_worker(g, folder):
+    """The 1-worker run: the same command with the embedded cluster limited to one worker."""
+    script = ("import sys; from facegraph.runtime import mapping; "
+              "orig = mapping.local_cluster; "
+              "mapping.local_cluster = lambda n_workers=2, dashboard=False: orig(1, dashboard); "
+              "from facegraph.runtime.cli import main; sys.exit(main())")
+    t0 = time.perf_counter()
+    proc = subprocess.run([sys.executable, "-c", script, "run", str(g), "--map", "clip=@clips.txt",
+                           "--executor", "dask", "--no-cache", "--quiet"], cwd=folder,
+                          env=_env(), capture_output=True, text=True)
+    return proc.returncode, 0, time.perf_counter() - t0, proc.stderr[-2000:]
+
+
+def run(quick):
+    out = {}
+    with tempfile.TemporaryDirectory(prefix="bench_engine_") as tmp:
+        folder = Path(tmp)
+        for part in (cancel_latency, stream_growth, batch_memory, dask_speedup):
+            out.update(part(quick, folder))
+    return out
