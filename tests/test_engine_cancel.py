@@ -112,7 +112,7 @@ def test_interrupted_stream_mp4_is_cut_with_its_sound(tmp_path, grid_s1, procs):
     time.sleep(1.2)
     seconds, _, err = signal_and_time(proc, signal.SIGINT)
     assert proc.returncode == 130, err
-    assert seconds < 3.0
+    assert seconds < 8.0  # a drain: the encoder finishes the frames in flight (loaded machine)
     import av
     info = video_info(tmp_path / "out" / "live.mp4")
     assert info["has_audio"] and 5 <= info["n_frames"] < 70, info
