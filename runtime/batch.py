@@ -135,6 +135,9 @@ def _wrap_error(spec, exc, t_us=None):
     if isinstance(exc, Cancelled) or (isinstance(exc, NodeError) and exc.node_id == spec.id):
         return exc
     what = str(exc) if isinstance(exc, FacegraphError) else f"{type(exc).__name__}: {exc}"
+    if isinstance(exc, MemoryError):
+        what += (" (batch mode holds each whole stream in memory; a long recording runs in "
+                 "flat memory with --mode stream)")
     at = f" at packet t={t_us} us" if t_us is not None else ""
     err = NodeError(f"node {spec.id!r} ({spec.type}){at}: {what}", spec.id, t_us)
     err.__cause__ = exc

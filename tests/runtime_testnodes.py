@@ -346,7 +346,23 @@ class SlowFile(Node):
         return {"path": self.p["path"]}
 
 
-NODES = [SlowFile, Optional_, BadOutput, Counter_, WithValue, Scale, Add, Smooth, Sum, Const, Offset, Collect, WriteJson, ReadText, Fail,
+class Alloc(Node):
+    """Stream -> value: allocates ``gib`` GiB per chunk (as a long stream held whole would)."""
+
+    type_name = "test.alloc"
+    inputs = {"x": Port("Array")}
+    outputs = {"n": value("Number")}
+    params = {"gib": Param(float, 1.0, range=(0, None))}
+
+    def process(self, chunks):
+        self.block = np.zeros(int(self.p["gib"] * 2**30), np.uint8)
+        return {}
+
+    def finish(self):
+        return {"n": 1.0}
+
+
+NODES = [Alloc, SlowFile, Optional_, BadOutput, Counter_, WithValue, Scale, Add, Smooth, Sum, Const, Offset, Collect, WriteJson, ReadText, Fail,
          Slow, Frames, Opaque, Busy]
 
 

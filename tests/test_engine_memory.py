@@ -63,3 +63,18 @@ def test_stream_memory_does_not_grow_with_packets(tmp_path):
               - peak_rss_of_stream_run(tmp_path, small)) / (large - small)
     print(f"stream memory growth: {growth:.1f} bytes per packet")
     assert growth < 30, f"{growth:.1f} bytes per packet"
+
+
+def test_running_out_of_memory_in_batch_mode_says_what_to_do(cli, tmp_path, capsys, monkeypatch):
+    from facegraph.runtime import load_environment, plugins
+    import runtime_testnodes
+    env = load_environment(extra_plugins=[("testnodes", runtime_testnodes)],
+                           use_entry_points=False)
+    monkeypatch.setattr(plugins, "_default_env", env)
+    g = tmp_path / "big.json"
+    g.write_text(json.dumps({"facegraph": 1, "nodes": {
+        "src": {"type": "test.counter", "params": {"n": 2}},
+        "big": {"type": "test.alloc", "in": {"x": "src.x"}, "params": {"gib": 1e6}}}}))
+    assert cli("run", g, "--no-cache") == 1
+    err = capsys.readouterr().err
+    assert "MemoryError" in err and "--mode stream" in err and "Traceback" not in err
