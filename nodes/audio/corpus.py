@@ -6,6 +6,7 @@ that relate them to AAM tracks: what the CCA analysis (here) and the speech maps
   a map trained on stacked clips runs unchanged as a stream node.
 - :func:`corpus_features`, :func:`corpus_features_many`: per-clip audio features of a corpus,
   aligned to its video frames, kept in the runtime's cache (``memo``).
+- :func:`warped_features`: vocal-tract-length-warped copies of them (training augmentation).
 - :func:`training_pairs`: (audio rows, visual rows) over clips, converged frames only.
 """
 
@@ -21,10 +22,10 @@ from facegraph.nodes.io.media import read_audio
 from facegraph.runtime import InputError
 from facegraph.runtime.cache import memo_load, memo_store
 
-from .features import frame_audio, frame_features_many, to_mono
+from .features import frame_audio, frame_features, frame_features_many, to_mono
 
 __all__ = ["stack_context", "stack_context_valid", "corpus_features", "corpus_features_many",
-           "training_pairs"]
+           "warped_features", "training_pairs"]
 
 
 def stack_context(X, before, after):
@@ -95,7 +96,9 @@ def corpus_features_many(corpus, kinds, *, clips=None, n_frames=None, sr=16000, 
                          window_s=0.040, cache_dir=None, progress=None):
     """Several feature sets of a corpus's clips at once (each clip's audio decoded once):
     ``{kind: {clip: (T, D) float32}}``. ``kinds`` is a list of kinds or a dict kind -> options;
-    the rest as :func:`corpus_features`."""
+    a dict key may also be any label whose options name the kind (``{"warp0.9": {"kind":
+    "mfcc", "warp": 0.9}}``), to have one kind with several option sets. The rest as
+    :func:`corpus_features`."""
     kinds = {k: {} for k in kinds} if not isinstance(kinds, dict) else dict(kinds)
     kinds = {k: dict(v or {}) for k, v in kinds.items()}
     by_name = {c.name: c for c in corpus.clips}
@@ -118,7 +121,12 @@ def corpus_features_many(corpus, kinds, *, clips=None, n_frames=None, sr=16000, 
         if todo:
             y = to_mono(read_audio(by_name[name].video), sr)
             frames = frame_audio(y, sr, fps=fps, n_frames=T, window_s=window_s)
-            got = frame_features_many(frames, todo, sr=sr, options=kinds)
+            plain = [k for k in todo if "kind" not in kinds[k]]
+            got = frame_features_many(frames, plain, sr=sr, options=kinds)
+            for k in todo:
+                if k not in got:
+                    opts = dict(kinds[k])
+                    got[k] = frame_features(frames, opts.pop("kind"), sr=sr, **opts)
             for k in todo:
                 out[k][name] = got[k]
                 if cache_dir:
@@ -126,6 +134,23 @@ def corpus_features_many(corpus, kinds, *, clips=None, n_frames=None, sr=16000, 
         if progress is not None:
             progress(i + 1, len(names))
     return out
+
+
+def warped_features(corpus, kind, warps, *, options=None, **kwargs):
+    """Vocal-tract-length-warped copies of a corpus's features, for training augmentation:
+    ``{"warp0.9": {clip: (T, D)}, ...}``, one per warp other than 1 (``features.mfcc``'s
+    ``warp``: the spectrum's frequency axis scaled, as from a shorter or longer vocal tract).
+    Only MFCCs take a warp; other kinds get no copies. ``kwargs`` as :func:`corpus_features`
+    (each copy cached on disk like the originals; each clip's audio decoded once)."""
+    if kind != "mfcc":
+        return {}
+    labels = {}
+    for w in warps:
+        if isinstance(w, bool) or not (isinstance(w, (int, float)) and float(w) > 0):
+            raise InputError(f"warped_features: warps must be numbers > 0, got {w!r}")
+        if float(w) != 1.0:
+            labels[f"warp{float(w):g}"] = dict(options or {}, kind=kind, warp=float(w))
+    return corpus_features_many(corpus, labels, **kwargs) if labels else {}
 
 
 def _source_stamp(path):

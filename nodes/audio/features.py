@@ -232,7 +232,30 @@ def _n_fft(window):
     return int(2 ** np.ceil(np.log2(window)))
 
 
-def mfcc(frames, sr, *, n_mfcc=13, n_mels=40, fmin=0.0, fmax=None, n_fft=None, amin=1e-10):
+@lru_cache(maxsize=64)
+def _warped_mel_basis(sr, n_fft, n_mels, fmin, fmax, warp):
+    """The mel filterbank applied to the spectrum with its frequency axis scaled by ``warp``:
+    filter m sees ``S(f / warp)`` (linear interpolation between FFT bins, zero past Nyquist),
+    i.e. every formant moved ``warp`` times higher, as from a vocal tract ``warp`` times
+    shorter. One sparse matrix, so a warped MFCC costs what a plain one does."""
+    import scipy.sparse
+    basis = _mel_basis(sr, n_fft, n_mels, fmin, fmax)
+    if warp == 1.0:
+        return basis
+    n_bins = 1 + n_fft // 2
+    src = np.arange(n_bins) / warp                 # source bin (fractional) of each output bin
+    lo = np.floor(src).astype(int)
+    frac = src - lo
+    keep = lo + 1 < n_bins
+    rows = np.concatenate([np.nonzero(keep)[0]] * 2)
+    cols = np.concatenate([lo[keep], lo[keep] + 1])
+    vals = np.concatenate([1.0 - frac[keep], frac[keep]])
+    interp = scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(n_bins, n_bins))
+    return scipy.sparse.csr_matrix(basis @ interp)
+
+
+def mfcc(frames, sr, *, n_mfcc=13, n_mels=40, fmin=0.0, fmax=None, n_fft=None, amin=1e-10,
+         warp=1.0):
     """MFCCs per frame (librosa's mel filterbank and DCT on each frame's power spectrum).
 
     Parameters
@@ -243,6 +266,9 @@ def mfcc(frames, sr, *, n_mfcc=13, n_mels=40, fmin=0.0, fmax=None, n_fft=None, a
     fmin, fmax : number  [Hz]  band of the mel filterbank (``fmax`` default ``sr / 2``)
     n_fft : int or None  FFT size (default: the next power of two >= window)
     amin : number > 0  floor of the mel power before the log (silence stays finite)
+    warp : number > 0  vocal-tract-length warp: the spectrum's frequency axis is scaled by
+        ``warp`` before the filterbank (> 1: formants higher, as a shorter vocal tract; used to
+        augment training audio, see ``speech.network``)
 
     Returns
     -------
@@ -258,8 +284,10 @@ def mfcc(frames, sr, *, n_mfcc=13, n_mels=40, fmin=0.0, fmax=None, n_fft=None, a
     n_fft = n_fft or _n_fft(frames.shape[1])
     z = np.fft.rfft(frames * _window("hann", frames.shape[1]), n=n_fft, axis=1)
     spec = z.real ** 2 + z.imag ** 2                                        # (T, 1 + n_fft // 2)
-    mel_t = _mel_basis(float(sr), n_fft, n_mels, float(fmin),
-                       None if fmax is None else float(fmax)) @ spec.T     # (n_mels, T)
+    if not warp > 0:
+        raise InputError(f"mfcc: warp must be > 0, got {warp!r}")
+    mel_t = _warped_mel_basis(float(sr), n_fft, n_mels, float(fmin),
+                              None if fmax is None else float(fmax), float(warp)) @ spec.T
     log_mel = librosa.power_to_db(np.asarray(mel_t), ref=1.0, amin=amin, top_db=None)
     return librosa.feature.mfcc(S=log_mel, n_mfcc=n_mfcc).T.astype(np.float32)
 

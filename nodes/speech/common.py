@@ -3,11 +3,13 @@
 Names here are stable: both speech maps build on them. Some live lower in the family graph
 (docs/families.md) and are imported here so the maps have one place to import from:
 :func:`stack_context`, :func:`stack_context_valid`, :func:`corpus_features`,
-:func:`corpus_features_many`, :func:`training_pairs` (``facegraph.nodes.audio.corpus``) and the
+:func:`corpus_features_many`, :func:`warped_features`, :func:`training_pairs`
+(``facegraph.nodes.audio.corpus``) and the
 AAMParams layout :func:`visual_params`, :func:`full_params` (``facegraph.nodes.common``).
 
 - :class:`Standardizer`: per-column mean and scale (sklearn's ``StandardScaler`` contract, plus
   array round-trips for model files).
+- :class:`SilenceFloor`: input frames quieter than the training corpus's silence read as it.
 - :func:`select_training_clips`: the tracked training clips of a corpus.
 - :func:`pearson`, :func:`articulation_ratio`, :func:`evaluate_clips`: the quality figures.
 
@@ -20,7 +22,7 @@ from __future__ import annotations
 import numpy as np
 
 from facegraph.nodes.audio.corpus import (corpus_features, corpus_features_many, stack_context,
-                                          stack_context_valid, training_pairs)
+                                          stack_context_valid, training_pairs, warped_features)
 from facegraph.nodes.common import N_SIMILARITY, full_params, split_clips, visual_params
 from facegraph.runtime import InputError
 
@@ -65,6 +67,62 @@ class Standardizer:
         s.mean_ = np.asarray(arrays[f"{prefix}mean"], dtype=np.float64)
         s.scale_ = np.asarray(arrays[f"{prefix}scale"], dtype=np.float64)
         return s
+
+
+class SilenceFloor:
+    """Frames quieter than anything in training read as the training corpus's own silence.
+
+    A map fitted on one corpus has seen that corpus's room noise in its pauses, never digital
+    silence or a quieter microphone; fed those, it extrapolates (measured: the network opened
+    the mouth 0.8 standard deviations past rest in appended digital silence). Rows whose
+    energy column (MFCC 0, the log mel energy) lies below ``floor_`` (its ``quantile`` over
+    the training rows) are replaced by ``row_``, the mean training row under that floor: the
+    face rests as it did in the corpus's pauses. Frame by frame, so streaming is unchanged.
+
+    Parameters
+    ----------
+    column : int or None
+        The energy column (None: a no-op, for features without one).
+    quantile : float in (0, 1)
+
+    Attributes
+    ----------
+    floor_ : float  (NaN when ``column`` is None)
+    row_ : np.ndarray [shape=(D,)]
+    """
+
+    def __init__(self, column=0, quantile=0.02):
+        self.column = column
+        self.quantile = quantile
+
+    def fit(self, X):
+        X = np.asarray(X, dtype=np.float64)
+        if self.column is None:
+            self.floor_, self.row_ = np.nan, np.zeros(X.shape[1])
+            return self
+        e = X[:, self.column]
+        self.floor_ = float(np.quantile(e, self.quantile))
+        quiet = e <= self.floor_
+        self.row_ = X[quiet].mean(0) if quiet.any() else X.mean(0)
+        return self
+
+    def transform(self, X):
+        """Rows ``(N, D)`` with the quiet ones replaced; or context-stacked rows ``(N, k * D)``
+        (:func:`stack_context`), each of the k frames floored on its own."""
+        X = np.asarray(X, dtype=np.float64)
+        if self.column is None or not np.isfinite(self.floor_):
+            return X
+        D = len(self.row_)
+        if X.ndim != 2 or X.shape[1] % D:
+            raise InputError(f"SilenceFloor: rows of {D} features (or a multiple) expected, "
+                             f"got shape {X.shape}")
+        out = None
+        for j in range(0, X.shape[1], D):
+            quiet = X[:, j + self.column] < self.floor_
+            if quiet.any():
+                out = X.copy() if out is None else out
+                out[quiet, j:j + D] = self.row_
+        return X if out is None else out
 
 
 # --------------------------------------------------------------------------------------------

@@ -23,7 +23,7 @@ from facegraph.nodes.audio.cca import CCA
 from facegraph.runtime import InputError
 from facegraph.runtime.models import read_model, write_model
 
-from .common import full_params, stack_context, training_pairs
+from .common import SilenceFloor, full_params, stack_context, training_pairs
 
 MODEL_KIND = "speech.linear"
 FORMAT_VERSION = 2  # 2: the runtime's model layer (runtime/models.py)
@@ -55,6 +55,11 @@ class LinearVoiceMap:
         The audio feature kind the map expects (recorded, checked at prediction).
     feature_options : dict
         Options of the features (``n_mfcc``, ``order``, ...), recorded with the model.
+    silence_column : int or None
+        The energy column of a frame's features (0 for MFCCs): frames quieter than the
+        training corpus's quietest read as its silence (:class:`~.common.SilenceFloor`), so a
+        quieter recording or digital silence rests the face instead of extrapolating the
+        regression. None turns it off.
 
     Attributes
     ----------
@@ -68,12 +73,13 @@ class LinearVoiceMap:
     """
 
     def __init__(self, n_components=None, *, context=0, reg=1e-3, feature="mfcc",
-                 feature_options=None):
+                 feature_options=None, silence_column=None):
         self.n_components = n_components
         self.context = context
         self.reg = reg
         self.feature = feature
         self.feature_options = feature_options
+        self.silence_column = silence_column
 
     @property
     def context_(self):
@@ -84,7 +90,11 @@ class LinearVoiceMap:
         (N, n_shape + n_app). Returns self."""
         X = np.asarray(X, dtype=np.float64)
         Y = np.asarray(Y, dtype=np.float64)
-        _context_pair(self.context)
+        before, after = _context_pair(self.context)
+        D = X.shape[1] // (before + 1 + after)
+        centre = X[:, before * D:(before + 1) * D]      # each frame once
+        self.silence_ = SilenceFloor(self.silence_column).fit(centre)
+        X = self.silence_.transform(X)
         self.cca_ = CCA(self.n_components, reg=self.reg).fit(X, Y)
         U = self.cca_.transform(X)
         A = np.concatenate([U, np.ones((len(U), 1))], axis=1)
@@ -108,6 +118,8 @@ class LinearVoiceMap:
                              f"({self.feature} with context {self.context_}), got {X.shape}")
         if not np.isfinite(X).all():
             raise InputError("LinearVoiceMap: audio features contain NaN or infinite values")
+        if hasattr(self, "silence_"):
+            X = self.silence_.transform(X)
         return self.cca_.transform(X) @ self.coef_ + self.intercept_
 
     def predict_clip(self, features):
@@ -132,12 +144,16 @@ class LinearVoiceMap:
         arrays = {"x_mean": c.x_mean_, "x_scale": c.x_scale_, "x_weights": c.x_weights_,
                   "correlations": c.correlations_, "coef": self.coef_,
                   "intercept": self.intercept_}
+        if self.silence_column is not None:
+            arrays.update(silence_floor=np.float64(self.silence_.floor_),
+                          silence_row=self.silence_.row_)
         meta = dict(self.meta_)
         if meta.get("default_similarity") is not None:
             arrays["default_similarity"] = np.asarray(meta.pop("default_similarity"), float)
         fields = {"params": {"n_components": self.n_components, "context": list(self.context_),
                              "reg": self.reg, "feature": self.feature,
-                             "feature_options": self.feature_options or {}},
+                             "feature_options": self.feature_options or {},
+                             "silence_column": self.silence_column},
                   "n_audio": self.n_audio_, "n_visual": self.n_visual_, "meta": meta}
         return write_model(folder, MODEL_KIND, FORMAT_VERSION, arrays=arrays, fields=fields,
                            built_by={"module": __name__})
@@ -151,12 +167,17 @@ class LinearVoiceMap:
         n, reg = f("params.n_components", (int, type(None))), f("params.reg", float)
         m = cls(n, context=tuple(f("params.context", list)), reg=reg,
                 feature=f("params.feature", str),
-                feature_options=f("params.feature_options", dict))
+                feature_options=f("params.feature_options", dict),
+                silence_column=f("params.silence_column", (int, type(None)), default=None))
         c = CCA(n, reg=reg)
         c.x_mean_, c.x_scale_, c.x_weights_ = a("x_mean"), a("x_scale"), a("x_weights")
         c.correlations_ = a("correlations")
         m.cca_, m.coef_, m.intercept_ = c, a("coef"), a("intercept")
         m.correlations_ = c.correlations_
+        if "silence_row" in st.arrays:   # models saved before the silence floor have none
+            m.silence_ = SilenceFloor(m.silence_column)
+            m.silence_.floor_ = float(a("silence_floor"))
+            m.silence_.row_ = a("silence_row", ndim=1, dtype=np.float64)
         m.n_audio_, m.n_visual_ = f("n_audio", int), f("n_visual", int)
         m.meta_ = dict(f("meta", dict, default={}))
         if "default_similarity" in st.arrays:
@@ -166,7 +187,7 @@ class LinearVoiceMap:
 
 def train_linear_map(features, tracks, clips, *, feature="mfcc", feature_options=None,
                      n_components=None, context=0, reg=1e-3, aam=None, sr=16000, fps=25.0,
-                     window_s=0.040):
+                     window_s=0.040, augmented=None):
     """Fit a :class:`LinearVoiceMap` on the given clips.
 
     Parameters
@@ -176,18 +197,25 @@ def train_linear_map(features, tracks, clips, *, feature="mfcc", feature_options
     clips : list of str  the training clips (never the held-out ones)
     aam : AAM or None  supplies ``n_shape``, ``n_app``, ``default_similarity``, ``frame_size``
         for rendering (else the similarity is the median tracked one)
+    augmented : dict label -> (dict clip -> (T, D)) or None  extra feature sets of the same
+        clips (``speech.common.warped_features``), fitted with the clips' own targets
 
     Returns
     -------
     LinearVoiceMap
     """
     model = LinearVoiceMap(n_components, context=context, reg=reg, feature=feature,
-                           feature_options=feature_options)
-    X, Y = training_pairs(features, tracks, clips, context=_context_pair(context))
+                           feature_options=feature_options,
+                           silence_column=0 if feature in ("mfcc", "energy") else None)
+    pairs = [training_pairs(f, tracks, clips, context=_context_pair(context))
+             for f in [features, *(augmented or {}).values()]]
+    X = np.concatenate([x for x, _ in pairs])
+    Y = np.concatenate([y for _, y in pairs])
     model.fit(X, Y)
     sims = np.concatenate([np.asarray(tracks[c]["params"], float)[:, :4] for c in clips])
     meta = {"sr": sr, "fps": fps, "window_s": window_s, "n_train_frames": int(len(X)),
-            "n_train_clips": len(clips), "default_similarity": np.median(sims, axis=0)}
+            "n_train_clips": len(clips), "default_similarity": np.median(sims, axis=0),
+            "augmented": [str(k) for k in (augmented or {})]}
     if aam is not None:
         meta.update(n_shape=int(aam.n_shape), n_app=int(aam.n_app),
                     frame_size=[int(v) for v in aam.frame_size],

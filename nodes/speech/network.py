@@ -32,8 +32,8 @@ import threadpoolctl
 from facegraph.runtime import InputError
 from facegraph.runtime.models import read_model, write_model
 
-from .common import (N_SIMILARITY, full_params, stack_context, stack_context_valid,
-                     visual_params)
+from .common import (N_SIMILARITY, SilenceFloor, full_params, stack_context,
+                     stack_context_valid, visual_params)
 
 KIND = "voice_network"   # the model folder's kind (runtime model layer)
 FORMAT_VERSION = 2       # 2: the runtime's model layer (runtime/models.py)
@@ -88,6 +88,11 @@ class VoiceNetwork:
         Add a direct linear layer from inputs to outputs (``y = W2 g(W1 x) + Wl x + b``): the
         hidden units then model what a linear map cannot, and with little data the network
         degrades gracefully to (ridge-)linear instead of below it.
+    silence_column : int or None
+        The input column holding the frame's energy (0 for MFCCs): input frames quieter than
+        the training corpus's quietest are read as its silence (:class:`~.common.SilenceFloor`),
+        so digital silence or a quieter microphone rests the face instead of extrapolating.
+        None turns it off.
     random_state : int
         Seed for the weight initialisation and the validation split: same seed, same data ->
         the same network, bit for bit.
@@ -105,6 +110,8 @@ class VoiceNetwork:
         Range of the training outputs (unstandardised); predictions are clipped to it.
     gain_ : np.ndarray [shape=(K,)]
         Articulation gain per output (ones with ``articulation="none"``).
+    silence_ : SilenceFloor
+        The training silence (``floor_``, ``row_``) inputs are floored to.
     W1_ : (n_in, H), b1_ : (H,), W2_ : (H, K), b2_ : (K,), Wl_ : (n_in, K)
         Wl_ is the skip layer (zeros without ``skip``).
     n_iter_ : int
@@ -124,7 +131,8 @@ class VoiceNetwork:
 
     def __init__(self, hidden=10, context=6, *, activation="tanh", alpha=100.0, max_iter=400,
                  validation_fraction=0.15, patience=50, articulation="match", max_gain=3.0,
-                 output_scaling="each", n_shape=None, skip=False, random_state=0):
+                 output_scaling="each", n_shape=None, skip=False, silence_column=None,
+                 random_state=0):
         self.hidden = hidden
         self.context = context
         self.activation = activation
@@ -137,12 +145,13 @@ class VoiceNetwork:
         self.output_scaling = output_scaling
         self.n_shape = n_shape
         self.skip = skip
+        self.silence_column = silence_column
         self.random_state = random_state
         self.meta = {}
 
     _PARAMS = ("hidden", "context", "activation", "alpha", "max_iter", "validation_fraction",
                "patience", "articulation", "max_gain", "output_scaling", "n_shape", "skip",
-               "random_state")
+               "silence_column", "random_state")
 
     def get_params(self):
         return {k: getattr(self, k) for k in self._PARAMS}
@@ -172,7 +181,7 @@ class VoiceNetwork:
             bad("validation_fraction", "in [0, 1)")
 
     # --- training --------------------------------------------------------------------------
-    def fit(self, X_clips, Y_clips, masks=None):
+    def fit(self, X_clips, Y_clips, masks=None, groups=None):
         """Train on whole clips.
 
         Parameters
@@ -184,6 +193,10 @@ class VoiceNetwork:
         masks : list of np.ndarray [shape=(T_i,), dtype=bool] or None
             Frames to learn from (the AAM track converged); context is still taken from every
             frame of the clip.
+        groups : list of hashable or None
+            The recording each clip comes from (augmented copies of a clip share its group):
+            clips held back for early stopping are whole groups, so no copy of a validation
+            clip is fitted. Default: every clip its own group.
 
         Returns
         -------
@@ -195,13 +208,9 @@ class VoiceNetwork:
         D, K = X_clips[0].shape[1], Y_clips[0].shape[1]
         rng = np.random.RandomState(self.random_state)
 
-        # Whole clips for validation, chosen by the seed.
-        n = len(X_clips)
-        n_val = 0
-        if self.validation_fraction > 0:
-            n_val = max(1, int(round(self.validation_fraction * n)))
-        order = rng.permutation(n)
-        val, train = sorted(order[:n_val].tolist()), sorted(order[n_val:].tolist())
+        # Whole clips (whole groups of copies) for validation, chosen by the seed.
+        val, train = _split_groups(len(X_clips), groups, self.validation_fraction, rng)
+        n_val = len(val)
         n_train_frames = int(sum(masks[i].sum() for i in train))
         need = n_weights((2 * C + 1) * D, H, K, self.skip)
         if not train or n_train_frames < need:
@@ -215,7 +224,10 @@ class VoiceNetwork:
                 f"of {per_clip:.0f} frames. Give more clips, or fewer hidden units or less "
                 f"context.")
 
-        # Standardisation from the fitting clips only.
+        # Silence floor and standardisation from the fitting clips only.
+        self.silence_ = SilenceFloor(self.silence_column).fit(
+            np.concatenate([X_clips[i] for i in train]))
+        X_clips = [self.silence_.transform(x) for x in X_clips]
         Xt = np.concatenate([X_clips[i] for i in train])
         Yt = np.concatenate([Y_clips[i][masks[i]] for i in train])
         self.x_mean_ = Xt.mean(0)
@@ -354,6 +366,8 @@ class VoiceNetwork:
         return out
 
     def _standardise(self, X):
+        if hasattr(self, "silence_"):
+            X = self.silence_.transform(X)
         Z = (np.asarray(X, dtype=np.float64) - self.x_mean_) / self.x_scale_
         return np.clip(Z, self.x_lo_, self.x_hi_) if hasattr(self, "x_lo_") else Z
 
@@ -410,8 +424,11 @@ class VoiceNetwork:
                          "best_val_loss": min(self.val_curve_) if self.val_curve_ else None},
             "meta": self.meta,
         }
-        return write_model(folder, KIND, FORMAT_VERSION,
-                           arrays={k.rstrip("_"): getattr(self, k) for k in self._ARRAYS},
+        arrays = {k.rstrip("_"): getattr(self, k) for k in self._ARRAYS}
+        if hasattr(self, "silence_"):
+            arrays.update(silence_floor=np.float64(self.silence_.floor_),
+                          silence_row=self.silence_.row_)
+        return write_model(folder, KIND, FORMAT_VERSION, arrays=arrays,
                            fields=fields, built_by={"module": f"{__name__}.VoiceNetwork"})
 
     @classmethod
@@ -429,6 +446,10 @@ class VoiceNetwork:
             setattr(self, k, st.array(k.rstrip("_"), dtype=np.float64))
         self.n_features_in_ = st.field("n_features_in", int)
         self.n_outputs_ = st.field("n_outputs", int)
+        if "silence_row" in st.arrays:   # models saved before the silence floor have none
+            self.silence_ = SilenceFloor(self.silence_column)
+            self.silence_.floor_ = float(st.array("silence_floor"))
+            self.silence_.row_ = st.array("silence_row", ndim=1, dtype=np.float64)
         self._validate_params()
         manifest = st.fields
         tr = manifest.get("training", {})
@@ -438,6 +459,23 @@ class VoiceNetwork:
         self.loss_curve_, self.val_curve_ = [], []
         self.meta = manifest.get("meta", {})
         return self
+
+
+def _split_groups(n, groups, fraction, rng):
+    """``(val, train)`` clip indices: ``round(fraction * n_groups)`` (at least 1 when
+    ``fraction > 0``) whole groups for validation, chosen by ``rng``. Without groups every clip
+    is its own group (the same draw as before groups existed)."""
+    if groups is None:
+        keys = list(range(n))
+    else:
+        if len(groups) != n:
+            raise InputError(f"{len(groups)} groups for {n} clips")
+        keys = list(dict.fromkeys(groups))
+    n_val = max(1, int(round(fraction * len(keys)))) if fraction > 0 else 0
+    held = {keys[i] for i in rng.permutation(len(keys))[:n_val].tolist()}
+    member = range(n) if groups is None else groups
+    val = [i for i, g in enumerate(member) if g in held]
+    return val, [i for i in range(n) if i not in set(val)]
 
 
 def _safe_scale(sd):
@@ -475,7 +513,8 @@ def _check_clips(X_clips, Y_clips, masks):
 
 
 def train_voice_network(features, tracks, clips, *, feature="mfcc", feature_options=None,
-                        aam=None, sr=16000, fps=25.0, window_s=0.040, **params):
+                        aam=None, sr=16000, fps=25.0, window_s=0.040, augmented=None,
+                        **params):
     """Fit a :class:`VoiceNetwork` on the given clips of a tracked corpus.
 
     Parameters
@@ -493,6 +532,11 @@ def train_voice_network(features, tracks, clips, *, feature="mfcc", feature_opti
     aam : AAM or None
         Supplies ``n_shape``, ``n_app``, ``default_similarity`` and ``frame_size`` for rendering
         (without it the similarity is the median tracked one).
+    augmented : dict label -> (dict clip -> np.ndarray [shape=(T, D)]) or None
+        Extra feature sets of the same clips (the training audio transformed, e.g. the
+        vocal-tract-length warps of :func:`augment_warps`), each trained on with the clip's own
+        visual targets; a clip and its copies are held back for early stopping together.
+        Recorded in ``meta["augmented"]``.
     **params
         :class:`VoiceNetwork` parameters (``hidden``, ``context``, ``alpha``, ...).
 
@@ -505,25 +549,33 @@ def train_voice_network(features, tracks, clips, *, feature="mfcc", feature_opti
     if missing:
         raise InputError(f"train_voice_network: clips without features or a track: "
                          f"{missing[:5]}")
-    X, Y, M = [], [], []
+    sets = {"original": features, **(augmented or {})}
+    X, Y, M, G = [], [], [], []
     for c in clips:
         v = visual_params(tracks[c]["params"])
-        f = np.asarray(features[c])
-        if len(f) != len(v):
-            raise InputError(f"train_voice_network: clip {c!r} has {len(f)} audio frames but "
-                             f"{len(v)} tracked frames")
         conv = tracks[c].get("converged")
-        X.append(f)
-        Y.append(v)
-        M.append(np.ones(len(v), bool) if conv is None else np.asarray(conv, bool))
+        for label, feats in sets.items():
+            if c not in feats:
+                raise InputError(f"train_voice_network: clip {c!r} has no {label} features")
+            f = np.asarray(feats[c])
+            if len(f) != len(v):
+                raise InputError(f"train_voice_network: clip {c!r} has {len(f)} audio frames "
+                                 f"({label}) but {len(v)} tracked frames")
+            X.append(f)
+            Y.append(v)
+            M.append(np.ones(len(v), bool) if conv is None else np.asarray(conv, bool))
+            G.append(c)
     if aam is not None:
         params.setdefault("n_shape", int(aam.n_shape))
-    net = VoiceNetwork(**params).fit(X, Y, M)
+    # MFCC 0 and log energy are the frame's energy: floor inputs to the corpus's silence.
+    params.setdefault("silence_column", 0 if feature in ("mfcc", "energy") else None)
+    net = VoiceNetwork(**params).fit(X, Y, M, groups=G)
     sims = np.concatenate([np.asarray(tracks[c]["params"], float)[:, :N_SIMILARITY]
                            for c in clips])
     meta = {"feature": feature, "feature_options": dict(feature_options or {}), "sr": sr,
             "fps": fps, "window_s": window_s, "n_train_clips": len(clips),
             "n_train_frames": int(sum(m.sum() for m in M)),
+            "augmented": [str(k) for k in (augmented or {})],
             "train_clip_names": clips, "default_similarity": np.median(sims, 0).tolist()}
     if aam is not None:
         meta.update(n_shape=int(aam.n_shape), n_app=int(aam.n_app),

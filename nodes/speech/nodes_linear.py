@@ -52,7 +52,7 @@ class TrainLinear(Node):
     tracked corpus."""
 
     type_name = "speech.train_linear"
-    version = "1"
+    version = "2"
     inputs = {
         "corpus": value("Corpus", "the clips with their audio (io.read_corpus)"),
         "tracks": value("CorpusTracks", "AAM tracks of the clips: clip -> {params, converged}"),

@@ -18,12 +18,16 @@ from facegraph.runtime import InputError, Node, Param, Port, value
 from facegraph.runtime.models import LoadModel, SaveModel, model_codec
 
 from ._mapnode import VoiceMapNode
-from .common import corpus_features, select_training_clips
+from .common import corpus_features, select_training_clips, warped_features
 from .network import ACTIVATIONS, VoiceNetwork, predict_params, train_voice_network
 
 DEFAULT_CONTEXT = 6   # frames each side, chosen from the study (docs/speech_network.md)
 DEFAULT_HIDDEN = 10
 DEFAULT_ALPHA = 100.0
+# Vocal-tract-length warps of the training audio (MFCC filterbank warps; 1 = the recordings as
+# they are): the copies teach the network that formants moved up or down by 10-20% are the
+# same mouth, so voices other than GRID s1's drive it (benchmarks/bench_voice.py).
+DEFAULT_WARPS = (0.9, 1.0, 1.1, 1.2)
 MAX_CONTEXT = 12
 
 
@@ -38,7 +42,7 @@ class TrainNetwork(Node):
     parameters) on the training clips of a tracked corpus; early stopping on whole clips."""
 
     type_name = "speech.train_network"
-    version = "1"
+    version = "2"
     inputs = {
         "corpus": value("Corpus", "the clips with their audio (io.read_corpus)"),
         "tracks": value("CorpusTracks", "AAM tracks of the clips: clip -> {params, converged}"),
@@ -68,6 +72,9 @@ class TrainNetwork(Node):
                            "used); all: every tracked clip"),
         "n_clips": Param(int, None, range=(2, None),
                          doc="use only the first n training clips (sorted)"),
+        "warps": Param(list, list(DEFAULT_WARPS),
+                       doc="vocal-tract-length warps of the training audio (feature mfcc; [1] "
+                           "or [] trains on the recordings only): the voices it works for"),
         "out": Param("outpath", None, doc="also write the model folder here"),
     }
 
@@ -85,9 +92,15 @@ class TrainNetwork(Node):
             n_frames={c: len(tracks[c]["params"]) for c in clips},
             cache_dir=self.ctx.cache_root or None, options=options,
             progress=lambda d, t: self.ctx.progress(d, t, "audio features"))
+        augmented = warped_features(
+            corpus, p["feature"], p["warps"] or (), options=options, clips=clips,
+            n_frames={c: len(tracks[c]["params"]) for c in clips},
+            cache_dir=self.ctx.cache_dir or None,
+            progress=lambda d, t: self.ctx.progress(d, t, "warped audio features"))
         try:
             self.net = train_voice_network(
                 feats, tracks, clips, feature=p["feature"], feature_options=options, aam=aam,
+                augmented=augmented,
                 hidden=p["hidden"], context=p["context"], activation=p["activation"],
                 alpha=p["alpha"], max_iter=p["max_iter"],
                 validation_fraction=p["validation_fraction"], patience=p["patience"],

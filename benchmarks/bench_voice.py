@@ -1,0 +1,289 @@
+#!/usr/bin/env python3
+"""Voice maps on held-out GRID s1 clips and on voices they never heard (issue 14).
+
+    python benchmarks/run.py voice [--quick]       # the figures below
+    python benchmarks/bench_voice.py --study       # what was tried: table in benchmarks/results
+
+Both maps (the network and the CCA-linear map) are trained as their nodes train them by default
+(``speech.train_network``, ``speech.train_linear``) on the training clips of ``split_clips``.
+The mouth opening is the inner-lip gap (iBUG points 62-66) of the predicted AAM shape, against
+the real one: the AAM track for GRID s1's 30 held-out clips; for the ten ``grid_others``
+speakers (six men, four women, one clip each), their own mouth, found on every frame by dlib's
+68-point predictor (the annotator of the data's shipped labels, which only cover 5 frames per
+clip), cached under the cache folder.
+
+Figures
+-------
+voice_mouth_corr                    network: per-clip Pearson r of the mouth opening, held out
+voice_linear_mouth_corr             the same for the linear map
+mouth_articulation_ratio_voice      network: predicted / real std of the mouth opening per clip
+mouth_articulation_ratio_voice_linear
+voice_other_speakers_mouth_corr     network: mean over the ten grid_others speakers of r
+                                    against the speaker's own mouth (aim >= 0.75)
+voice_other_speakers_mouth_corr_min the worst of the ten (aim >= 0.6)
+voice_linear_other_speakers_mouth_corr
+voice_silence_rest                  network: mouth opening in 1 s of digital silence appended to
+                                    held-out clips minus the real opening in the clip's own
+                                    trailing silence, in standard deviations of the real opening
+                                    (0 = rests like the speaker)
+voice_linear_silence_rest           the same for the linear map
+voice_train_s                       training the default network (with its warped copies)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+FIGURES = ["voice_mouth_corr", "voice_linear_mouth_corr", "mouth_articulation_ratio_voice",
+           "mouth_articulation_ratio_voice_linear", "voice_other_speakers_mouth_corr",
+           "voice_other_speakers_mouth_corr_min", "voice_linear_other_speakers_mouth_corr",
+           "voice_silence_rest", "voice_linear_silence_rest", "voice_train_s"]
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = ROOT / "benchmarks" / "results"
+UPPER_LIP, LOWER_LIP = 62, 66
+SR, FPS = 16000, 25.0
+
+
+# ------------------------------------------------------------------------------------------
+# data
+# ------------------------------------------------------------------------------------------
+def opening(landmarks):
+    """Inner-lip gap (T,) in pixels of landmarks (T, 68, 2)."""
+    lm = np.asarray(landmarks, dtype=np.float64)
+    return np.linalg.norm(lm[:, LOWER_LIP] - lm[:, UPPER_LIP], axis=1)
+
+
+def other_speakers():
+    """``{clip: (features (T, 13) MFCC, real mouth opening (T,))}`` for the ten grid_others
+    clips. Landmarks on every frame by dlib (HOG face detector + the 68-point predictor of
+    ``face-recognition-models``), cached as one .npz per clip (dlib takes ~1 s per clip)."""
+    import dlib
+    import face_recognition_models
+
+    from facegraph.nodes.audio.features import clip_features
+    from facegraph.nodes.io.media import read_video
+    from facegraph.runtime.paths import cache_root, data_root
+
+    folder = cache_root() / "bench_voice" / "grid_others_dlib68"
+    folder.mkdir(parents=True, exist_ok=True)
+    detector = predictor = None
+    out = {}
+    for video in sorted((data_root() / "grid_others" / "video").glob("*.mpg")):
+        path = folder / f"{video.stem}.npz"
+        if path.exists():
+            with np.load(path, allow_pickle=False) as z:
+                lm = z["landmarks"]
+        else:
+            if detector is None:
+                detector = dlib.get_frontal_face_detector()
+                predictor = dlib.shape_predictor(
+                    face_recognition_models.pose_predictor_model_location())
+            frames = read_video(str(video))[0]
+            lm = np.full((len(frames), 68, 2), np.nan)
+            for t, frame in enumerate(frames):
+                boxes = detector(np.ascontiguousarray(frame), 0)
+                if boxes:
+                    s = predictor(frame, max(boxes, key=lambda b: b.area()))
+                    lm[t] = [(s.part(i).x, s.part(i).y) for i in range(68)]
+            tmp = path.with_suffix(".tmp.npz")
+            np.savez(tmp, landmarks=lm)
+            tmp.replace(path)
+        feats = clip_features(video, "mfcc", n_frames=len(lm))
+        out[video.stem] = (feats, opening(lm))
+    return out
+
+
+def load_sample():
+    """``(aam, tracks, corpus, train, held, feats)``: GRID s1's sample model, its tracks and
+    MFCCs of the training and held-out clips (all cached)."""
+    from bench_speech import load_sample as speech_sample
+    aam, tracks, feats, train, held, corpus = speech_sample()
+    return aam, tracks, corpus, train, held, feats
+
+
+def train_default_network(corpus, tracks, aam, clips, feats, **params):
+    """The network as ``speech.train_network`` trains it by default (warped copies included)."""
+    from facegraph.nodes.speech.common import warped_features
+    from facegraph.nodes.speech.network import train_voice_network
+    from facegraph.nodes.speech.nodes_network import (DEFAULT_CONTEXT, DEFAULT_HIDDEN,
+                                                      DEFAULT_WARPS)
+    from facegraph.runtime.paths import cache_root
+    warps = params.pop("warps", DEFAULT_WARPS)
+    aug = warped_features(corpus, "mfcc", warps, clips=clips,
+                          n_frames={c: len(tracks[c]["params"]) for c in clips},
+                          cache_dir=cache_root() / "speech")
+    params = dict({"hidden": DEFAULT_HIDDEN, "context": DEFAULT_CONTEXT}, **params)
+    return train_voice_network(feats, tracks, clips, aam=aam, feature="mfcc",
+                               feature_options={}, augmented=aug, **params)
+
+
+def train_default_linear(tracks, aam, clips, feats):
+    from bench_speech import train_linear
+    return train_linear(feats, tracks, clips, aam)
+
+
+# ------------------------------------------------------------------------------------------
+# measures
+# ------------------------------------------------------------------------------------------
+def _predict(model):
+    return getattr(model, "predict_clip", None) or model.predict
+
+
+def predicted_opening(model, features, aam):
+    from facegraph.nodes.speech.common import full_params
+    return opening(aam.landmarks(full_params(_predict(model)(features), aam.default_similarity)))
+
+
+def _r(a, b):
+    ok = np.isfinite(a) & np.isfinite(b)
+    return float(np.corrcoef(a[ok], b[ok])[0, 1])
+
+
+def heldout_mouth(model, aam, tracks, feats, clips):
+    """Mean per-clip r and std ratio of the mouth opening on held-out GRID s1 clips."""
+    rs, arts = [], []
+    for c in clips:
+        p, r = predicted_opening(model, feats[c], aam), opening(tracks[c]["landmarks"])
+        rs.append(_r(p, r))
+        arts.append(p.std() / max(r.std(), 1e-9))
+    return float(np.mean(rs)), float(np.mean(arts))
+
+
+def others_mouth(model, aam, others):
+    """``{clip: r}`` against each grid_others speaker's own mouth."""
+    return {c: _r(predicted_opening(model, f, aam), real) for c, (f, real) in others.items()}
+
+
+def silence_rest(model, aam, tracks, corpus, clips, seconds=1.0):
+    """Mean over clips of (predicted opening in ``seconds`` of digital silence appended to the
+    clip) minus (the real opening over the clip's last 5 frames, its trailing silence), in
+    standard deviations of the clip's real opening."""
+    from facegraph.nodes.audio.features import frame_audio, frame_features, to_mono
+    from facegraph.nodes.io.media import read_audio
+    by_name = {c.name: c for c in corpus.clips}
+    out = []
+    for c in clips:
+        y = to_mono(read_audio(by_name[c].video), SR)
+        T = len(tracks[c]["params"])
+        n_sil = int(seconds * FPS)
+        y = np.concatenate([y, np.zeros(int(seconds * SR) + SR // 10, np.float32)])
+        f = frame_features(frame_audio(y, SR, fps=FPS, n_frames=T + n_sil), "mfcc", sr=SR)
+        p = predicted_opening(model, f, aam)
+        real = opening(tracks[c]["landmarks"])
+        out.append((p[T + 6:].mean() - real[-5:].mean()) / max(real.std(), 1e-9))
+    return float(np.mean(out))
+
+
+# ------------------------------------------------------------------------------------------
+# figures
+# ------------------------------------------------------------------------------------------
+def run(quick=False):
+    from facegraph.nodes.speech.nodes_network import DEFAULT_HIDDEN, DEFAULT_WARPS
+    aam, tracks, corpus, train, held, feats = load_sample()
+    clips = train[:90] if quick else train
+    others = other_speakers()
+    t0 = time.perf_counter()
+    net = train_default_network(corpus, tracks, aam, clips, feats)
+    train_s = time.perf_counter() - t0
+    lin = train_default_linear(tracks, aam, clips, feats)
+    where = f"{len(held)} held-out GRID s1 clips, trained on {len(clips)}"
+    out = {}
+    for tag, model in (("", net), ("_linear", lin)):
+        r, art = heldout_mouth(model, aam, tracks, feats, held)
+        o = others_mouth(model, aam, others)
+        worst = min(o, key=o.get)
+        sil = silence_rest(model, aam, tracks, corpus, held[:10])
+        out[f"voice{tag}_mouth_corr"] = {
+            "value": r, "unit": "r", "aim": ">= 0.85" if not tag else "report",
+            "note": f"inner-lip gap vs tracked, per clip; {where}"}
+        out[f"mouth_articulation_ratio_voice{tag}"] = {
+            "value": art, "unit": "ratio", "aim": "0.85..1.2",
+            "note": f"predicted / real std of the inner-lip gap per clip; {where}"}
+        out[f"voice{tag}_other_speakers_mouth_corr"] = {
+            "value": float(np.mean(list(o.values()))), "unit": "r",
+            "aim": ">= 0.75" if not tag else "report",
+            "note": "10 grid_others speakers vs their own mouth (dlib, every frame): "
+                    + ", ".join(f"{c} {v:.2f}" for c, v in o.items())}
+        if not tag:
+            out["voice_other_speakers_mouth_corr_min"] = {
+                "value": o[worst], "unit": "r", "aim": ">= 0.6", "note": f"worst: {worst}"}
+        out[f"voice{tag}_silence_rest"] = {
+            "value": sil, "unit": "sd", "aim": "|x| <= 0.3",
+            "note": "opening in 1 s of appended digital silence minus the real trailing-"
+                    "silence opening, 10 held-out clips"}
+    out["voice_train_s"] = {
+        "value": train_s, "unit": "s",
+        "note": f"H={DEFAULT_HIDDEN}, warps {list(DEFAULT_WARPS)}, {net.n_iter_} L-BFGS "
+                f"iterations, {len(clips)} clips x {len(DEFAULT_WARPS)} copies"}
+    return out
+
+
+# ------------------------------------------------------------------------------------------
+# the study: which speaker-independent inputs, measured
+# ------------------------------------------------------------------------------------------
+STUDY = [  # (label, network parameters, warps)
+    ("recordings only (H=10)", {}, (1.0,)),
+    ("recordings only, H=20", {"hidden": 20}, (1.0,)),
+    ("warps 0.9..1.2 (H=10)", {}, (0.9, 1.0, 1.1, 1.2)),
+    ("warps 0.85..1.25 (H=10)", {}, (0.85, 0.95, 1.05, 1.15, 1.25)),
+    ("warps 0.9..1.2, H=20", {"hidden": 20}, (0.9, 1.0, 1.1, 1.2)),
+    ("warps 0.85..1.2, H=20", {"hidden": 20}, (0.85, 0.9, 1.0, 1.1, 1.2)),
+    ("warps 0.85..1.2, H=30", {"hidden": 30}, (0.85, 0.9, 1.0, 1.1, 1.2)),
+]
+
+
+def study():
+    aam, tracks, corpus, train, held, feats = load_sample()
+    others = other_speakers()
+    rows = []
+    for label, params, warps in STUDY:
+        t0 = time.perf_counter()
+        net = train_default_network(corpus, tracks, aam, train, feats, warps=warps, **params)
+        s = time.perf_counter() - t0
+        r, art = heldout_mouth(net, aam, tracks, feats, held)
+        gain = net.gain_.copy()
+        net.gain_[:] = 1
+        _, raw = heldout_mouth(net, aam, tracks, feats, held)
+        net.gain_ = gain
+        o = others_mouth(net, aam, others)
+        rows.append({"variant": label, "heldout_r": r, "articulation": art,
+                     "articulation_raw": raw, "others_mean": float(np.mean(list(o.values()))),
+                     "others_min": float(min(o.values())), "train_s": s})
+        print(rows[-1], flush=True)
+    lines = ["| variant | held-out r | articulation (no gain) | others mean | others min | "
+             "train s |", "|---|---|---|---|---|---|"]
+    lines += [f"| {w['variant']} | {w['heldout_r']:.3f} | {w['articulation']:.2f} "
+              f"({w['articulation_raw']:.2f}) | {w['others_mean']:.3f} | {w['others_min']:.3f} "
+              f"| {w['train_s']:.0f} |" for w in rows]
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "voice_study.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return rows
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--study", action="store_true", help="the input study (several minutes)")
+    args = ap.parse_args(argv)
+    if args.study:
+        study()
+        return
+    figures = run(args.quick)
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "voice.json").write_text(json.dumps({"figures": figures}, indent=2))
+    for k, v in figures.items():
+        print(f"{k:42s} {v['value']:.4g} {v['unit']}  {v.get('note', '')}")
+
+
+if __name__ == "__main__":
+    main()
