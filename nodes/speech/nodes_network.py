@@ -22,12 +22,12 @@ from .common import corpus_features, select_training_clips, warped_features
 from .network import ACTIVATIONS, VoiceNetwork, predict_params, train_voice_network
 
 DEFAULT_CONTEXT = 6   # frames each side, chosen from the study (docs/speech_network.md)
-DEFAULT_HIDDEN = 10
+DEFAULT_HIDDEN = 20    # with the warped copies (4x the frames) 20 beat 10 (bench_voice --study)
 DEFAULT_ALPHA = 100.0
 # Vocal-tract-length warps of the training audio (MFCC filterbank warps; 1 = the recordings as
 # they are): the copies teach the network that formants moved up or down by 10-20% are the
 # same mouth, so voices other than GRID s1's drive it (benchmarks/bench_voice.py).
-DEFAULT_WARPS = (0.9, 1.0, 1.1, 1.2)
+DEFAULT_WARPS = (0.85, 0.9, 1.0, 1.1, 1.2)
 MAX_CONTEXT = 12
 
 
