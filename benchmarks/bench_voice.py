@@ -27,6 +27,12 @@ voice_silence_rest                  network: mouth opening in 1 s of digital sil
                                     trailing silence, in standard deviations of the real opening
                                     (0 = rests like the speaker)
 voice_linear_silence_rest           the same for the linear map
+voice_closure_open                  network: at the onsets of GRID's words that start with /p b/
+                                    (bin, blue, by, place, please, the letters b and p; from the
+                                    .align word timings), the least predicted opening within +-2
+                                    frames minus the least real one, in real standard deviations
+                                    (0 = closes as far as the speaker)
+voice_linear_closure_open           the same for the linear map
 voice_train_s                       training the default network (with its warped copies)
 """
 
@@ -45,7 +51,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 FIGURES = ["voice_mouth_corr", "voice_linear_mouth_corr", "mouth_articulation_ratio_voice",
            "mouth_articulation_ratio_voice_linear", "voice_other_speakers_mouth_corr",
            "voice_other_speakers_mouth_corr_min", "voice_linear_other_speakers_mouth_corr",
-           "voice_silence_rest", "voice_linear_silence_rest", "voice_train_s"]
+           "voice_silence_rest", "voice_linear_silence_rest", "voice_closure_open",
+           "voice_linear_closure_open", "voice_train_s"]
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
@@ -183,6 +190,27 @@ def silence_rest(model, aam, tracks, corpus, clips, seconds=1.0):
     return float(np.mean(out))
 
 
+BILABIAL_WORDS = ("bin", "blue", "by", "place", "please", "b", "p")
+
+
+def closure_open(model, aam, tracks, feats, corpus, clips):
+    """Mean over bilabial word onsets of (least predicted opening within +-2 frames of the
+    onset) minus (least real opening there), in the clip's real opening standard deviations."""
+    from facegraph.nodes.io.corpus import read_align
+    by_name = {c.name: c for c in corpus.clips}
+    out = []
+    for c in clips:
+        if not by_name[c].align:
+            continue
+        p, r = predicted_opening(model, feats[c], aam), opening(tracks[c]["landmarks"])
+        for w in read_align(by_name[c].align):
+            if w.word in BILABIAL_WORDS:
+                t = int(round(w.start_s * FPS))
+                sl = slice(max(t - 2, 0), min(t + 3, len(r)))
+                out.append((p[sl].min() - r[sl].min()) / max(r.std(), 1e-9))
+    return float(np.mean(out)), len(out)
+
+
 # ------------------------------------------------------------------------------------------
 # figures
 # ------------------------------------------------------------------------------------------
@@ -216,6 +244,10 @@ def run(quick=False):
         if not tag:
             out["voice_other_speakers_mouth_corr_min"] = {
                 "value": o[worst], "unit": "r", "aim": ">= 0.6", "note": f"worst: {worst}"}
+        closure, n_onsets = closure_open(model, aam, tracks, feats, corpus, held)
+        out[f"voice{tag}_closure_open"] = {
+            "value": closure, "unit": "sd", "aim": "<= 0.3",
+            "note": f"{n_onsets} /p b/ word onsets in the held-out clips"}
         out[f"voice{tag}_silence_rest"] = {
             "value": sil, "unit": "sd", "aim": "|x| <= 0.3",
             "note": "opening in 1 s of appended digital silence minus the real trailing-"
@@ -231,12 +263,10 @@ def run(quick=False):
 # the study: which speaker-independent inputs, measured
 # ------------------------------------------------------------------------------------------
 STUDY = [  # (label, network parameters, warps)
-    ("recordings only (H=10)", {}, (1.0,)),
+    ("recordings only, H=10 (the issue-7 network)", {"hidden": 10}, (1.0,)),
     ("recordings only, H=20", {"hidden": 20}, (1.0,)),
-    ("warps 0.9..1.2 (H=10)", {}, (0.9, 1.0, 1.1, 1.2)),
-    ("warps 0.85..1.25 (H=10)", {}, (0.85, 0.95, 1.05, 1.15, 1.25)),
-    ("warps 0.9..1.2, H=20", {"hidden": 20}, (0.9, 1.0, 1.1, 1.2)),
-    ("warps 0.85..1.2, H=20", {"hidden": 20}, (0.85, 0.9, 1.0, 1.1, 1.2)),
+    ("warps 0.9..1.2, H=10", {"hidden": 10}, (0.9, 1.0, 1.1, 1.2)),
+    ("warps 0.85..1.2, H=20 (default)", {"hidden": 20}, (0.85, 0.9, 1.0, 1.1, 1.2)),
     ("warps 0.85..1.2, H=30", {"hidden": 30}, (0.85, 0.9, 1.0, 1.1, 1.2)),
 ]
 
