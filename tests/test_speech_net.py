@@ -2,8 +2,9 @@
 
 Small sizes so it runs in CI: the ``grid_aam`` / ``grid_tracks`` fixtures (a model from 40
 training clips, its tracks of 24 training and 6 held-out clips), extended with that model's
-tracks of the first 80 training clips and all 30 held-out clips (about 40 s), and the default
-network (10 hidden units, 6 frames of context).
+tracks of the first 80 training clips and all 30 held-out clips (about 40 s), and issue 7's
+network (10 hidden units, 6 frames of context, no warped copies: the node's default of 20 units
+over 5 warped copies trains 10x longer; tests/test_voice_any.py covers the copies).
 """
 
 from __future__ import annotations
@@ -27,7 +28,7 @@ from facegraph.nodes.speech.network import VoiceNetwork, predict_params, train_v
 from facegraph.nodes.speech.nodes_network import LoadNetwork, MapNetwork, TrainNetwork
 from facegraph.runtime import Chunk, InputError, default_environment, run_node
 
-H, C = 10, 6   # the defaults (docs/speech_network.md)
+H, C = 10, 6   # issue 7's defaults (docs/speech_network.md)
 N_TRAIN = 80   # training clips: the study shows the network needs about this many to beat
 #                the linear map (below 40 the linear map is better); grid_tracks has 24
 
