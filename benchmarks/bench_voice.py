@@ -219,9 +219,9 @@ def run(quick=False):
     aam, tracks, corpus, train, held, feats = load_sample()
     clips = train[:90] if quick else train
     others = other_speakers()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     net = train_default_network(corpus, tracks, aam, clips, feats)
-    train_s = time.perf_counter() - t0
+    train_s, train_cpu = time.perf_counter() - t0, time.process_time() - c0
     lin = train_default_linear(tracks, aam, clips, feats)
     where = f"{len(held)} held-out GRID s1 clips, trained on {len(clips)}"
     out = {}
@@ -254,8 +254,9 @@ def run(quick=False):
                     "silence opening, 10 held-out clips"}
     out["voice_train_s"] = {
         "value": train_s, "unit": "s",
-        "note": f"H={DEFAULT_HIDDEN}, warps {list(DEFAULT_WARPS)}, {net.n_iter_} L-BFGS "
-                f"iterations, {len(clips)} clips x {len(DEFAULT_WARPS)} copies"}
+        "note": f"wall; {train_cpu:.0f} CPU s (one BLAS thread); H={DEFAULT_HIDDEN}, warps "
+                f"{list(DEFAULT_WARPS)}, {net.n_iter_} L-BFGS iterations, {len(clips)} clips x "
+                f"{len(DEFAULT_WARPS)} copies"}
     return out
 
 
