@@ -72,38 +72,35 @@ def opening(landmarks):
 def other_speakers():
     """``{clip: (features (T, 13) MFCC, real mouth opening (T,))}`` for the ten grid_others
     clips. Landmarks on every frame by dlib (HOG face detector + the 68-point predictor of
-    ``face-recognition-models``), cached as one .npz per clip (dlib takes ~1 s per clip)."""
+    ``face-recognition-models``), kept in the cache's memo (dlib takes ~1 s per clip)."""
     import dlib
     import face_recognition_models
 
     from facegraph.nodes.audio.features import clip_features
     from facegraph.nodes.io.media import read_video
-    from facegraph.runtime.paths import cache_root, data_root
+    from facegraph.runtime.cache import memo, path_digest
+    from facegraph.runtime.paths import data_root
 
-    folder = cache_root() / "bench_voice" / "grid_others_dlib68"
-    folder.mkdir(parents=True, exist_ok=True)
+    def detect(video):
+        nonlocal detector, predictor
+        if detector is None:
+            detector = dlib.get_frontal_face_detector()
+            predictor = dlib.shape_predictor(
+                face_recognition_models.pose_predictor_model_location())
+        frames = read_video(str(video))[0]
+        lm = np.full((len(frames), 68, 2), np.nan)
+        for t, frame in enumerate(frames):
+            boxes = detector(np.ascontiguousarray(frame), 0)
+            if boxes:
+                s = predictor(frame, max(boxes, key=lambda b: b.area()))
+                lm[t] = [(s.part(i).x, s.part(i).y) for i in range(68)]
+        return lm
+
     detector = predictor = None
     out = {}
     for video in sorted((data_root() / "grid_others" / "video").glob("*.mpg")):
-        path = folder / f"{video.stem}.npz"
-        if path.exists():
-            with np.load(path, allow_pickle=False) as z:
-                lm = z["landmarks"]
-        else:
-            if detector is None:
-                detector = dlib.get_frontal_face_detector()
-                predictor = dlib.shape_predictor(
-                    face_recognition_models.pose_predictor_model_location())
-            frames = read_video(str(video))[0]
-            lm = np.full((len(frames), 68, 2), np.nan)
-            for t, frame in enumerate(frames):
-                boxes = detector(np.ascontiguousarray(frame), 0)
-                if boxes:
-                    s = predictor(frame, max(boxes, key=lambda b: b.area()))
-                    lm[t] = [(s.part(i).x, s.part(i).y) for i in range(68)]
-            tmp = path.with_suffix(".tmp.npz")
-            np.savez(tmp, landmarks=lm)
-            tmp.replace(path)
+        key = {"what": "bench_voice.dlib68", "v": 1, "file": path_digest(video)}
+        lm = np.asarray(memo(key, lambda: detect(video)))
         feats = clip_features(video, "mfcc", n_frames=len(lm))
         out[video.stem] = (feats, opening(lm))
     return out
@@ -127,7 +124,7 @@ def train_default_network(corpus, tracks, aam, clips, feats, **params):
     warps = params.pop("warps", DEFAULT_WARPS)
     aug = warped_features(corpus, "mfcc", warps, clips=clips,
                           n_frames={c: len(tracks[c]["params"]) for c in clips},
-                          cache_dir=cache_root() / "speech")
+                          cache_dir=cache_root())
     params = dict({"hidden": DEFAULT_HIDDEN, "context": DEFAULT_CONTEXT}, **params)
     return train_voice_network(feats, tracks, clips, aam=aam, feature="mfcc",
                                feature_options={}, augmented=aug, **params)

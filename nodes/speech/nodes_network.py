@@ -95,7 +95,7 @@ class TrainNetwork(Node):
         augmented = warped_features(
             corpus, p["feature"], p["warps"] or (), options=options, clips=clips,
             n_frames={c: len(tracks[c]["params"]) for c in clips},
-            cache_dir=self.ctx.cache_dir or None,
+            cache_dir=self.ctx.cache_root or None,
             progress=lambda d, t: self.ctx.progress(d, t, "warped audio features"))
         try:
             self.net = train_voice_network(
