@@ -3,7 +3,8 @@
 
     python benchmarks/contact_sheets.py [--tag after] [--out docs/figures]
 
-Runs ``text_to_face``, ``voice_to_face`` and ``clone_batch`` (one clip, onto the woman) into
+Runs ``text_to_face``, ``voice_to_face``, ``clone_batch`` (one clip, onto the woman) and
+``preview`` offscreen (the dense 3D face, turning through 240 degrees) into
 ``out/sheets/`` and writes, per graph, ``<graph>_<tag>.png``: eight frames spread over the clip
 (top rows) and a map of where the picture changes (per-pixel standard deviation over time,
 brightened; a talking photograph shows only a small box around the mouth).
@@ -24,6 +25,7 @@ RUNS = {
     "text_to_face": ["graphs/text_to_face.json", "--set", "text=place green with q nine soon"],
     "voice_to_face": ["graphs/voice_to_face.json", "--set", "audio=data:grid_s1/video/bgah2p.mpg"],
     "clone": ["graphs/clone_batch.json", "--map", "clip=bbie8n"],
+    "3d": ["graphs/preview.json", "--set", "offscreen=true", "--set", "spin=80"],
 }
 
 
