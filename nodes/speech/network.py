@@ -173,6 +173,10 @@ class VoiceNetwork:
         if self.n_shape is not None and (isinstance(self.n_shape, bool) or not isinstance(
                 self.n_shape, (int, np.integer)) or self.n_shape < 0):
             bad("n_shape", "None or an integer >= 0")
+        if self.silence_column is not None and (isinstance(self.silence_column, bool) or not
+                                                isinstance(self.silence_column, (int, np.integer))
+                                                or self.silence_column < 0):
+            bad("silence_column", "None or an integer >= 0")
         if not (self.alpha >= 0):
             bad("alpha", ">= 0")
         if not (self.max_gain >= 1):
