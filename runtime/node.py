@@ -119,6 +119,9 @@ class Param:
         always is).
     choices : sequence
         The allowed values.
+    names : sequence
+        For a ``"path"`` parameter: values that are names rather than paths (kept as they are,
+        not resolved or checked for existence), e.g. built-in model names beside model folders.
     doc : str
         One line: what it does, its unit.
     """
@@ -130,6 +133,7 @@ class Param:
     doc: str = ""
     closed: str = "both"
     nullable: bool = False
+    names: Optional[Sequence] = None
 
     def __post_init__(self):
         if self.closed not in ("both", "left", "right", "neither"):

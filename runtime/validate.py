@@ -325,6 +325,9 @@ def _check_params(nid, cls, pdoc, node_sets, lookup, gdoc, add):
             add("bad_param", nid, name, path, f"parameter {name!r}: {err}",
                 spec.doc or "")
             continue
+        if spec.type == "path" and value in (spec.names or ()):
+            params[name] = value  # a name, not a path
+            continue
         if spec.type in ("path", "outpath") and isinstance(value, str):
             from_cli = cli or r.from_cli
             if spec.type == "path":

@@ -22,7 +22,7 @@ def test_clone_batch_onto_the_same_face_keeps_the_labelled_shapes(cli, tmp_path,
     fixed) and the rendered half moves with the source."""
     clip, n = "bbie8n", 16
     assert cli("run", GRAPHS / "clone_batch.json", "--map", f"clip={clip}",
-               "--set", f"source_model={grid_aam_folder}", "--set", f"target.path={grid_aam_folder}",
+               "--set", f"source_model={grid_aam_folder}", "--set", f"target.face={grid_aam_folder}",
                "--set", f"src.stop={n}", "--set", f"out={tmp_path}/clone_${{clip}}.mp4",
                "--set", f"track={tmp_path}/clone_${{clip}}.npz") == 0
     frames, _, _ = read_video(tmp_path / f"clone_{clip}.mp4")

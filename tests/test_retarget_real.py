@@ -159,7 +159,7 @@ def test_live_graph_streams_the_same_track_as_batch(source, woman, tmp_path):
     path = project_root() / "graphs" / "clone_live.json"
 
     def run(name, scheduler, paced):
-        sets = [("source_model", str(tmp_path / "source")), ("target.path", str(tmp_path / "woman")),
+        sets = [("source_model", str(tmp_path / "source")), ("target.face", str(tmp_path / "woman")),
                 ("out", str(tmp_path / f"{name}.mp4")), ("track", str(tmp_path / f"{name}.npz")),
                 ("src.stop", n), ("paced", paced)]
         gdoc = load_graph_doc(path, sets)

@@ -226,7 +226,7 @@ class Render(Node):
         "model": value("AAMModel", "the model"),
         "background": Port("Frames", doc="frames to draw over, matched by time", optional=True),
         "still": value("Array", "uint8 (H, W, 3) RGB still to draw every frame over (when no "
-                       "background stream is connected)", optional=True),
+                       "background stream or background_image is given)", optional=True),
     }
     outputs = {"frames": Port("Frames", doc="uint8 (T, H, W, 3) RGB")}
     params = {
@@ -238,7 +238,7 @@ class Render(Node):
         "fps": Param(float, 25.0, range=(0.1, 1000.0), doc="frame rate written into meta"),
         "background_image": Param("path", None, doc="a still background for every frame: an "
                                   "image file, or a video whose first frame is used (used when "
-                                  "no background stream is connected)"),
+                                  "no background stream is connected; overrides still)"),
         "follow": Param(bool, True, doc="over a still: fit the model to the still once, warp "
                         "the still every frame so its head, hair and neck move with the face "
                         "(frame edge fixed), and match the face's colour to it"),
@@ -247,13 +247,13 @@ class Render(Node):
     def setup(self, values):
         self.aam = _model(self, values)
         self.still = values.get("still")
-        if self.still is not None:
+        if self.p["background_image"]:  # an explicit background overrides the face's own still
+            self.still = _read_still(self.p["background_image"])
+        elif self.still is not None:
             self.still = np.asarray(self.still)
             if self.still.ndim != 3 or self.still.shape[2] != 3 or self.still.dtype != np.uint8:
                 raise InputError(f"{self.ctx.node_id}: input 'still' must be a uint8 (H, W, 3) "
                                  f"RGB image, got {self.still.dtype} {self.still.shape}")
-        elif self.p["background_image"]:
-            self.still = _read_still(self.p["background_image"])
         self.follower = None
         if self.still is not None and self.p["follow"]:
             self.follower = _still_follower(self, self.still)

@@ -1,0 +1,139 @@
+"""Any face: building a face from one unlabelled recording, and cloning from a performer who is
+not GRID s1 (issue 13).
+
+    python benchmarks/run.py face [--quick]
+
+Figures
+-------
+build_face_rtf                  seconds of recording per second of build_face (FGNET frames
+                                0-2399, 100 s; quick: 0-749), on 2 cores
+face_track_error_iod_fgnet      a face built by build_face from FGNET frames 0-2399 tracks frames
+                                2400-4799 (never seen); mean error / IOD at their shipped
+                                labels (dlib's, every 24th frame)
+face_track_error_iod_fgnet_labels   the same for a model built from the shipped labels of
+                                frames 0-2399 (100 frames): the comparison (aim: within 10%)
+face_track_error_iod_grid_others    mean over the 10 grid_others speakers: build_face from the
+                                clip without its 5 labelled frames, the clip tracked, scored
+                                at those 5 labels
+face_track_error_iod_grid_others_labels   a model from the same 5 labels (its own training
+                                frames: an optimistic comparison)
+clone_other_performer_mouth_corr  FGNET (the build_face model of frames 0-2399) performing
+                                frames 2400-2999, cloned onto the woman target: Pearson r of
+                                the target's and the performer's mouth opening
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+
+FIGURES = ["build_face_rtf", "face_track_error_iod_fgnet", "face_track_error_iod_fgnet_labels",
+           "face_track_error_iod_grid_others", "face_track_error_iod_grid_others_labels",
+           "clone_other_performer_mouth_corr"]
+SPLIT = 2400  # FGNET: build from [0, SPLIT), measure on [SPLIT, 4800)
+
+
+def _iod_error(found, truth):
+    iod = np.linalg.norm(truth[..., 36, :] - truth[..., 45, :], axis=-1)
+    return np.linalg.norm(found - truth, axis=-1).mean(-1) / iod
+
+
+def _score(aam, video, labels, start=0, stop=None):
+    """Track frames [start, stop) from a detection; mean IOD error at the labelled ones."""
+    from facegraph.nodes.aam import track
+    from facegraph.nodes.io.media import iter_video_frames
+    res = track(aam, (f for _, f in iter_video_frames(video, start, stop)))
+    idx = [i for i in sorted(labels) if start <= i < start + len(res["landmarks"])]
+    found = res["landmarks"][[i - start for i in idx]]
+    return float(_iod_error(found, np.stack([labels[i] for i in idx])).mean()), res
+
+
+def _labels_model(video, labels, keep):
+    from facegraph.nodes.aam import build_aam
+    from facegraph.nodes.io.media import iter_video_frames
+    idx = [i for i in sorted(labels) if keep(i)]
+    want, frames = set(idx), {}
+    for i, (_, f) in enumerate(iter_video_frames(video, 0, max(idx) + 1)):
+        if i in want:
+            frames[i] = f
+    return build_aam(np.stack([labels[i] for i in idx]), np.stack([frames[i] for i in idx]))
+
+
+def run(quick=False):
+    from facegraph.nodes.face import build_face, resolve_face
+    from facegraph.nodes.io.corpus import read_clip_landmarks
+    from facegraph.nodes.retarget.mapping import Retargeting
+    from facegraph.nodes.retarget.measures import mouth_opening, pearson
+    from facegraph.runtime.paths import data_root
+
+    root = data_root()
+    fgnet = root / "talking_face/franck.mp4"
+    fg_labels = read_clip_landmarks(root / "talking_face/landmarks", image_size=None)
+    out = {}
+
+    build_stop = 750 if quick else SPLIT
+    t0 = time.perf_counter()
+    face = build_face(fgnet, stop=build_stop, name="fgnet")
+    wall = time.perf_counter() - t0
+    rec = face.report["duration_s"]
+    out["build_face_rtf"] = {
+        "value": round(rec / wall, 2), "unit": "x real time", "aim": ">= 1",
+        "note": f"FGNET frames 0-{build_stop - 1} ({rec:.0f} s at 24 fps, 360x288): "
+                f"{face.report['examined']} examined, model from "
+                f"{len(face.report['frames_used'])}, rebuild kept: "
+                f"{face.report['rebuild'].get('kept')}; {wall:.1f} s wall"}
+
+    m_stop = 3000 if quick else 4800
+    e_face, perf = _score(face.aam, fgnet, fg_labels, SPLIT, m_stop)
+    lab_model = _labels_model(fgnet, fg_labels, lambda i: i < build_stop)
+    e_lab, _ = _score(lab_model, fgnet, fg_labels, SPLIT, m_stop)
+    out["face_track_error_iod_fgnet"] = {
+        "value": round(e_face, 5), "unit": "IOD", "aim": "within 10% of the labels model",
+        "note": f"build_face model of FGNET 0-{build_stop - 1}, tracking {SPLIT}-{m_stop - 1}, "
+                f"scored at their shipped labels; ratio to the labels model "
+                f"{e_face / e_lab:.3f}"}
+    out["face_track_error_iod_fgnet_labels"] = {
+        "value": round(e_lab, 5), "unit": "IOD", "aim": "-",
+        "note": f"a model from the shipped labels of FGNET 0-{build_stop - 1}, same frames"}
+
+    speakers = sorted(p.name for p in (root / "grid_others/landmarks").iterdir())
+    if quick:
+        speakers = speakers[:3]
+    e_f, e_l = [], []
+    for s in speakers:
+        video = next((root / "grid_others/video").glob(f"{s}.*"))
+        labels = read_clip_landmarks(root / "grid_others/landmarks" / s, image_size=None)
+        f = build_face(video, exclude=tuple(labels))
+        e_f.append(_score(f.aam, video, labels)[0])
+        e_l.append(_score(_labels_model(video, labels, lambda i: True), video, labels)[0])
+    out["face_track_error_iod_grid_others"] = {
+        "value": round(float(np.mean(e_f)), 5), "unit": "IOD",
+        "aim": "within 10% of the labels model",
+        "note": f"{len(speakers)} speakers, build_face without the labelled frames; per "
+                f"speaker {', '.join(f'{v:.4f}' for v in e_f)}; ratio to labels "
+                f"{np.mean(e_f) / np.mean(e_l):.3f}"}
+    out["face_track_error_iod_grid_others_labels"] = {
+        "value": round(float(np.mean(e_l)), 5), "unit": "IOD", "aim": "-",
+        "note": "models from the 5 shipped labels, scored on those same (training) frames"}
+
+    # any performer drives any target: FGNET performing (its own built face) onto the woman
+    n = 600 if not quick else 300
+    target = resolve_face("woman", source=face.aam)
+    r = Retargeting().fit(face.aam, target.aam)
+    ok = perf["converged"][:n]
+    mapped = r.transform(perf["params"][:n][ok])
+    corr = pearson(mouth_opening(target.aam.landmarks(mapped)),
+                   mouth_opening(perf["landmarks"][:n][ok]))
+    out["clone_other_performer_mouth_corr"] = {
+        "value": round(corr, 4), "unit": "r", "aim": ">= 0.8",
+        "note": f"FGNET frames {SPLIT}-{SPLIT + n - 1} tracked by its build_face model, cloned "
+                f"onto the woman: target vs performer mouth opening ({int(ok.sum())} frames)"}
+    return out
+
+
+if __name__ == "__main__":  # pragma: no cover
+    import json
+    print(json.dumps(run(quick=True), indent=1))
+    Path("benchmarks/results").mkdir(exist_ok=True)

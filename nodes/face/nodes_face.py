@@ -1,0 +1,93 @@
+"""The ``face`` family's nodes: thin adapters over :mod:`facegraph.nodes.face`.
+
+``face.load``   a face by the one convention (``grid_s1``, ``woman``, ``man``, ``fgnet`` or a
+                face / AAM folder) -> its AAM, its own still and the still's landmarks.
+``face.build``  one recording -> a face folder (writes it; progress; the path as output).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from facegraph.runtime import InputError, Node, Param, value
+from facegraph.runtime.paths import resolve_input_path
+
+from .build import BUILD_DEFAULTS, build_face
+from .folder import BUILTIN_FACES, resolve_face
+
+FACE_PARAM_DOC = ("a face: " + ", ".join(BUILTIN_FACES) + ", or a face folder "
+                  "(graphs/build_face.json) or AAM folder")
+
+
+def face_param(default=None):
+    """The face parameter every graph node that names a face uses (one convention; None:
+    grid_s1)."""
+    return Param("path", default, names=tuple(BUILTIN_FACES), doc=FACE_PARAM_DOC)
+
+
+class LoadFace(Node):
+    """A face by name or path: its AAM, the still it is drawn over by default (its own frame,
+    never another person's) and the still's landmarks."""
+
+    type_name = "face.load"
+    version = "1"
+    inputs = {"source": value("AAMModel", "a source model whose directions help track a short "
+                              "built-in target clip (woman, man); optional", optional=True)}
+    outputs = {"aam": value("AAMModel", "the face's AAM"),
+               "still": value("Array", "uint8 (H, W, 3) RGB: the face's own still (None for a "
+                              "bare AAM folder)", optional=True),
+               "neutral": value("Array", "float64 (68, 2): the still's landmarks (None for a "
+                                "bare AAM folder)", optional=True)}
+    params = {"face": face_param()}
+
+    def finish(self):
+        spec = self.p["face"]
+        if spec is not None and str(spec) not in BUILTIN_FACES:
+            spec = resolve_input_path(str(spec), None, self.ctx.data_root or None)
+        face = resolve_face(spec, source=(self.values or {}).get("source"),
+                            data_root=self.ctx.data_root or None,
+                            progress=lambda d, n, w: self.ctx.progress(d, n, w))
+        if face.still is None:
+            self.ctx.warn(f"{face.source}: a bare AAM folder has no still of its own; the face "
+                          "is drawn over black (build a face folder with graphs/build_face.json)")
+        return {"aam": face.aam, "still": face.still, "neutral": face.neutral}
+
+
+class BuildFace(Node):
+    """One ordinary recording (3 s to an hour, any resolution) -> a face folder: automatic
+    landmarks on a spread of frames, bad detections rejected, diverse frames chosen, the AAM
+    built, the whole recording tracked, rebuilt from converged frames when that measurably
+    helps; written atomically with a neutral still, report.json and contact.png."""
+
+    type_name = "face.build"
+    version = "1"
+    outputs = {"path": value("File", "the face folder written"),
+               "report": value("Json", "report.json's contents")}
+    params = {
+        "video": Param("path", doc="the recording"),
+        "out": Param("outpath", doc="the face folder to write"),
+        "name": Param(str, None, doc="the person's name (default: the file's stem)"),
+        "detector": Param(str, "dlib", doc="landmark detector (see detect.landmarks)"),
+        "per_second": Param(float, BUILD_DEFAULTS["per_second"], range=(0.01, 100.0),
+                            doc="frames examined by the detector per second of recording"),
+        "max_model": Param(int, BUILD_DEFAULTS["max_model"], range=(10, 5000),
+                           doc="frames the model is built from"),
+        "rebuild": Param(bool, True, doc="rebuild from converged tracked frames when it helps"),
+    }
+
+    def finish(self):
+        video = resolve_input_path(str(self.p["video"]), None, self.ctx.data_root or None)
+        if not video.exists():
+            raise InputError(f"{self.ctx.node_id}: {video}: no such recording")
+        out = Path(self.p["out"]).expanduser()
+        face = build_face(video, name=self.p["name"], detector=self.p["detector"],
+                          per_second=self.p["per_second"], max_model=self.p["max_model"],
+                          rebuild=self.p["rebuild"],
+                          progress=lambda d, n, w: self.ctx.progress(d, n, w))
+        face.save(out)
+        r = face.report
+        self.ctx.progress(
+            1, 1, f"face folder {out}: {r['good_detections']} of {r['examined']} examined frames "
+                 f"usable, model from {len(r['frames_used'])}, "
+                 f"{r['realtime_factor']:.1f}x real time")
+        return {"path": str(out), "report": r}

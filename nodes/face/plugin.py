@@ -1,0 +1,15 @@
+"""Registers the ``face`` family's node types (entry point ``facegraph.plugins``)."""
+
+from facegraph.nodes._discover import register_family
+from facegraph.nodes.common import register_face_types
+from facegraph.runtime import hookimpl
+
+
+@hookimpl
+def facegraph_register_types(types):
+    register_face_types(types)
+
+
+@hookimpl
+def facegraph_register_nodes(registry):
+    register_family(registry, "facegraph.nodes.face")

@@ -1,0 +1,152 @@
+"""nodes/face: building a face folder from one unlabelled recording (grid_others, FGNET), the
+folder's checks, the one face-name convention, and graphs that take a face folder."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from facegraph.nodes.face import Face, build_face, load_face, resolve_face
+from facegraph.nodes.io.corpus import read_clip_landmarks
+from facegraph.nodes.io.media import read_video
+from facegraph.nodes.io.writers import read_track, write_mp4
+from facegraph.runtime import InputError
+from facegraph.runtime.models import manifest_checksum, write_model
+
+GRAPHS = Path(__file__).resolve().parent.parent / "graphs"
+
+
+def _iod_error(found, truth):
+    iod = np.linalg.norm(truth[..., 36, :] - truth[..., 45, :], axis=-1)
+    return np.linalg.norm(found - truth, axis=-1).mean(-1) / iod
+
+
+@pytest.fixture(scope="module")
+def woman_face(data_root, tmp_path_factory):
+    """A face folder built by build_face from GRID brbk7n's video alone (no labels used), with
+    its shipped label frames excluded from the detections so they can score it."""
+    folder = tmp_path_factory.mktemp("face") / "brbk7n"
+    face = build_face(data_root / "grid_others/video/brbk7n.mpg", name="woman")
+    face.save(folder)
+    return folder, face
+
+
+def test_build_face_from_an_unlabelled_clip(woman_face, data_root):
+    folder, face = woman_face
+    r = face.report
+    assert r["frames"] == 75 and r["examined"] >= 40 and r["good_detections"] >= 40
+    assert r["frames_used"] and r["heldout_frames"]
+    assert not set(r["frames_used"]) & set(r["heldout_frames"])
+    assert r["label_vs_track_iod"]["mean"] < 0.03 and r["converged_fraction"] > 0.9
+    assert r["model"]["n_shape"] >= 3 and r["seconds"]["total"] > 0
+    # the neutral still is one of the person's own frames, its landmarks a closed mouth
+    frames, _, _ = read_video(data_root / "grid_others/video/brbk7n.mpg")
+    assert np.array_equal(face.still, frames[r["still_frame"]])
+    from facegraph.nodes.retarget.measures import mouth_opening
+    labels = read_clip_landmarks(data_root / "grid_others/landmarks/brbk7n", image_size=None)
+    assert mouth_opening(face.neutral) <= np.median([mouth_opening(v) for v in labels.values()])
+    # the model tracks the shipped (dlib) labels of the clip
+    from facegraph.nodes.aam import track
+    idx = sorted(labels)
+    res = track(Face.load(folder).aam, frames)
+    assert _iod_error(res["landmarks"][idx], np.stack([labels[i] for i in idx])).mean() < 0.03
+
+
+def test_face_folder_round_trip_and_files(woman_face):
+    folder, face = woman_face
+    names = {p.relative_to(folder).as_posix() for p in folder.rglob("*") if p.is_file()}
+    assert {"manifest.json", "aam/manifest.json", "still.png", "still.pts", "report.json",
+            "contact.png"} <= names
+    back = Face.load(folder)
+    assert back.name == "woman" and np.array_equal(back.still, face.still)
+    assert np.allclose(back.neutral, face.neutral, atol=1e-3)
+    assert back.report["examined"] == face.report["examined"]
+    assert back.aam.n_params == face.aam.n_params
+    manifest = json.loads((folder / "manifest.json").read_text())
+    assert manifest["kind"] == "face" and "still.png" in manifest["files"]
+
+
+def _copy(folder, tmp_path):
+    import shutil
+    dst = tmp_path / "copy"
+    shutil.copytree(folder, dst)
+    return dst
+
+
+def test_face_folder_errors_name_the_file(woman_face, tmp_path):
+    folder, _ = woman_face
+    bad = _copy(folder, tmp_path)
+    (bad / "still.png").write_bytes(b"not the still")
+    with pytest.raises(InputError, match=r"still\.png: checksum mismatch"):
+        load_face(bad)
+    (bad / "still.png").unlink()
+    with pytest.raises(InputError, match=r"still\.png: listed in manifest.json but missing"):
+        load_face(bad)
+    newer = _copy(folder, tmp_path / "n")
+    m = json.loads((newer / "manifest.json").read_text())
+    m["format_version"] = 99
+    m["checksum"] = manifest_checksum(m)
+    (newer / "manifest.json").write_text(json.dumps(m))
+    with pytest.raises(InputError, match=r"manifest.json: field 'format_version' is 99, newer"):
+        load_face(newer)
+    dense = write_model(tmp_path / "dense", "dense", 1, arrays={"x": np.zeros(3)})
+    with pytest.raises(InputError, match=r"dense/manifest.json: holds 'dense', not a face"):
+        load_face(dense)
+    with pytest.raises(InputError, match="neither a built-in face"):
+        resolve_face(str(tmp_path / "nowhere"))
+
+
+def test_builtin_faces_have_their_own_still(data_root):
+    face = resolve_face("grid_s1")
+    frame0 = read_video(data_root / "grid_s1/video/bbaf2n.mpg", stop=1)[0][0]
+    assert np.array_equal(face.still, frame0) and face.neutral.shape == (68, 2)
+    assert _iod_error(face.neutral, face.neutral).max() == 0  # finite, a real fit
+    fg = resolve_face("fgnet")
+    assert np.array_equal(fg.still, read_video(data_root / "talking_face/franck.mp4",
+                                               stop=1)[0][0])
+
+
+def _video(path, frames):
+    write_mp4(path, frames, 25.0)
+    return path
+
+
+@pytest.mark.parametrize("kind", ["black", "noise"])
+def test_no_face_exits_2_and_writes_nothing(kind, cli, tmp_path, capsys):
+    rng = np.random.default_rng(0)
+    frames = (np.zeros((50, 120, 160, 3), np.uint8) if kind == "black"
+              else rng.integers(0, 256, (50, 120, 160, 3), dtype=np.uint8))
+    video = _video(tmp_path / f"{kind}.mp4", frames)
+    code = cli("run", GRAPHS / "build_face.json", "--set", f"video={video}",
+               "--set", "out=out/face")
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "no face found: 50 frames examined of 50" in err
+    assert not (tmp_path / "out" / "face").exists()
+
+
+def test_too_few_detections_says_so(data_root, tmp_path):
+    frames, _, _ = read_video(data_root / "grid_others/video/brbk7n.mpg", stop=6)
+    black = np.zeros((44,) + frames.shape[1:], np.uint8)
+    video = _video(tmp_path / "few.mp4", np.concatenate([frames, black]))
+    with pytest.raises(InputError, match=r"too few frames to build a model: 6 good detections "
+                                         r"in the 50 frames examined \(rejected: 44 no face\)"):
+        build_face(video)
+
+
+def test_graphs_take_a_face_folder(woman_face, cli, tmp_path):
+    """track_video --set model=FACE, and voice_to_face --set face=FACE drawn over the face's own
+    still (not GRID s1's)."""
+    folder, face = woman_face
+    assert cli("run", GRAPHS / "track_video.json", "--set", f"model={folder}",
+               "--set", "video=data:grid_others/video/brbk7n.mpg", "--set", "out=out/t") == 0
+    track = read_track(tmp_path / "out" / "t.npz")
+    assert track["converged"].mean() > 0.9
+    assert cli("run", GRAPHS / "voice_to_face.json", "--set", f"face={folder}",
+               "--set", "map=linear", "--set", "out=out/v.mp4") == 0
+    frames, _, _ = read_video(tmp_path / "out" / "v.mp4", stop=1)
+    corner = (slice(0, 40), slice(0, 40))  # background, away from the face
+    assert np.abs(frames[0][corner].astype(int) - face.still[corner].astype(int)).mean() < 8
