@@ -35,19 +35,15 @@ FIGURES = ["build_face_rtf", "face_track_error_iod_fgnet", "face_track_error_iod
 SPLIT = 2400  # FGNET: build from [0, SPLIT), measure on [SPLIT, 4800)
 
 
-def _iod_error(found, truth):
-    iod = np.linalg.norm(truth[..., 36, :] - truth[..., 45, :], axis=-1)
-    return np.linalg.norm(found - truth, axis=-1).mean(-1) / iod
-
-
 def _score(aam, video, labels, start=0, stop=None):
     """Track frames [start, stop) from a detection; mean IOD error at the labelled ones."""
     from facegraph.nodes.aam import track
+    from facegraph.nodes.face.build import iod_error
     from facegraph.nodes.io.media import iter_video_frames
     res = track(aam, (f for _, f in iter_video_frames(video, start, stop)))
     idx = [i for i in sorted(labels) if start <= i < start + len(res["landmarks"])]
     found = res["landmarks"][[i - start for i in idx]]
-    return float(_iod_error(found, np.stack([labels[i] for i in idx])).mean()), res
+    return float(iod_error(found, np.stack([labels[i] for i in idx])).mean()), res
 
 
 def _labels_model(video, labels, keep):

@@ -150,3 +150,21 @@ def test_graphs_take_a_face_folder(woman_face, cli, tmp_path):
     frames, _, _ = read_video(tmp_path / "out" / "v.mp4", stop=1)
     corner = (slice(0, 40), slice(0, 40))  # background, away from the face
     assert np.abs(frames[0][corner].astype(int) - face.still[corner].astype(int)).mean() < 8
+
+
+def test_speak_as_passes_the_same_face_through_and_clones_another(woman_face, grid_aam,
+                                                                   grid_tracks):
+    """face.speak_as: GRID s1's parameters unchanged on GRID s1 (text_to_face's default output
+    stays what it was), cloned onto a built face otherwise, the mouth moving with the source."""
+    from facegraph.nodes.face.nodes_face import SpeakAs
+    from facegraph.nodes.retarget.measures import mouth_opening, pearson
+    from facegraph.runtime import Chunk, run_node
+    _, face = woman_face
+    tr = next(iter(grid_tracks.values()))
+    chunk = Chunk(tr["params"], tr["timestamps_us"], {"fps": 25.0})
+    same = run_node(SpeakAs, {}, {"params": chunk, "source": grid_aam, "face": grid_aam})
+    assert np.array_equal(same["params"].data, tr["params"])
+    other = run_node(SpeakAs, {}, {"params": chunk, "source": grid_aam, "face": face.aam})
+    q = other["params"].data
+    assert q.shape == (len(tr["params"]), face.aam.n_params) and np.isfinite(q).all()
+    assert pearson(mouth_opening(face.aam.landmarks(q)), mouth_opening(tr["landmarks"])) > 0.6

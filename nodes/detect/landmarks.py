@@ -33,8 +33,8 @@ import numpy as np
 from facegraph.runtime import InputError
 
 __all__ = ["Face", "LandmarkDetector", "DlibDetector", "HaarDetector", "get_detector",
-           "check_face", "detect_landmarks", "largest_face", "shape_error", "predictor_path", "REASONS",
-           "LICENCE_NOTE"]
+           "check_face", "detect_landmarks", "largest_face", "mean_shape", "shape_error",
+           "predictor_path", "REASONS", "LICENCE_NOTE"]
 
 LICENCE_NOTE = ("dlib's 68-point model was trained on iBUG 300-W, which restricts it to "
                 "non-commercial use")
@@ -212,7 +212,9 @@ def _check_frame(frame):
 _MEAN = None
 
 
-def _mean_shape():
+def mean_shape():
+    """The mean iBUG-68 shape (68, 2), centred, unit Frobenius norm, of 751 sample-data labels
+    (``mean_shape68.json``): the reference of the shape checks."""
     global _MEAN
     if _MEAN is None:
         text = (Path(__file__).with_name("mean_shape68.json")).read_text()
@@ -224,9 +226,9 @@ def shape_error(landmarks):
     """How far 68-point shapes are from a face: the RMS point distance after a similarity onto
     the mean shape (unit size). (..., 68, 2) -> (...,). Real labels of the sample data stay
     under 0.045 (99.9% under 0.029); a scrambled or folded shape is far above."""
-    from facegraph.nodes.aam.shape import apply_similarity, fit_similarity
+    from facegraph.nodes.geometry import apply_similarity, fit_similarity
     L = np.asarray(landmarks, dtype=np.float64)
-    mean = _mean_shape()
+    mean = mean_shape()
     if L.shape[-2:] != mean.shape:
         return np.full(L.shape[:-2], np.inf)
     flat = L.reshape(-1, *mean.shape)

@@ -19,7 +19,8 @@ from facegraph.runtime import InputError
 
 from .folder import Face
 
-__all__ = ["build_face", "BUILD_DEFAULTS", "MIN_GOOD"]
+__all__ = ["build_face", "BUILD_DEFAULTS", "MIN_GOOD", "choose_diverse", "heldout_error",
+           "iod_error", "contact_sheet"]
 
 MIN_GOOD = 10  # good detections needed to build a model
 BUILD_DEFAULTS = {
@@ -36,7 +37,7 @@ BUILD_DEFAULTS = {
 }
 
 
-def _iod_error(found, truth):
+def iod_error(found, truth):
     """Mean point error / outer-eye-corner distance (36, 45), per frame."""
     iod = np.linalg.norm(truth[..., 36, :] - truth[..., 45, :], axis=-1)
     return np.linalg.norm(found - truth, axis=-1).mean(-1) / iod
@@ -93,9 +94,9 @@ def _estimate_frames(video, info):
 
 def _aligned(L):
     """Shapes (N, 68, 2) mapped by a similarity onto the unit mean face, flattened (N, 136)."""
-    from facegraph.nodes.aam.shape import apply_similarity, fit_similarity
-    from facegraph.nodes.detect.landmarks import _mean_shape
-    mean = _mean_shape()
+    from facegraph.nodes.geometry import apply_similarity, fit_similarity
+    from facegraph.nodes.detect.landmarks import mean_shape
+    mean = mean_shape()
     return apply_similarity(fit_similarity(L, mean[None]), L).reshape(len(L), -1)
 
 
@@ -129,7 +130,7 @@ def _neutral_index(L):
 
 def _placed_mean(aam, L):
     """The model's mean shape placed on detected landmarks by a similarity (a fit's start)."""
-    from facegraph.nodes.aam.shape import apply_similarity, fit_similarity
+    from facegraph.nodes.geometry import apply_similarity, fit_similarity
     return apply_similarity(fit_similarity(aam.shape_mean, L), aam.shape_mean)
 
 
@@ -141,7 +142,7 @@ def heldout_error(aam, frames, labels):
     errs = []
     for f, lab in zip(frames, labels):
         res = aam.fitter.fit(f, _placed_mean(aam, lab), warm=False)
-        errs.append(_iod_error(res["landmarks"], lab))
+        errs.append(iod_error(res["landmarks"], lab))
     return float(np.mean(errs))
 
 
@@ -284,7 +285,7 @@ def build_face(video, *, name=None, detector="dlib", start=0, stop=None, exclude
         if i % 250 == 0:
             report_progress(i + 1 - start, n_frames, "tracking")
     t_track = time.perf_counter() - t0
-    agree = np.array([_iod_error(tracked_held[j], good_L[j]) for j in held]) if len(held) else []
+    agree = np.array([iod_error(tracked_held[j], good_L[j]) for j in held]) if len(held) else []
 
     # 4. rebuild from labels + converged tracked frames, kept only when held-out fits improve
     t0 = time.perf_counter()

@@ -3,13 +3,16 @@
 ``face.load``   a face by the one convention (``grid_s1``, ``woman``, ``man``, ``fgnet`` or a
                 face / AAM folder) -> its AAM, its own still and the still's landmarks.
 ``face.build``  one recording -> a face folder (writes it; progress; the path as output).
+``face.speak_as``  parameters synthesised for GRID s1 -> the same speech on another face.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from facegraph.runtime import InputError, Node, Param, value
+import numpy as np
+
+from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 from facegraph.runtime.paths import resolve_input_path
 
 from .build import BUILD_DEFAULTS, build_face
@@ -91,3 +94,48 @@ class BuildFace(Node):
                  f"usable, model from {len(r['frames_used'])}, "
                  f"{r['realtime_factor']:.1f}x real time")
         return {"path": str(out), "report": r}
+
+
+def same_model(a, b):
+    """True when two AAMs are the same model (the same object, or equal means and modes): a
+    face speaking as itself needs no cloning."""
+    if a is b:
+        return True
+    return (a.n_params == b.n_params and a.n_points == b.n_points
+            and all(np.array_equal(getattr(a, k), getattr(b, k))
+                    for k in ("shape_mean", "shape_modes", "app_mean", "app_modes")))
+
+
+class SpeakAs(Node):
+    """Parameters synthesised for the ``source`` model (GRID s1's voice and text maps) moved onto
+    another face by expression cloning (head motion followed); unchanged when the face is the
+    source model itself, so ``--set face=grid_s1`` gives exactly the uncloned output."""
+
+    type_name = "face.speak_as"
+    version = "1"
+    inputs = {"params": Port("AAMParams", doc="float64 (T, n_params) of the source model"),
+              "source": value("AAMModel", "the model the parameters belong to"),
+              "face": value("AAMModel", "the face to speak with")}
+    outputs = {"params": Port("AAMParams", doc="float64 (T, n_params) of the face")}
+    params = {"clamp": Param(float, 3.0, range=(0.1, None),
+                             doc="clamp to +-clamp standard deviations of the face")}
+
+    def setup(self, values):
+        from facegraph.nodes.retarget.mapping import Retargeting
+        source, face = values.get("source"), values.get("face")
+        if source is None or face is None:
+            raise InputError(f"{self.ctx.node_id}: inputs 'source' and 'face' are needed")
+        self.r = None
+        if not same_model(source, face):
+            self.r = Retargeting(clamp=self.p["clamp"], pose="follow").fit(
+                source, face, source_name="grid_s1", target_name="face")
+        self.face = face
+
+    def process(self, chunks):
+        c = chunks["params"]
+        if self.r is None:
+            return {"params": c.replace()}
+        out = self.r.transform(np.asarray(c.data, dtype=np.float64))
+        meta = dict(c.meta, n_shape=self.face.n_shape, n_app=self.face.n_app,
+                    frame_size=tuple(self.face.frame_size))
+        return {"params": Chunk(out, c.t_us, meta)}
