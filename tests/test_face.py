@@ -138,18 +138,37 @@ def test_too_few_detections_says_so(data_root, tmp_path):
 
 
 def test_graphs_take_a_face_folder(woman_face, cli, tmp_path):
-    """track_video --set model=FACE, and voice_to_face --set face=FACE drawn over the face's own
-    still (not GRID s1's)."""
+    """track_video --set model=FACE runs; voice_to_face / text_to_face --set face=FACE wire the
+    face's own still under the render (running those needs the full sample model), and
+    face.load + aam.render draw the face over that still, not GRID s1's."""
+    from facegraph.nodes.aam.nodes_aam import Render
+    from facegraph.nodes.face.nodes_face import LoadFace
+    from facegraph.runtime import Chunk, default_environment, run_node
+    from facegraph.runtime.graphfile import load_graph_doc
+    from facegraph.runtime.validate import build_graph
     folder, face = woman_face
     assert cli("run", GRAPHS / "track_video.json", "--set", f"model={folder}",
                "--set", "video=data:grid_others/video/brbk7n.mpg", "--set", "out=out/t") == 0
     track = read_track(tmp_path / "out" / "t.npz")
     assert track["converged"].mean() > 0.9
-    assert cli("run", GRAPHS / "voice_to_face.json", "--set", f"face={folder}",
-               "--set", "map=linear", "--set", "out=out/v.mp4") == 0
-    frames, _, _ = read_video(tmp_path / "out" / "v.mp4", stop=1)
+    env = default_environment()
+    for graph in ("voice_to_face.json", "text_to_face.json", "lipsync.json"):
+        g = build_graph(load_graph_doc(GRAPHS / graph, sets=[f"face={folder}"]), env)
+        assert g.nodes["face"].params["face"] == str(folder)
+        assert g.nodes["render"].inputs["still"] == ("face", "still"), graph
+        assert g.nodes["render"].params["background_image"] is None
+    for graph, key in (("clone_live.json", "target"), ("clone_batch.json", "target")):
+        g = build_graph(load_graph_doc(GRAPHS / graph, sets=[f"{key}={folder}",
+                                                             f"source_model={folder}"]), env)
+        assert g.nodes["render"].inputs["still"] == ("target", "still")
+        assert g.nodes["source"].params["face"] == str(folder)
+    loaded = run_node(LoadFace, {"face": str(folder)})
+    assert np.array_equal(loaded["still"], face.still)
+    p = face.aam.params_from_landmarks(face.neutral[None])
+    out = run_node(Render, {"follow": False}, {"params": Chunk(p, [0], {}), "model": loaded["aam"],
+                                               "still": loaded["still"]})["frames"].data
     corner = (slice(0, 40), slice(0, 40))  # background, away from the face
-    assert np.abs(frames[0][corner].astype(int) - face.still[corner].astype(int)).mean() < 8
+    assert np.array_equal(out[0][corner], face.still[corner])
 
 
 def test_speak_as_passes_the_same_face_through_and_clones_another(woman_face, grid_aam,

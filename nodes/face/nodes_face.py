@@ -65,7 +65,8 @@ class BuildFace(Node):
     type_name = "face.build"
     version = "1"
     outputs = {"path": value("File", "the face folder written"),
-               "report": value("Json", "report.json's contents")}
+               "summary": value("Json", "the gist of report.json: frames examined, usable, "
+                                "used, rejected, agreement, speed")}
     params = {
         "video": Param("path", doc="the recording"),
         "out": Param("outpath", doc="the face folder to write"),
@@ -93,7 +94,12 @@ class BuildFace(Node):
             1, 1, f"face folder {out}: {r['good_detections']} of {r['examined']} examined frames "
                  f"usable, model from {len(r['frames_used'])}, "
                  f"{r['realtime_factor']:.1f}x real time")
-        return {"path": str(out), "report": r}
+        agree = r["label_vs_track_iod"]
+        summary = {"examined": r["examined"], "usable": r["good_detections"],
+                   "used": len(r["frames_used"]), "rejected": r["rejected"],
+                   "label_vs_track_iod": None if agree is None else round(agree["mean"], 4),
+                   "realtime_factor": round(r["realtime_factor"], 2)}
+        return {"path": str(out), "summary": summary}
 
 
 def same_model(a, b):
