@@ -100,13 +100,16 @@ def test_face_folder_errors_name_the_file(woman_face, tmp_path):
 
 
 def test_builtin_faces_have_their_own_still(data_root):
-    face = resolve_face("grid_s1")
-    frame0 = read_video(data_root / "grid_s1/video/bbaf2n.mpg", stop=1)[0][0]
-    assert np.array_equal(face.still, frame0) and face.neutral.shape == (68, 2)
-    assert _iod_error(face.neutral, face.neutral).max() == 0  # finite, a real fit
-    fg = resolve_face("fgnet")
-    assert np.array_equal(fg.still, read_video(data_root / "talking_face/franck.mp4",
-                                               stop=1)[0][0])
+    """woman and fgnet come with the first frame of their own video and its fitted landmarks
+    (grid_s1's, frame 0 of bbaf2n, needs the full sample model: the graphs' default runs)."""
+    for name, video in (("woman", "grid_others/video/brbk7n.mpg"),
+                        ("fgnet", "talking_face/franck.mp4")):
+        face = resolve_face(name)
+        assert np.array_equal(face.still, read_video(data_root / video, stop=1)[0][0]), name
+        assert face.neutral.shape == (68, 2) and np.isfinite(face.neutral).all()
+        H, W = face.still.shape[:2]
+        assert (face.neutral >= 0).all() and (face.neutral[:, 0] < W).all() \
+            and (face.neutral[:, 1] < H).all()
 
 
 def _video(path, frames):
