@@ -1,7 +1,7 @@
 """Registers the ``face`` family's node types (entry point ``facegraph.plugins``)."""
 
-from facegraph.nodes._discover import register_family
 from facegraph.nodes.common import register_face_types
+from facegraph.nodes.face import nodes_face
 from facegraph.runtime import hookimpl
 
 
@@ -12,4 +12,4 @@ def facegraph_register_types(types):
 
 @hookimpl
 def facegraph_register_nodes(registry):
-    register_family(registry, "facegraph.nodes.face")
+    registry.add_module(nodes_face)
