@@ -25,7 +25,6 @@ clone_other_performer_mouth_corr  FGNET (the build_face model of frames 0-2399) 
 from __future__ import annotations
 
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -132,4 +131,3 @@ def run(quick=False):
 if __name__ == "__main__":  # pragma: no cover
     import json
     print(json.dumps(run(quick=True), indent=1))
-    Path("benchmarks/results").mkdir(exist_ok=True)
