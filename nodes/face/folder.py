@@ -204,5 +204,5 @@ def resolve_face(spec, *, source=None, data_root=None, base_dir=None, progress=N
 
 def _still_landmarks(aam, still):
     """The landmarks of a built-in face's still: the AAM fitted to it from a detection."""
-    res = aam.fit(still)
+    res = aam.fit_frame(still)
     return res["landmarks"]
