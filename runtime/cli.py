@@ -319,7 +319,7 @@ def build_parser():
         p.add_argument("--set", action="append", metavar="K=V",
                        help="override a graph parameter (name=value) or a node parameter "
                             "(node.param=value); values are JSON when they parse, else literal "
-                            "text (a $ is a reference only in exactly $name)")
+                            "text (a $ refers only as exactly $name, or ${name} inside)")
         p.add_argument("--data", metavar="DIR", help="the data root (default $FACEGRAPH_DATA "
                                                      "or ../shared/data)")
 

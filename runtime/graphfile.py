@@ -18,8 +18,8 @@ The format (version 1)::
   to other graph parameters.
 - ``--set name=value`` overrides graph parameter ``name``; ``--set node.param=value`` overrides
   one node parameter. Values are parsed as JSON when they parse, else taken as strings. A value
-  is literal text (``--set text="it costs $3.50"``) unless it is exactly ``$name``, a reference
-  to another graph parameter.
+  is literal text (``--set text="it costs $3.50"``) but for a whole-string ``$name`` (another
+  graph parameter) and ``${name}`` interpolations (``--set 'out=out/${clip}.mp4'``).
 - Relative input paths (``Param("path")``) resolve against the graph file's folder, ``data:...``
   against the data root, and values that came from the command line against the working
   directory. Output paths (``Param("outpath")``) resolve against the working directory.
@@ -189,8 +189,9 @@ def migrate(doc, source="graph", extra=None):
 def parse_cli_value(text):
     """A ``--set`` value: JSON when it parses (``3``, ``true``, ``[1, 2]``), else the string.
 
-    Strings are literal: every ``$`` is escaped as ``$$`` unless the whole string is a ``$name``
-    reference, so a shell user's ``"it costs $3.50"`` is not read as a malformed reference.
+    Strings are literal: every ``$`` is escaped as ``$$`` except in a whole-string ``$name``
+    reference and in ``${name}`` interpolations (``--set 'out=out/${clip}.mp4'`` in mapped
+    runs), so a shell user's ``"it costs $3.50"`` or ``"pay $x"`` is that text.
     """
     try:
         value = json.loads(text)
@@ -206,7 +207,7 @@ def parse_cli_value(text):
 
 def _literal(value):
     if isinstance(value, str):
-        return value if _WHOLE.match(value) else value.replace("$", "$$")
+        return value if _WHOLE.match(value) else _LOOSE_DOLLAR.sub("$$", value)
     if isinstance(value, list):
         return [_literal(v) for v in value]
     if isinstance(value, dict):
@@ -230,6 +231,7 @@ def parse_set(item):
 _NAME = r"[A-Za-z_][A-Za-z0-9_]*"
 _WHOLE = re.compile(rf"^\$({_NAME})$")
 _TOKEN = re.compile(rf"\$\$|\$\{{({_NAME})\}}|\$({_NAME})|\$")
+_LOOSE_DOLLAR = re.compile(rf"\$(?!\{{{_NAME}\}})")   # a $ that does not open ${name}
 
 
 class RefError(Exception):

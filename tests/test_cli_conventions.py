@@ -68,13 +68,15 @@ def test_graph_help_in_process(cli, tmp_path, capsys):
 
 def test_set_values_are_literal_unless_exactly_a_reference(env, tmp_path):
     p = graph_file(tmp_path)
-    g = build_graph(load_graph_doc(p, sets=["text=it costs $3.50 (${x} $$)"]), env)
-    assert g.nodes["src"].params["value"] == "it costs $3.50 (${x} $$)"
+    g = build_graph(load_graph_doc(p, sets=["text=it costs $3.50 ($x, $$, $)"]), env)
+    assert g.nodes["src"].params["value"] == "it costs $3.50 ($x, $$, $)"
+    g = build_graph(load_graph_doc(p, sets=["alias=${name}-2 costs $3"]), env)  # ${} interpolates
+    assert g.nodes["src"].params["value"] == "n-2 costs $3"
     g = build_graph(load_graph_doc(p, sets=["alias=$name"]), env)
     assert g.nodes["src"].params["value"] == "n"
     g = build_graph(load_graph_doc(p, sets=["src.value=$5"]), env)
     assert g.nodes["src"].params["value"] == "$5"
-    assert parse_cli_value('["a$", {"k": "$b"}]') == ["a$$", {"k": "$b"}]
+    assert parse_cli_value('["a$", {"k": "$b"}, "${c}$"]') == ["a$$", {"k": "$b"}, "${c}$$"]
     assert parse_cli_value("3") == 3 and parse_cli_value("null") is None
 
 

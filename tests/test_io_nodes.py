@@ -283,7 +283,8 @@ def test_graph_in_stream_scheduler(tmp_path):
     info = media.video_info(tmp_path / "s.mp4")
     assert (info["width"], info["n_frames"], info["has_audio"]) == (720, 75, True)
     assert media.read_audio(tmp_path / "s.mp4").duration_s > 2.9
-    assert media.read_image(tmp_path / "p.png").shape == (280, 800, 3)
+    # two panels: the similarity transform, then the other parameters (issue 15)
+    assert media.read_image(tmp_path / "p.png").shape == (500, 800, 3)
 
 
 def test_write_video_keeps_sound_in_sync_when_first_frames_are_missing(tmp_path, video):
