@@ -30,7 +30,7 @@ class BuildMotion(Node):
     their blinks."""
 
     type_name = "speech.build_motion"
-    version = "1"
+    version = "2"  # 2: the index folder on the runtime's model layer (a v1 cache entry is stale)
     inputs = {
         "corpus": value("Corpus", "the clips (their sound is read from the video files)"),
         "tracks": value("CorpusTracks", "{clip: {params, landmarks, converged}}"),
