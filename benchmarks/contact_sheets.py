@@ -51,12 +51,47 @@ def sheet(frames, *, n=8, title=""):
     return np.concatenate([band, out], axis=0)
 
 
+def seams_3d(path, yaws=(0, 40, -40, 150)):
+    """Before/after of the 3D seams on the sample model's mean face (dense model from
+    ``aam.dense_model``'s defaults): top row the old texture fill (2 px erosion, nearest pixel)
+    with the back drawn, bottom row the current defaults (6 px, smoothed fill, back culled)."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_3d_support import dense_for, mean_params
+
+    from facegraph.nodes.aam import sample_model
+    from facegraph.nodes.render.mesh3d import AppearanceTexture, MeshRenderer, dense_vertices
+    aam, _ = sample_model()
+    dense = dense_for(aam)
+    P = mean_params(aam)
+    verts = dense_vertices(dense, aam, P)[0]
+    rows = []
+    for label, fill, cull in (("before", dict(erode=2, smooth=0), False), ("after", {}, True)):
+        tex = AppearanceTexture(aam, **fill)(P[0, 4 + aam.n_shape:])
+        tiles = []
+        for yaw in yaws:
+            with MeshRenderer(dense.triangles, dense.uv, size=(240, 320), yaw=yaw,
+                              cull_back=cull) as r:
+                img = r.render(verts, tex)
+            cv2.putText(img, f"{label}, yaw {yaw}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                        (255, 255, 0), 1)
+            tiles.append(img)
+        rows.append(np.concatenate(tiles, axis=1))
+    cv2.imwrite(str(path), np.concatenate(rows, axis=0)[..., ::-1],
+                [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    print(path)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tag", default="after")
     ap.add_argument("--out", default=str(ROOT / "docs" / "figures"))
     ap.add_argument("names", nargs="*", default=list(RUNS))
+    ap.add_argument("--seams-3d", action="store_true",
+                    help="only the 3D seams before/after (sheet_3d_seams.png, a few seconds)")
     args = ap.parse_args(argv)
+    if args.seams_3d:
+        seams_3d(Path(args.out) / "sheet_3d_seams.png")
+        return
     from facegraph.nodes.io.media import read_video
     work = ROOT / "out" / "sheets"
     work.mkdir(parents=True, exist_ok=True)

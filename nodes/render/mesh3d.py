@@ -103,11 +103,15 @@ class MeshRenderer:
         FXAA edge smoothing (a post-process; multisampling is off for speed).
     off_screen : bool
         Render without a window (EGL); False opens a window (needs a display).
+    cull_back : bool
+        Skip triangles facing away from the camera. The face mesh is an open surface (a
+        mask): seen from behind, its inside showed as a hollow, mirrored face; culled, the back
+        of a spun head shows the background instead.
     """
 
     def __init__(self, triangles, uv, *, size=(480, 640), style="textured", yaw=0.0, pitch=0.0,
                  zoom=1.0, background=(30, 30, 36), levels=4, outline_width=3.0, parallel=False,
-                 antialias=False, off_screen=True):
+                 antialias=False, off_screen=True, cull_back=True):
         if style not in STYLES:
             raise InputError(f"render style must be one of {STYLES}, got {style!r}")
         self.triangles = np.asarray(triangles, np.int64)
@@ -123,6 +127,7 @@ class MeshRenderer:
         self.parallel = parallel
         self.antialias = bool(antialias)
         self.off_screen = off_screen
+        self.cull_back = bool(cull_back)
         self._nop = vertex_normals_operator(self.triangles, len(self.uv))
         self._light = np.array([0.3, 0.4, 1.0]) / np.linalg.norm([0.3, 0.4, 1.0])
         self.plotter = None
@@ -195,6 +200,8 @@ class MeshRenderer:
             light = 0.3 * np.cross(up, d) + 0.4 * up + d
             self._light = light / np.linalg.norm(light)
             mesh.point_data["shade"][:] = self._toon_intensity(mesh.points)
+        if self.cull_back:
+            self.actor.GetProperty().BackfaceCullingOn()
         self.plotter = pl
         return pl
 
@@ -354,17 +361,22 @@ class TextureFill:
     The dense mesh reaches beyond the sparse landmarks' hull (forehead, temples), where the AAM
     has no appearance; those texels take the colour of the nearest masked pixel. The nearest
     pixel of every texel is found once (``scipy.ndimage.distance_transform_edt``), so a fill is
-    one gather.
+    one gather. Nearest-pixel colours alone draw streaks (each edge pixel extruded outwards), so
+    the filled texels are then smoothed (about a Gaussian of ``smooth`` pixels: two box
+    filters), the texels with appearance left as they are.
 
     Parameters
     ----------
     mask : np.ndarray [shape=(h, w), dtype=bool]
         Pixels with appearance (``aam.ref_mask``).
     erode : int
-        Pixels to shave off the mask's edge first (warp edges carry background colour).
+        Pixels to shave off the mask's edge first: the warp's edge pixels carry background
+        colour (on GRID s1, a blue band along the jaw at 2 px; gone at 6).
+    smooth : float
+        Standard deviation in pixels of the smoothing of the filled texels (0: none).
     """
 
-    def __init__(self, mask, erode=2):
+    def __init__(self, mask, erode=6, smooth=4.0):
         import scipy.ndimage
 
         mask = np.asarray(mask, bool)
@@ -375,10 +387,27 @@ class TextureFill:
             inner = mask
         _, (self._rows, self._cols) = scipy.ndimage.distance_transform_edt(
             ~inner, return_indices=True)
+        self._outside = ~inner
+        self._outside_idx = np.flatnonzero(self._outside)
+        self.smooth = float(smooth)
+
+    def smoothed(self, filled):
+        """The nearest-pixel fill ``filled`` (h, w, 3) with its filled texels smoothed."""
+        if self.smooth <= 0 or not self._outside.any():
+            return filled
+        import cv2
+        # Two box filters of width ~ sigma * sqrt(6): close to a Gaussian, several times faster
+        # than cv2.GaussianBlur at this size on the shared machine.
+        k = max(3, int(round(self.smooth * 6 ** 0.5)) | 1)
+        filled = np.ascontiguousarray(filled)
+        blurred = cv2.blur(cv2.blur(filled, (k, k)), (k, k))
+        out = filled.reshape(-1, filled.shape[-1]).copy()
+        out[self._outside_idx] = blurred.reshape(out.shape)[self._outside_idx]
+        return out.reshape(filled.shape)
 
     def __call__(self, image):
         """(h, w, 3) -> (h, w, 3) filled copy."""
-        return np.asarray(image)[self._rows, self._cols]
+        return self.smoothed(np.asarray(image)[self._rows, self._cols])
 
 
 class AppearanceTexture:
@@ -390,16 +419,16 @@ class AppearanceTexture:
     ----------
     aam : facegraph.nodes.aam.AAM
         Uses ``app_mean``, ``app_modes``, ``ref_pixels``, ``ref_mask``, ``ref_size``.
-    erode : int
+    erode, smooth : int, float
         As :class:`TextureFill`.
     """
 
-    def __init__(self, aam, erode=2):
+    def __init__(self, aam, erode=6, smooth=4.0):
         h, w = (int(x) for x in aam.ref_size)
         rp = np.asarray(aam.ref_pixels, int)
         index = np.full((h, w), -1, np.int64)
         index[rp[:, 0], rp[:, 1]] = np.arange(len(rp))
-        fill = TextureFill(aam.ref_mask, erode=erode)
+        fill = self._fill = TextureFill(aam.ref_mask, erode=erode, smooth=smooth)
         self._gather = index[fill._rows, fill._cols].reshape(-1)
         self._mean = np.asarray(aam.app_mean, np.float32).reshape(-1)
         self._modes = np.asarray(aam.app_modes, np.float32)
@@ -411,7 +440,7 @@ class AppearanceTexture:
         # threads and is ~20x slower on a busy 2-core machine.
         v = self._mean + np.einsum("k,kn->n", np.asarray(lam, np.float32), self._modes)
         v = np.clip(v, 0, 255).astype(np.uint8).reshape(-1, 3)
-        return v[self._gather].reshape(self.shape)
+        return self._fill.smoothed(v[self._gather].reshape(self.shape))
 
 
 def appearance_textures(aam, params, texture=None):
