@@ -9,7 +9,9 @@ and a unit index and a motion index built from the training clips only:
 - lip-sync: unit selection from the clip's own aligned phones (pocketsphinx), + motion: mouth
   opening Pearson r and standard deviation ratio against the track.
 - resynthesis: each clip's fitted parameters rendered over its own frames (as
-  ``graphs/resynthesize.json`` does), SSIM against the original frame inside the face box.
+  ``graphs/resynthesize.json`` does), SSIM against the original frame over the face hull; and the
+  same for faces made by ``build_face`` from frames 0-49 of each ``grid_others`` clip, scored on
+  frames 50-74 (which the face never saw).
 
 Figures are written to ``benchmarks/results/motion.json`` too.
 """
@@ -26,9 +28,33 @@ import numpy as np
 FIGURES = ["text_head_motion_ratio", "text_eye_motion_ratio", "text_blinks_per_min",
            "mouth_articulation_ratio_text", "mouth_articulation_ratio_lipsync",
            "lipsync_mouth_corr", "lipsync_closure_ratio", "lipsync_silence_ratio",
-           "resynth_face_ssim"]
+           "resynth_face_ssim", "resynth_face_ssim_build_face"]
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results" / "motion.json"
+
+
+def _build_face_ssim(quick):
+    """SSIM over the face hull of faces built by ``build_face`` from frames 0-49 of each
+    grid_others clip, tracked and resynthesised over frames 50-74 (unseen by the face)."""
+    from facegraph.nodes.aam import track
+    from facegraph.nodes.aam.blend import face_ssim
+    from facegraph.nodes.face import build_face
+    from facegraph.nodes.io.media import read_video
+    from facegraph.runtime.paths import data_root
+    videos = sorted((data_root() / "grid_others" / "video").glob("*.mpg"))[:3 if quick else None]
+    per = []
+    for v in videos:
+        face = build_face(v, stop=50)
+        frames, _, _ = read_video(v)
+        P = track(face.aam, frames)["params"]
+        L = face.aam.landmarks(P)
+        out = face.aam.render(P[50:], background=frames[50:], feather=2)
+        per.append(np.mean([face_ssim(frames[50 + k], out[k], L[50 + k])
+                            for k in range(len(out))]))
+    return {"value": float(np.mean(per)), "unit": "SSIM", "aim": ">= 0.75",
+            "note": f"{len(per)} grid_others speakers: build_face from frames 0-49, tracked and "
+                    f"resynthesised over frames 50-74 (unseen), SSIM over the face hull; per "
+                    f"speaker {', '.join(f'{x:.3f}' for x in per)}"}
 
 
 def _stats(L):
@@ -154,6 +180,7 @@ def run(quick=False):
             "note": f"{n}: the sample AAM's fit rendered over the clip (feather 2), grey SSIM "
                     f"over the face hull, every 5th frame; worst clip {np.min(ssim):.3f}"},
     }
+    figs["resynth_face_ssim_build_face"] = _build_face_ssim(quick)
     if not quick:
         tmp = RESULTS.with_suffix(".tmp")
         tmp.write_text(json.dumps(figs, indent=1))
