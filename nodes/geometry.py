@@ -9,7 +9,8 @@ piecewise-affine warps (aam, retarget, the dense 2D+3D model and 2D rendering al
 - :class:`Similarity` ``(scale, rotation, shift)`` in any dimension d (:func:`umeyama`), for
   3-D shapes and where the rotation matrix itself is wanted.
 
-Shapes are arrays of points ``(..., n_points, d)`` holding ``x, y[, z]`` in pixels (x right, y down).
+Shapes are arrays of points ``(..., n_points, d)`` holding ``x, y[, z]`` in pixels (x right,
+y down).
 
 **Piecewise-affine warps**, each one ``cv2.remap``. Sampling an image into a reference frame
 (:class:`ReferenceFrame`): every pixel of the reference rectangle is assigned, once, a triangle of
@@ -35,10 +36,10 @@ from scipy.spatial import Delaunay
 from facegraph.runtime import InputError
 
 __all__ = [
-    "check_shapes", "Similarity", "apply_similarity", "fit_similarity", "invert_similarity", "similarity_matrix",
-    "umeyama", "generalized_procrustes", "procrustes_error", "similarity_basis", "delaunay",
-    "signed_areas", "ReferenceFrame", "render_into", "triangle_affines", "reference_warp_matrix",
-    "bilinear_matrix",
+    "check_shapes", "Similarity", "apply_similarity", "fit_similarity", "invert_similarity",
+    "similarity_matrix", "umeyama", "generalized_procrustes", "procrustes_error",
+    "similarity_basis", "delaunay", "signed_areas", "ReferenceFrame", "render_into",
+    "colour_offset", "triangle_affines", "reference_warp_matrix", "bilinear_matrix",
 ]
 
 
@@ -432,7 +433,7 @@ def render_into(canvas, ref_image, ref_points, shape, triangles, alpha=1.0, feat
         Width in pixels of a soft edge (0: hard edge).
     match_colour : bool
         Shift the drawn face's colour by the median step between it and the canvas along its
-        edge (:func:`facegraph.nodes.aam.blend.colour_offset`), so no colour seam shows.
+        edge (:func:`colour_offset`), so no colour seam shows.
 
     Returns
     -------
@@ -472,7 +473,6 @@ def render_into(canvas, ref_image, ref_points, shape, triangles, alpha=1.0, feat
     patch = cv2.remap(ref_image, mapx, mapy, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
     region = canvas[y0:y1, x0:x1]
     if match_colour:
-        from .aam.blend import colour_offset
         shift = colour_offset(patch, region, index > 0, band=max(int(feather), 2) + 2)
         patch = np.clip(patch.astype(np.float32) + shift, 0, 255).astype(patch.dtype)
     if feather <= 0 and alpha >= 1.0:
@@ -486,6 +486,28 @@ def render_into(canvas, ref_image, ref_points, shape, triangles, alpha=1.0, feat
     m = m[..., None] if region.ndim == 3 else m
     region[:] = (m * patch + (1 - m) * region).astype(canvas.dtype)
     return canvas
+
+
+def colour_offset(face, picture, mask, *, band=4):
+    """Mean colour step (3,) float32 from a rendered face to the picture around its edge.
+
+    Parameters
+    ----------
+    face, picture : np.ndarray [shape=(h, w, 3)]   the rendered face and what it is drawn over
+    mask : np.ndarray [shape=(h, w), dtype=bool]   the face's pixels
+    band : int     width (pixels) of the edge band just inside the mask that is compared
+
+    Returns
+    -------
+    np.ndarray [shape=(3,)] : ``picture - face`` averaged over the band (0 when it is empty).
+    """
+    m = mask.astype(np.uint8)
+    inner = cv2.erode(m, np.ones((3, 3), np.uint8), iterations=int(band))
+    ring = (m > 0) & (inner == 0)
+    if not ring.any():
+        return np.zeros(3, np.float32)
+    d = picture[ring].astype(np.float32) - face[ring].astype(np.float32)
+    return np.median(d, axis=0).astype(np.float32)
 
 
 def bilinear_matrix(xy, pixels, size):

@@ -7,7 +7,8 @@ The library surface (docs/CONTRACTS.md, "aam")::
 """
 
 from .fit import Fitter, Tracker, track
-from .model import AAM, DEFAULTS, build_aam, detect_faces
+from .image import detect_faces
+from .model import AAM, DEFAULTS, build_aam
 from ..geometry import (ReferenceFrame, apply_similarity, fit_similarity, generalized_procrustes,
                         invert_similarity, render_into, similarity_basis)
 from .shape import pca

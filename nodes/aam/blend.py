@@ -6,17 +6,18 @@ the still's brows above the rendered ones when the head moves, its chin under an
 face is: piecewise-affine over a mesh of the still's own landmarks (fitted once by the model),
 a ring around the head that moves rigidly with the face (hair, ears, neck) and fixed points on
 the frame's edge, so the edge stays still and the background in between stretches smoothly.
-:func:`colour_offset` measures the colour step between a rendered face and the picture around
-it, so the face can be shifted to match.
+:func:`~facegraph.nodes.geometry.colour_offset` measures the colour step between a rendered face
+and the picture around it, so the face can be shifted to match.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from facegraph.runtime import InputError
 
-from ..geometry import apply_similarity, delaunay, fit_similarity, triangle_affines
+from ..geometry import apply_similarity, colour_offset, delaunay, fit_similarity, triangle_affines
 
 __all__ = ["StillFollower", "colour_offset", "face_ssim"]
 
@@ -83,7 +84,6 @@ class StillFollower:
 
     def warp(self, landmarks):
         """The still with its face moved to ``landmarks`` (n_points, 2): (H, W, 3) uint8."""
-        import cv2
         H, W = self.still.shape[:2]
         s = self.map_scale
         h, w = int(np.ceil(H * s)), int(np.ceil(W * s))
@@ -116,29 +116,6 @@ class StillFollower:
         return np.stack([self.warp(L) for L in np.asarray(landmarks, float)])
 
 
-def colour_offset(face, picture, mask, *, band=4):
-    """Mean colour step (3,) float32 from a rendered face to the picture around its edge.
-
-    Parameters
-    ----------
-    face, picture : np.ndarray [shape=(h, w, 3)]   the rendered face and what it is drawn over
-    mask : np.ndarray [shape=(h, w), dtype=bool]   the face's pixels
-    band : int     width (pixels) of the edge band just inside the mask that is compared
-
-    Returns
-    -------
-    np.ndarray [shape=(3,)] : ``picture - face`` averaged over the band (0 when it is empty).
-    """
-    import cv2
-    m = mask.astype(np.uint8)
-    inner = cv2.erode(m, np.ones((3, 3), np.uint8), iterations=int(band))
-    ring = (m > 0) & (inner == 0)
-    if not ring.any():
-        return np.zeros(3, np.float32)
-    d = picture[ring].astype(np.float32) - face[ring].astype(np.float32)
-    return np.median(d, axis=0).astype(np.float32)
-
-
 def face_ssim(original, rendered, landmarks):
     """Structural similarity (grey, OpenCV's ``quality`` module) of a rendered frame against the
     original, averaged over the face: the convex hull of the landmarks.
@@ -152,7 +129,6 @@ def face_ssim(original, rendered, landmarks):
     -------
     float : mean SSIM over the face's pixels, in [-1, 1] (1: identical).
     """
-    import cv2
     L = np.asarray(landmarks, float)
     H, W = original.shape[:2]
     x0, y0 = (int(max(v - 8, 0)) for v in L.min(0))

@@ -9,6 +9,7 @@ names to ClipTracks.
 
 from __future__ import annotations
 
+import tempfile
 import time
 import warnings
 from pathlib import Path
@@ -16,9 +17,12 @@ from pathlib import Path
 import numpy as np
 
 from facegraph.nodes.common import Corpus, split_clips
+from facegraph.nodes.io.corpus import read_clip_landmarks, read_grid_corpus
+from facegraph.nodes.io.media import read_video
 from facegraph.runtime import InputError
 from facegraph.runtime.cache import memo
 from facegraph.runtime.models import read_model, write_model
+from facegraph.runtime.parallel import process_map
 from facegraph.runtime.paths import data_root as _data_root
 
 from .fit import track
@@ -51,7 +55,6 @@ def _clip_map(corpus, clips):
 
 
 def _labels(clip):
-    from facegraph.nodes.io.corpus import read_clip_landmarks
     return read_clip_landmarks(clip) if clip.landmarks_dir else {}
 
 
@@ -64,7 +67,6 @@ def labelled_frames(corpus, clips=None):
     frames : np.ndarray [shape=(N, H, W, 3), dtype=uint8]
     where : list of (clip name, frame index)
     """
-    from facegraph.nodes.io.media import read_video
     L, F, where = [], [], []
     for clip in _clip_map(corpus, clips):
         labels = _labels(clip)
@@ -101,7 +103,6 @@ def track_clip(aam, clip, fitter=None, frames=None):
     -------
     ClipTrack dict (see the module docstring).
     """
-    from facegraph.nodes.io.media import read_video
     if frames is None:
         frames, t_us, _ = read_video(clip.video)
     else:
@@ -141,7 +142,6 @@ def track_corpus(aam, corpus, clips=None, progress=None, fitter=None):
 def _track_part(model_dir, root, names, out_dir):
     """Worker task of :func:`track_corpus_parallel`: track ``names`` of the GRID folder
     ``root`` with the model in ``model_dir``, write them to ``out_dir``."""
-    from facegraph.nodes.io.corpus import read_grid_corpus
     aam = AAM.load(model_dir)
     save_tracks(track_corpus(aam, read_grid_corpus(root, clips=names), names), out_dir)
     return out_dir
@@ -160,7 +160,6 @@ def track_corpus_parallel(aam, root, names, work_dir, *, progress=None, per_task
         The tracks, and the warnings the workers raised (damaged frames), for the caller to
         summarise once.
     """
-    from facegraph.runtime.parallel import process_map
     work = Path(work_dir)
     aam.save(work / "model")
     parts = [list(names[i:i + per_task]) for i in range(0, len(names), per_task)]
@@ -196,7 +195,6 @@ class _TrackedFrames:
         return len(self.where)
 
     def __getitem__(self, i):
-        from facegraph.nodes.io.media import read_video
         name, k = self.where[i]
         if name != self._name:
             self._frames, _, _ = read_video(self.clips[name].video)
@@ -300,7 +298,6 @@ def _load_sample(folder):
 
 
 def _build_sample(root, n_train, bootstrap_model, progress, options):
-    from facegraph.nodes.io.corpus import read_grid_corpus  # as labelled_frames: io loads av
     report = progress or (lambda *a: None)
     corpus = read_grid_corpus(root)
     train, _ = split_clips(corpus.names())
@@ -312,7 +309,6 @@ def _build_sample(root, n_train, bootstrap_model, progress, options):
         tr = track_corpus(aam, corpus, train, progress=lambda i, n, c: report(i, n, "bootstrap"))
         aam = bootstrap(aam, corpus, tr, train)
     # the tracks of all clips, over every core; damaged-frame warnings summarised once
-    import tempfile
     with tempfile.TemporaryDirectory(prefix="facegraph-tracking-") as work:
         tracks, messages = track_corpus_parallel(aam, root, corpus.names(), work,
                                                  progress=report)

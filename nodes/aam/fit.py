@@ -28,7 +28,7 @@ import numpy as np
 from facegraph.runtime import InputError
 
 from ..geometry import apply_similarity, check_shapes, similarity_basis
-from .model import detect_faces, grey_pyramid
+from .image import detect_faces, grey_pyramid
 
 __all__ = ["Fitter", "track"]
 

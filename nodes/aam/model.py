@@ -22,9 +22,11 @@ from facegraph.runtime.models import ModelFolder, read_model, write_model
 
 from ..geometry import (ReferenceFrame, apply_similarity, check_shapes, delaunay, fit_similarity,
                         generalized_procrustes, invert_similarity, render_into, similarity_basis)
+from .fit import Fitter
+from .image import detect_faces, grey_pyramid, load_detector
 from .shape import pca, project_shape
 
-__all__ = ["AAM", "build_aam", "FORMAT_VERSION", "DEFAULTS", "grey_pyramid"]
+__all__ = ["AAM", "build_aam", "FORMAT_VERSION", "DEFAULTS"]
 
 FORMAT_VERSION = 2  # 2: the runtime's model layer (runtime/models.py)
 # The arrays every model folder holds (besides level<i>_points/_app_mean/_app_modes per level).
@@ -44,16 +46,6 @@ DEFAULTS = {
     "fit_margin": 0,          # fitting levels also sample this far outside the shape (pixels)
     "max_app_frames": 2000,   # appearance PCA uses at most this many frames (evenly spread)
 }
-
-
-def grey_pyramid(frame, levels):
-    """float32 grey images of an RGB frame (H, W, 3) uint8: ``[full, half, quarter, ...]``
-    (``levels + 1`` images, ``cv2.pyrDown``)."""
-    g = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY).astype(np.float32)
-    out = [g]
-    for _ in range(levels):
-        out.append(cv2.pyrDown(out[-1]))
-    return out
 
 
 def _pyramid_level(scale):
@@ -307,14 +299,12 @@ class AAM(ModelFolder):
     def fitter(self):
         """The default :class:`facegraph.nodes.aam.fit.Fitter` of this model (precomputed once)."""
         if self._fitter is None:
-            from .fit import Fitter
             self._fitter = Fitter(self)
         return self._fitter
 
     def fit_frame(self, frame, init=None, **options):
         """Fit the model to one RGB frame (an image, not training data: the model is already
         built); see :meth:`facegraph.nodes.aam.fit.Fitter.fit`."""
-        from .fit import Fitter
         fitter = self.fitter if not options else Fitter(self, **options)
         return fitter.fit(frame, init)
 
@@ -525,32 +515,6 @@ def _level_models(grey, levels, opt):
     e -= (e @ md.T) @ md
     arrays["train_residual"] = np.percentile(np.sqrt((e ** 2).mean(1)), [50, 90, 99, 100])
     return arrays
-
-
-_CASCADE = None
-
-
-def load_detector():
-    """OpenCV's frontal Haar cascade, loaded once per process (about 15 ms: trackers load it
-    in their setup, so a live stream's first frame does not pay for it)."""
-    global _CASCADE
-    if _CASCADE is None:
-        path = cv2.data.haarcascades + "haarcascade_frontalface_default.xml"
-        cascade = cv2.CascadeClassifier(path)
-        if cascade.empty():
-            raise InputError(f"{path}: cannot load OpenCV's Haar cascade")
-        _CASCADE = cascade
-    return _CASCADE
-
-
-def detect_faces(frame):
-    """Face boxes (k, 4) ``x, y, w, h`` in an RGB frame (H, W, 3), OpenCV's frontal Haar
-    cascade, largest first."""
-    load_detector()
-    g = cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2GRAY)
-    boxes = _CASCADE.detectMultiScale(g, scaleFactor=1.1, minNeighbors=4, minSize=(40, 40))
-    boxes = np.asarray(boxes, dtype=np.float64).reshape(-1, 4)
-    return boxes[np.argsort(-boxes[:, 2] * boxes[:, 3])]
 
 
 def _calibrate_detector(frames, L, s0, indices):

@@ -15,6 +15,7 @@ import warnings
 import numpy as np
 
 from facegraph.nodes.common import split_clips
+from facegraph.nodes.io.corpus import read_clip_landmarks
 from facegraph.runtime import InputError, Node, Param, Port, value
 from facegraph.runtime.paths import resolve_input_path
 
@@ -72,7 +73,6 @@ def shapes_from_tracks(tracks, clips="train", converged_only=True):
 
 def shapes_from_corpus(corpus, clips="train"):
     """The sparse labels (N, n, 2) of a Corpus's clips (``"train"`` split or ``"all"``)."""
-    from facegraph.nodes.io.corpus import read_clip_landmarks
 
     chosen = list(corpus.clips)
     if clips == "train":

@@ -9,16 +9,20 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from facegraph.nodes.common import split_clips
+from facegraph.nodes.io.media import read_video
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 from facegraph.runtime.models import SaveModel
 from facegraph.runtime.paths import resolve_input_path
 
+from .blend import StillFollower
 from .corpus import bootstrap, build_from_corpus, sample_model, track_corpus
 from .fit import Fitter, Tracker
-from .model import AAM, DEFAULTS, build_aam, load_detector
+from .image import load_detector
+from .model import AAM, DEFAULTS, build_aam
 
 _BUILD_PARAMS = {
     "shape_variance": Param(float, DEFAULTS["shape_variance"], range=(0.01, 1.0),
@@ -295,7 +299,6 @@ class Render(Node):
 def _still_follower(node, still):
     """A :class:`~.blend.StillFollower` of the still, its face found by fitting the model
     (from a face detection); ``None`` with a warning when the model does not fit it."""
-    from .blend import StillFollower
     fit = node.aam.fit_frame(still)
     if not fit.get("converged") or fit.get("landmarks") is None:
         node.ctx.warn(f"{node.ctx.node_id}: the model does not fit the still; the face is "
@@ -306,9 +309,6 @@ def _still_follower(node, still):
 
 def _read_still(path):
     """uint8 (H, W, 3) RGB: an image file, or the first frame of a video."""
-    import cv2
-
-    from facegraph.nodes.io.media import read_video
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such background image")

@@ -42,6 +42,7 @@ import json
 import warnings
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from facegraph.runtime import InputError
 
@@ -295,7 +296,6 @@ class NRSfM:
         self
         """
         # Small matrices: BLAS threads only contend (5x slower on a busy 2-core machine).
-        from threadpoolctl import threadpool_limits
 
         with threadpool_limits(1):
             return self._fit(X)

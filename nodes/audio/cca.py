@@ -16,6 +16,9 @@ For Figure 5 (thousands of fits on small samples) that is orders of magnitude fa
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 
 from facegraph.runtime import InputError
@@ -198,8 +201,6 @@ def figure5_table(result):
 
 def write_figure5(result, csv_path=None, png_path=None, title="GRID s1"):
     """Write the Figure 5 CSV and/or PNG (matplotlib, Agg) atomically; returns the paths."""
-    import os
-    from pathlib import Path
     written = []
     if csv_path:
         table = figure5_table(result)
@@ -213,9 +214,9 @@ def write_figure5(result, csv_path=None, png_path=None, title="GRID s1"):
         os.replace(tmp, path)
         written.append(path)
     if png_path:
-        import matplotlib
+        import matplotlib  # deferred: heavy (CONTRIBUTING.md, "Imports")
         matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
+        import matplotlib.pyplot as plt  # deferred: heavy (CONTRIBUTING.md, "Imports")
         fig, ax = plt.subplots(figsize=(6.4, 4.2), dpi=110)
         for k, v in result["kinds"].items():
             ax.errorbar(result["sizes"], v["mean"], yerr=v["sd"], marker="o", ms=3,
@@ -233,8 +234,6 @@ def write_figure5(result, csv_path=None, png_path=None, title="GRID s1"):
 
 
 def _save_fig(fig, png_path):
-    import os
-    from pathlib import Path
     path = Path(png_path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name("." + path.stem + ".tmp.png")

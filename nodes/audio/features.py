@@ -23,8 +23,11 @@ import itertools
 from functools import lru_cache
 
 import numpy as np
+import scipy.sparse
+from numpy.polynomial import chebyshev
 
 from facegraph.nodes.common import Waveform
+from facegraph.nodes.io.media import read_audio
 from facegraph.runtime import InputError
 
 KINDS = ("mfcc", "lpc", "lsf", "formants", "energy")
@@ -81,7 +84,7 @@ def to_mono(waveform, sr=DEFAULT_SR, *, what="audio"):
     if y.ndim == 2:  # the channels' mean, column by column (a strided axis-1 mean is ~20x slower)
         y = sum(y[:, c] for c in range(y.shape[1])) * np.float32(1.0 / y.shape[1])
     if int(orig_sr) != int(sr):
-        import librosa
+        import librosa  # deferred: heavy (CONTRIBUTING.md, "Imports")
         y = librosa.resample(y, orig_sr=float(orig_sr), target_sr=float(sr), res_type="soxr_hq")
     return np.clip(np.ascontiguousarray(y, dtype=np.float32), -1.0, 1.0)
 
@@ -212,11 +215,10 @@ def _check_frames(frames, what="frames"):
 
 @lru_cache(maxsize=32)
 def _mel_basis(sr, n_fft, n_mels, fmin, fmax):
-    import librosa
+    import librosa  # deferred: heavy (CONTRIBUTING.md, "Imports")
     # Sparse (each triangle spans a few bins): the product is ~0.1 ms for a clip; the dense
     # (T, 513) @ (513, 40) product goes through multi-threaded BLAS, whose thread start-up costs
     # tens of times more than the arithmetic at this size (measured on the shared 2-core box).
-    import scipy.sparse
     return scipy.sparse.csr_matrix(
         librosa.filters.mel(sr=sr, n_fft=n_fft, n_mels=n_mels, fmin=fmin, fmax=fmax).astype(
             np.float64))
@@ -224,7 +226,7 @@ def _mel_basis(sr, n_fft, n_mels, fmin, fmax):
 
 @lru_cache(maxsize=32)
 def _window(name, n):
-    import scipy.signal
+    import scipy.signal  # deferred: heavy (CONTRIBUTING.md, "Imports")
     return scipy.signal.get_window(name, n, fftbins=True)
 
 
@@ -279,7 +281,7 @@ def mfcc(frames, sr, *, n_mfcc=13, n_mels=40, fmin=0.0, fmax=None, n_fft=None, a
     The log is ``librosa.power_to_db(ref=1, top_db=None)``: no clipping relative to the loudest
     frame, which would make a frame's features depend on the rest of the recording.
     """
-    import librosa
+    import librosa  # deferred: heavy (CONTRIBUTING.md, "Imports")
     frames = _check_frames(frames)
     n_fft = n_fft or _n_fft(frames.shape[1])
     z = np.fft.rfft(frames * _window("hann", frames.shape[1]), n=n_fft, axis=1)
@@ -316,7 +318,7 @@ def lpc(frames, *, order=12, preemph=0.97, window="hamming"):
     a : np.ndarray [shape=(T, order + 1), dtype=float64]
         ``A(z) = a[0] + a[1] z^-1 + ... + a[p] z^-p`` with ``a[0] == 1``; minimum phase.
     """
-    import librosa
+    import librosa  # deferred: heavy (CONTRIBUTING.md, "Imports")
     frames = _check_frames(frames)
     if not (isinstance(order, (int, np.integer)) and 1 <= order < frames.shape[1] - 1):
         raise InputError(f"lpc: order must be an integer in [1, {frames.shape[1] - 2}], "
@@ -355,7 +357,6 @@ def _roots(c):
 @lru_cache(maxsize=16)
 def _cheb_to_power(m):
     """(m + 1, m + 1): column k holds T_k(x) in the power basis, lowest power first."""
-    from numpy.polynomial import chebyshev
     out = np.zeros((m + 1, m + 1))
     for k in range(m + 1):
         e = np.zeros(k + 1)
@@ -665,7 +666,6 @@ def clip_features(waveform, kind, *, sr=DEFAULT_SR, fps=DEFAULT_FPS, n_frames=No
     np.ndarray [shape=(T, D), dtype=float32]
     """
     if isinstance(waveform, (str, bytes)) or hasattr(waveform, "__fspath__"):
-        from facegraph.nodes.io.media import read_audio
         waveform = read_audio(waveform)
     y = to_mono(waveform, sr)
     frames = frame_audio(y, sr, fps=fps, n_frames=n_frames, window_s=window_s, offset_s=offset_s)

@@ -30,6 +30,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from facegraph.nodes.aam.image import detect_faces
+from facegraph.nodes.geometry import apply_similarity, fit_similarity
 from facegraph.runtime import InputError
 
 __all__ = ["Face", "LandmarkDetector", "DlibDetector", "HaarDetector", "get_detector",
@@ -89,7 +91,7 @@ def predictor_path():
 
 def _import_dlib():
     try:
-        import dlib
+        import dlib  # deferred: optional (CONTRIBUTING.md, "Imports")
     except ImportError:
         raise InputError(f"dlib is not installed: {INSTALL_HINT}") from None
     return dlib
@@ -143,7 +145,6 @@ class DlibDetector(LandmarkDetector):
         found = [(np.array([r.left(), r.top(), r.width(), r.height()], float) / f, float(s), "hog")
                  for r, s in zip(rects, scores)]
         if not found and self.haar_fallback:
-            from facegraph.nodes.aam.model import detect_faces
             found = [(np.asarray(b, float) / f, 0.0, "haar") for b in detect_faces(small)]
         found.sort(key=lambda b: -b[0][2] * b[0][3])
         return found
@@ -160,7 +161,6 @@ class HaarDetector(DlibDetector):
     name = "haar"
 
     def boxes(self, frame):
-        from facegraph.nodes.aam.model import detect_faces
         return [(np.asarray(b, float), 0.0, "haar") for b in detect_faces(frame)]
 
 
@@ -226,7 +226,6 @@ def shape_error(landmarks):
     """How far 68-point shapes are from a face: the RMS point distance after a similarity onto
     the mean shape (unit size). (..., 68, 2) -> (...,). Real labels of the sample data stay
     under 0.045 (99.9% under 0.029); a scrambled or folded shape is far above."""
-    from facegraph.nodes.geometry import apply_similarity, fit_similarity
     L = np.asarray(landmarks, dtype=np.float64)
     mean = mean_shape()
     if L.shape[-2:] != mean.shape:

@@ -6,6 +6,7 @@ their input. Drawing uses OpenCV (anti-aliased, sub-pixel positions through ``sh
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from facegraph.runtime import InputError
@@ -53,7 +54,6 @@ def draw_landmarks(frames, landmarks, triangles=None, *, color=(0, 255, 0),
     np.ndarray
         A copy of ``frames`` with the drawing, same shape.
     """
-    import cv2
     frames, single = _as_batch(frames)
     lm = np.asarray(landmarks, dtype=np.float64)
     if lm.ndim == 2:
@@ -83,7 +83,6 @@ def draw_landmarks(frames, landmarks, triangles=None, *, color=(0, 255, 0),
 def resize_to_height(frames, height):
     """Scale frames (T, H, W, 3) to ``height`` keeping the aspect ratio (area interpolation
     when shrinking, linear when enlarging)."""
-    import cv2
     frames, single = _as_batch(frames)
     h, w = frames.shape[1:3]
     if h == height:

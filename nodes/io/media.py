@@ -28,6 +28,7 @@ import re
 import warnings
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from facegraph.nodes.common import Waveform
@@ -37,7 +38,7 @@ IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
 
 
 def _open(path):
-    import av
+    import av  # deferred: heavy (CONTRIBUTING.md, "Imports")
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: no such file")
@@ -68,7 +69,6 @@ def image_files(folder):
 
 def read_image(path):
     """One image file as RGB uint8 (H, W, 3) (OpenCV decodes it)."""
-    import cv2
     img = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if img is None:
         raise InputError(f"{path}: cannot decode as an image")
@@ -288,7 +288,7 @@ def read_audio(path, sr=None, mono=False):
     Waveform
         ``samples`` float32 (n, channels) in [-1, 1], channels 1 or 2.
     """
-    import av
+    import av  # deferred: heavy (CONTRIBUTING.md, "Imports")
     if sr is not None and (not isinstance(sr, (int, np.integer)) or sr <= 0):
         raise InputError(f"{path}: sr must be a positive integer, got {sr!r}")
     container = _open(path)

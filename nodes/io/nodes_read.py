@@ -13,6 +13,7 @@ from __future__ import annotations
 import time
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from facegraph.nodes.common import Waveform
@@ -230,7 +231,6 @@ class Camera(Node):
         return True
 
     def setup(self, values):
-        import cv2
         self.cap = cv2.VideoCapture(self.p["index"])
         if not self.cap.isOpened():
             self.cap.release()
@@ -246,7 +246,6 @@ class Camera(Node):
                      "period_us": int(round(1e6 / fps))}
 
     def generate(self):
-        import cv2
         t0 = None
         n = 0
         while self.p["max_frames"] is None or n < self.p["max_frames"]:

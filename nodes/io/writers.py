@@ -12,6 +12,7 @@ import os
 from fractions import Fraction
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from facegraph.nodes.common import Waveform
@@ -129,7 +130,7 @@ class Mp4Writer:
 
     # -- opening happens on the first frame, when the size is known --
     def _open(self, h, w):
-        import av
+        import av  # deferred: heavy (CONTRIBUTING.md, "Imports")
         self._tmp = _temp_beside(self.path, ".mp4")
         try:
             # faststart: the index goes in front (a second pass at close), so players and
@@ -156,7 +157,7 @@ class Mp4Writer:
     def write(self, frames, t_us=None, check=None):
         """Append frames: uint8 RGB (T, H, W, 3) or one (H, W, 3); ``t_us`` (T,) optional.
         ``check()`` is called before each frame and may raise to stop (cancellation)."""
-        import av
+        import av  # deferred: heavy (CONTRIBUTING.md, "Imports")
         frames = _check_frames(frames, self.path)
         if self._container is None:
             self._open(*frames.shape[1:3])
@@ -200,7 +201,7 @@ class Mp4Writer:
 
     def _pump_audio(self, until_s):
         """Encode pending audio up to ``until_s`` seconds of file time (``None``: all)."""
-        import av
+        import av  # deferred: heavy (CONTRIBUTING.md, "Imports")
         if self._as is None or not len(self._pending):
             return
         n = len(self._pending) if until_s is None else max(
@@ -433,7 +434,6 @@ def _read_track_csv(path):
 
 def write_png(path, frame):
     """Write one RGB uint8 (H, W, 3) frame as a PNG file (atomic). Returns the path."""
-    import cv2
     frame = _check_frames(frame, path)[0]
     ok, buf = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
     if not ok:
@@ -491,8 +491,8 @@ def plot_track(path, track, columns=None, title=None):
     62-66); frames not converged shaded red in every panel. Uses matplotlib's object API (no
     pyplot state), so it is safe in worker threads.
     """
-    from matplotlib.backends.backend_agg import FigureCanvasAgg
-    from matplotlib.figure import Figure
+    from matplotlib.backends.backend_agg import FigureCanvasAgg  # deferred: heavy
+    from matplotlib.figure import Figure  # deferred: heavy (CONTRIBUTING.md, "Imports")
     track = check_track(track, path)
     t = track["timestamps_us"] / 1e6
     panels = []

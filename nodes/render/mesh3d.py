@@ -23,8 +23,10 @@ import contextlib
 import os
 
 import numpy as np
+import scipy.ndimage
 import scipy.sparse
 
+from facegraph.nodes.aam.nrsfm import _poses
 from facegraph.runtime import InputError
 
 STYLES = ("textured", "flat", "toon")
@@ -137,7 +139,7 @@ class MeshRenderer:
     # -- lifecycle -----------------------------------------------------------------------
     def _build(self, vertices, texture):
         with offscreen_backend(self.off_screen):
-            import pyvista as pv
+            import pyvista as pv  # deferred: heavy (CONTRIBUTING.md, "Imports")
 
             H, W = self.size
             pl = pv.Plotter(off_screen=self.off_screen, window_size=(W, H), lighting="none")
@@ -171,7 +173,7 @@ class MeshRenderer:
             self.actor = pl.add_mesh(mesh, color=_colour(self._skin), smooth_shading=False,
                                      ambient=0.3, diffuse=0.7, specular=0.0, show_scalar_bar=False)
         else:  # toon
-            from matplotlib.colors import ListedColormap
+            from matplotlib.colors import ListedColormap  # deferred: heavy
 
             shades = np.linspace(0.45, 1.0, self.levels)[:, None] * _colour(self._skin)
             mesh.point_data["shade"] = self._toon_intensity(mesh.points)
@@ -207,7 +209,7 @@ class MeshRenderer:
 
     def _texture_array(self):
         """The numpy view of the texture's pixels (VTK order: bottom row first)."""
-        from vtkmodules.util.numpy_support import vtk_to_numpy
+        from vtkmodules.util.numpy_support import vtk_to_numpy  # deferred: heavy
 
         img = self._texture.GetInput()
         return vtk_to_numpy(img.GetPointData().GetScalars())
@@ -270,10 +272,10 @@ class MeshRenderer:
 
     def grab(self):
         """The current frame buffer as (H, W, 3) uint8 RGB."""
-        from vtkmodules.util.numpy_support import vtk_to_numpy
+        from vtkmodules.util.numpy_support import vtk_to_numpy  # deferred: heavy
 
         if self._grabber is None:
-            from vtkmodules.vtkRenderingCore import vtkWindowToImageFilter
+            from vtkmodules.vtkRenderingCore import vtkWindowToImageFilter  # deferred: heavy
 
             self._grabber = vtkWindowToImageFilter()
             self._grabber.SetInput(self.plotter.ren_win)
@@ -321,7 +323,6 @@ def head_poses(dense, aam, params, vertices=None):
     vertices : (T, n_vertices, 3) or None
         The dense 3D shapes (default: :func:`dense_vertices`).
     """
-    from facegraph.nodes.aam.nrsfm import _poses
 
     params = np.atleast_2d(np.asarray(params, float))
     if vertices is None:
@@ -377,7 +378,6 @@ class TextureFill:
     """
 
     def __init__(self, mask, erode=6, smooth=4.0):
-        import scipy.ndimage
 
         mask = np.asarray(mask, bool)
         if not mask.any():

@@ -12,9 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
+from facegraph.nodes.aam.dense import DenseAAM
+from facegraph.nodes.io.writers import Mp4Writer
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 
 from .mesh3d import STYLES, AppearanceTexture, MeshRenderer, dense_vertices, head_poses, posed
+from .preview import check_display, PreviewWindow
 
 _VIEW = {
     "width": Param(int, 640, range=(16, 4096), doc="frame width, pixels"),
@@ -34,7 +37,6 @@ _VIEW = {
 
 
 def _inputs(node, values):
-    from facegraph.nodes.aam.dense import DenseAAM
 
     aam = values.get("model")
     if aam is None or not hasattr(aam, "appearance_image"):
@@ -160,7 +162,6 @@ class Preview(_Mesh3DBase):
         self.writer = None
         self.audio = values.get("audio")
         if not self.p["offscreen"]:
-            from .preview import PreviewWindow, check_display
 
             check_display()
             self.window = PreviewWindow(
@@ -179,7 +180,6 @@ class Preview(_Mesh3DBase):
                 return {}
             self.window.push(np.asarray(c.data, float))
             return {}
-        from facegraph.nodes.io.writers import Mp4Writer
 
         if self.writer is None:
             fps = self.p["fps"] or c.meta.get("fps") or 25.0

@@ -12,6 +12,7 @@ import copy
 import numpy as np
 
 from facegraph.nodes.io.pts import read_pts
+from facegraph.nodes.io.writers import write_track
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 
 from ..constraints import node_params
@@ -165,7 +166,6 @@ class RetargetMap(Node):
             self.ctx.warn(f"{self.held} of {self.seen} source frames did not converge; "
                           f"the last good target frame was held")
         if self.p["track"] and self.parts:
-            from facegraph.nodes.io.writers import write_track
             params, lms, t_us, ok = (np.concatenate(x) for x in zip(*self.parts))
             write_track(self.p["track"], {
                 "params": params, "landmarks": lms, "timestamps_us": t_us, "converged": ok,

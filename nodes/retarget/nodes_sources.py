@@ -11,7 +11,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from facegraph.nodes.aam import AAM
+from facegraph.nodes.io.media import read_video
+from facegraph.nodes.io.nodes_read import Camera, ReadVideo
 from facegraph.runtime import InputError, Node, Param, Port, value
+from facegraph.runtime.paths import data_root as default_root
 
 from .targets import TARGETS, build_target
 
@@ -36,7 +40,6 @@ class RetargetTarget(Node):
     }
 
     def finish(self):
-        from facegraph.nodes.aam import AAM
         if self.p["path"]:
             return {"model": AAM.load(self.p["path"]), "still": None}
         source = (self.values or {}).get("source")
@@ -49,8 +52,6 @@ class RetargetTarget(Node):
 
 def _first_frame(name, data_root):
     """The first frame of a shipped target's video."""
-    from facegraph.nodes.io.media import read_video
-    from facegraph.runtime.paths import data_root as default_root
     root = Path(data_root) if data_root else default_root()
     frames, _, _ = read_video(root / TARGETS[name]["video"], stop=1)
     return frames[0]
@@ -75,7 +76,6 @@ class RetargetPerformer(Node):
 
     def __init__(self, params=None, ctx=None):
         super().__init__(params, ctx)
-        from facegraph.nodes.io.nodes_read import Camera, ReadVideo
         if self.p["camera"] is not None:
             self.inner = Camera({"index": self.p["camera"], "max_frames": self.p["max_frames"]},
                                 self.ctx)

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from facegraph.nodes.aam import AAM, build_aam
+from facegraph.nodes.aam import build_aam, AAM, Fitter
 from facegraph.nodes.io.corpus import read_clip_landmarks
 from facegraph.nodes.io.media import iter_video_frames
 from facegraph.runtime import InputError
@@ -107,7 +107,6 @@ def _track_clip(model, source, every, idx, lms, label, progress=None):
     twice the clip's median. Returns ``landmarks`` (T, n, 2) and ``ok`` (T,) bool (False at the
     labelled frames, which keep their labels).
     """
-    from facegraph.nodes.aam import Fitter
 
     helper = Retargeting(append_missing=True, appearance=False, min_missing=0.2).fit(
         source, model, source_name="source", target_name=label)

@@ -17,6 +17,9 @@ through the AAM with its default similarity (``default_similarity``).
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 import numpy as np
 
 from facegraph.nodes.audio.cca import CCA
@@ -233,12 +236,10 @@ def plot_trajectories(real, predicted, path, *, index=0, fps=25.0, label=None, t
     real, predicted : np.ndarray [shape=(T, K)] or (T,)  visual parameters of one clip
     index : int  the column to plot
     """
-    import os
-    from pathlib import Path
 
-    import matplotlib
+    import matplotlib  # deferred: heavy (CONTRIBUTING.md, "Imports")
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: heavy (CONTRIBUTING.md, "Imports")
     real = np.asarray(real, float)
     predicted = np.asarray(predicted, float)
     r = real[:, index] if real.ndim == 2 else real

@@ -93,7 +93,7 @@ def prosody(y, sr, n_frames=None, *, fps=25.0):
         pitch (z-scored over the voiced frames, 0 where unvoiced). Frame ``f`` covers
         ``[f / fps, (f + 1) / fps)``.
     """
-    import librosa
+    import librosa  # deferred: heavy (CONTRIBUTING.md, "Imports")
     y = np.asarray(y, np.float32).ravel()
     if y.size == 0:
         raise InputError("prosody: empty audio")

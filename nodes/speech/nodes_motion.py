@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from facegraph.nodes.io.media import read_audio
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 from facegraph.runtime.models import model_codec
 
@@ -50,7 +51,6 @@ class BuildMotion(Node):
                                                 values.get("model"))
 
     def finish(self):
-        from facegraph.nodes.io.media import read_audio
         for k in ("corpus", "tracks", "model"):
             if getattr(self, k) is None:
                 raise InputError(f"{self.ctx.node_id}: connect the {k!r} input")

@@ -20,6 +20,7 @@ from facegraph.runtime.models import LoadModel, SaveModel, model_codec
 from ._mapnode import VoiceMapNode
 from .common import corpus_features, select_training_clips, warped_features
 from .network import ACTIVATIONS, VoiceNetwork, predict_params, train_voice_network
+from .nodes_linear import feature_options, MapLinear
 
 DEFAULT_CONTEXT = 6   # frames each side, chosen from the study (docs/speech_network.md)
 DEFAULT_HIDDEN = 20    # with the warped copies (4x the frames) 20 beat 10 (bench_voice --study)
@@ -111,7 +112,6 @@ class TrainNetwork(Node):
             self.net.save(Path(p["out"]))
 
     def _feature_options(self):
-        from .nodes_linear import feature_options
         return feature_options(self.p["feature"], n_mfcc=self.p["n_mfcc"], order=self.p["order"])
 
     def finish(self):
@@ -223,7 +223,6 @@ class MapVoice(VoiceMapNode):
     def __init__(self, params=None, ctx=None):
         super().__init__(params, ctx)
         c = self.context[0]
-        from .nodes_linear import MapLinear
         cls = MapNetwork if self.p["map"] == "network" else MapLinear
         self.inner = cls({"context": c}, self.ctx)
 

@@ -23,13 +23,19 @@ import json
 import math
 import os
 import re
+import tempfile
 import threading
+from math import gcd
 from pathlib import Path
 
 import numpy as np
+from pocketsphinx import Decoder, get_model_path
 
+from facegraph.nodes.io.media import read_audio
 from facegraph.runtime import InputError
+from facegraph.runtime.parallel import cpu_workers, process_map
 
+from .espeak import pronounce
 from .phones import PAUSES, PHONE_INDEX, label_pauses, make_track, strip_stress
 
 SR = 16000          # pocketsphinx's model rate
@@ -47,9 +53,7 @@ _LOCK = threading.Lock()
 
 def to_pcm16(y, sr):
     """Mono float samples at ``sr`` -> 16 kHz int16 bytes (polyphase resampling)."""
-    from math import gcd
-
-    from scipy.signal import resample_poly
+    from scipy.signal import resample_poly  # deferred: heavy (CONTRIBUTING.md, "Imports")
     y = np.asarray(y, dtype=np.float64).reshape(-1)
     if sr != SR:
         g = gcd(int(sr), SR)
@@ -89,7 +93,6 @@ class Aligner:
         self._loop = None
 
     def _decoders(self):
-        from pocketsphinx import Decoder, get_model_path
         if self._decoder is None:
             # cmn="batch": cepstral mean over the whole utterance, so results do not depend on
             # which utterances this decoder saw before.
@@ -102,7 +105,6 @@ class Aligner:
 
     def _add_missing_words(self, words):
         """Words not in the CMU dictionary get espeak-ng's pronunciation; returns them."""
-        from .espeak import pronounce
         dec = self._decoder
         added = []
         for w in dict.fromkeys(words):
@@ -257,7 +259,6 @@ class PhoneRecogniser:
 
     def recognise(self, y, sr, source="audio"):
         """Recognise the phones of mono samples ``y`` (any rate ``sr``); returns a PhoneTrack."""
-        from pocketsphinx import Decoder, get_model_path
         pcm, n_frames = decoder_input(y, sr, source)
         with _LOCK:
             if self._decoder is None:
@@ -348,13 +349,11 @@ def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progre
         names = grid_clips(root) if clips is None else list(clips)
         items = [(n, str(root / "video" / f"{n}.mpg"), str(root / "align" / f"{n}.align"))
                  for n in names]
-    from facegraph.runtime.parallel import cpu_workers, process_map
     workers = cpu_workers() if workers is None else max(1, int(workers))
     per_task = 10
     parts = [items[i:i + per_task] for i in range(0, len(items), per_task)]
     if workers <= 1 or len(parts) <= 1:
         return _align_items(items, confidence, min_score, progress)
-    import tempfile
     with tempfile.TemporaryDirectory(prefix="facegraph-align-") as tmp:
         tasks = [(part, confidence, min_score, str(Path(tmp) / f"part{i:03d}.json"))
                  for i, part in enumerate(parts)]
@@ -379,7 +378,6 @@ def _align_part(items, confidence, min_score, out_path):
 
 def _align_items(items, confidence, min_score, progress=None):
     """Align ``(name, video path, align path or None)`` items one after another."""
-    from facegraph.nodes.io.media import read_audio
     aligner = Aligner(confidence=confidence)
     out = {"clips": {}, "grid_words": {}, "scores": {}, "failed": [],
            "phone_set": "arpabet-nostress"}

@@ -58,7 +58,7 @@ def _library():
     """Load and initialise espeak-ng once; returns ``(lib, sample_rate)``."""
     if "lib" not in _STATE:
         try:
-            import espeakng_loader
+            import espeakng_loader  # deferred: optional (CONTRIBUTING.md, "Imports")
             lib = ctypes.CDLL(espeakng_loader.get_library_path())
             data = espeakng_loader.get_data_path()
         except (ImportError, OSError) as exc:

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from facegraph.nodes.common import split_clips
+from facegraph.nodes.io.writers import write_track
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 from facegraph.runtime.paths import resolve_input_path
 
@@ -346,7 +347,6 @@ class TrackOut(Node):
     def finish(self):
         if not self.p["path"] or not self.parts:
             return {"path": None}
-        from facegraph.nodes.io.writers import write_track
         params = np.concatenate(self.parts)
         track = {"params": params, "landmarks": self.model.landmarks(params),
                  "timestamps_us": np.concatenate(self.times),

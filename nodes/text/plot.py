@@ -22,9 +22,9 @@ def plot_trajectories(path, real, synth, *, fps=25.0, names=None, phones=None, t
     phones : dict, optional
         A PhoneTrack drawn as labelled bands along the top panel.
     """
-    import matplotlib
+    import matplotlib  # deferred: heavy (CONTRIBUTING.md, "Imports")
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # deferred: heavy (CONTRIBUTING.md, "Imports")
     real, synth = np.atleast_2d(real), np.atleast_2d(synth)
     T = min(len(real), len(synth))
     n = real.shape[1]

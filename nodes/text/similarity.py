@@ -13,6 +13,8 @@ is that distance scaled to 0..1 over pairs of different phones (1 = the closest 
 from __future__ import annotations
 
 import numpy as np
+from scipy.cluster.hierarchy import fcluster, linkage
+from scipy.spatial.distance import squareform
 
 from .phones import PHONES
 
@@ -181,8 +183,6 @@ def viseme_clusters(distance, *, n_visemes=12, phones=PHONES):
 
     Returns a list of phone lists, largest first (scipy's hierarchical clustering).
     """
-    from scipy.cluster.hierarchy import fcluster, linkage
-    from scipy.spatial.distance import squareform
     d = np.asarray(distance, float)
     present = [i for i in range(len(phones)) if np.isfinite(d[i, i])]
     if len(present) < 2:
