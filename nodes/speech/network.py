@@ -52,6 +52,69 @@ def n_weights(n_in, hidden, n_out, skip=False):
     return (n_in + 1) * hidden + (hidden + 1) * n_out + (n_in * n_out if skip else 0)
 
 
+class _MLP:
+    """The 3-layer network's maths over a flat weight vector ``theta``: ``W1 (n_in, H)``, ``b1``,
+    ``W2 (H, K)``, ``b2`` and, with ``skip``, a linear input-to-output path ``Wl (n_in, K)``.
+
+    The design matrices are float32: the two big products per evaluation run about four times
+    faster than in float64 on one core, while the optimiser (L-BFGS state, weights, loss sums)
+    stays float64; the result is still deterministic.
+    """
+
+    def __init__(self, n_in, hidden, n_out, skip, activation, alpha, n_rows):
+        self.n_in, self.H, self.K = n_in, hidden, n_out
+        self.shapes = [(n_in, hidden), (hidden,), (hidden, n_out), (n_out,)] + (
+            [(n_in, n_out)] if skip else [])
+        self.sizes = [int(np.prod(s)) for s in self.shapes]
+        self.act, self.dact = ACTIVATIONS[activation]
+        self.alpha, self.N, self.skip = alpha, n_rows, skip
+
+    def init(self, rng):
+        """Glorot-uniform weights (as scikit-learn's MLP), zero biases and skip path."""
+        def glorot(fan_in, fan_out):
+            bound = np.sqrt(6.0 / (fan_in + fan_out))
+            return rng.uniform(-bound, bound, (fan_in, fan_out))
+        return np.concatenate([glorot(self.n_in, self.H).ravel(), np.zeros(self.H),
+                               glorot(self.H, self.K).ravel(), np.zeros(self.K)]
+                              + ([np.zeros(self.n_in * self.K)] if self.skip else []))
+
+    def unpack(self, theta):
+        out, i = [], 0
+        for s, k in zip(self.shapes, self.sizes):
+            out.append(theta[i:i + k].reshape(s))
+            i += k
+        return out
+
+    def forward(self, theta, X):
+        """Hidden activations and outputs (float32) of rows ``X``."""
+        f32 = np.float32
+        W1, b1, W2, b2, *Wl = self.unpack(theta)
+        A = self.act(X @ W1.astype(f32) + b1.astype(f32))
+        out = A @ W2.astype(f32) + b2.astype(f32)
+        if Wl:
+            out += X @ Wl[0].astype(f32)
+        return A, out
+
+    def loss_grad(self, theta, X, Y):
+        """Half the mean squared error plus the L2 penalty, and its gradient (float64)."""
+        f32, alpha, N = np.float32, self.alpha, self.N
+        W1, _, W2, _, *Wl = self.unpack(theta)
+        A, out = self.forward(theta, X)
+        E = out - Y
+        penalty = np.sum(W1 * W1) + np.sum(W2 * W2) + (np.sum(Wl[0] ** 2) if Wl else 0.0)
+        loss = 0.5 * np.mean(E * E, dtype=np.float64) + 0.5 * alpha * penalty / N
+        G = E / f32(E.size)                        # d loss / d output
+        gW2 = (A.T @ G).astype(np.float64) + alpha * W2 / N
+        gb2 = G.sum(0, dtype=np.float64)
+        GA = (G @ W2.astype(f32).T) * self.dact(A)
+        gW1 = (X.T @ GA).astype(np.float64) + alpha * W1 / N
+        gb1 = GA.sum(0, dtype=np.float64)
+        grads = [gW1.ravel(), gb1, gW2.ravel(), gb2]
+        if Wl:
+            grads.append(((X.T @ G).astype(np.float64) + alpha * Wl[0] / N).ravel())
+        return loss, np.concatenate(grads)
+
+
 class VoiceNetwork:
     """Audio features with context -> AAM parameters, a one-hidden-layer network.
 
@@ -215,18 +278,7 @@ class VoiceNetwork:
         # Whole clips (whole groups of copies) for validation, chosen by the seed.
         val, train = _split_groups(len(X_clips), groups, self.validation_fraction, rng)
         n_val = len(val)
-        n_train_frames = int(sum(masks[i].sum() for i in train))
-        need = n_weights((2 * C + 1) * D, H, K, self.skip)
-        if not train or n_train_frames < need:
-            per_clip = np.mean([m.sum() for m in masks])
-            clips = int(np.ceil(need / max(per_clip, 1) / (1 - self.validation_fraction)))
-            raise InputError(
-                f"too little training data for a network with {H} hidden units and {C} frames "
-                f"of context on each side ({need} weights): {len(train)} training clips with "
-                f"{n_train_frames} usable frames (after {n_val} clips for early stopping). It "
-                f"needs at least {need} training frames (one per weight): about {clips} clips "
-                f"of {per_clip:.0f} frames. Give more clips, or fewer hidden units or less "
-                f"context.")
+        self._check_enough(train, n_val, masks, D, K)
 
         # Silence floor and standardisation from the fitting clips only.
         self.silence_ = SilenceFloor(self.silence_column).fit(
@@ -242,10 +294,7 @@ class VoiceNetwork:
         self.x_lo_, self.x_hi_ = Zt.min(0), Zt.max(0)
         self.y_lo_, self.y_hi_ = Yt.min(0), Yt.max(0)
 
-        # The design matrices are float32: the two big products per evaluation run about four
-        # times faster than in float64 on one core, while the optimiser (L-BFGS state, weights,
-        # loss sums) stays float64; the result is still deterministic.
-        def design(idx):
+        def design(idx):  # float32 rows (see _MLP)
             if not idx:
                 return None, None, None
             xs = [stack_context(self._standardise(X_clips[i]), C, C)[masks[i]] for i in idx]
@@ -257,51 +306,50 @@ class VoiceNetwork:
         Xtr, Ytr, ctr = design(train)
         Xva, Yva, cva = design(val)
         n_in = Xtr.shape[1]
-        shapes = [(n_in, H), (H,), (H, K), (K,)] + ([(n_in, K)] if self.skip else [])
-        sizes = [int(np.prod(s)) for s in shapes]
+        net = _MLP(n_in, H, K, self.skip, self.activation, float(self.alpha), len(Xtr))
+        theta0 = net.init(rng)
+        state = self._minimise(net, theta0, Xtr, Ytr, Xva, Yva)
+        theta = state["theta"]
+        parts = [a.copy() for a in net.unpack(theta)]
+        self.W1_, self.b1_, self.W2_, self.b2_ = parts[:4]
+        self.Wl_ = parts[4] if self.skip else np.zeros((n_in, K))
+        self.n_iter_ = len(self.loss_curve_)
+        self.best_iter_ = state["it"]
+        self.train_clips_, self.val_clips_ = train, val
+        self.n_features_in_, self.n_outputs_ = D, K
 
-        def unpack(theta):
-            out, i = [], 0
-            for s, k in zip(shapes, sizes):
-                out.append(theta[i:i + k].reshape(s))
-                i += k
-            return out
+        # Articulation gain from the clips the weights were not fitted to.
+        self.gain_ = np.ones(K)
+        if self.articulation == "match":
+            Xg, Yg, cg = (Xva, Yva, cva) if Xva is not None else (Xtr, Ytr, ctr)
+            Pg = net.forward(theta, Xg)[1].astype(np.float64)
+            # Per clip, as the articulation figure is measured (movement within an utterance).
+            sd_pred = np.mean([Pg[cg == j].std(0) for j in np.unique(cg)], axis=0)
+            sd_real = np.mean([Yg[cg == j].astype(np.float64).std(0) for j in np.unique(cg)], 0)
+            self.gain_ = np.clip(sd_real / np.maximum(sd_pred, 1e-9), 1.0, self.max_gain)
+        return self
 
-        def glorot(fan_in, fan_out):  # Glorot-uniform, as scikit-learn's MLP
-            bound = np.sqrt(6.0 / (fan_in + fan_out))
-            return rng.uniform(-bound, bound, (fan_in, fan_out))
+    def _check_enough(self, train, n_val, masks, D, K):
+        """:class:`InputError` unless the training clips hold at least one usable frame per
+        weight of the network."""
+        C, H = int(self.context), int(self.hidden)
+        n_train_frames = int(sum(masks[i].sum() for i in train))
+        need = n_weights((2 * C + 1) * D, H, K, self.skip)
+        if not train or n_train_frames < need:
+            per_clip = np.mean([m.sum() for m in masks])
+            clips = int(np.ceil(need / max(per_clip, 1) / (1 - self.validation_fraction)))
+            raise InputError(
+                f"too little training data for a network with {H} hidden units and {C} frames "
+                f"of context on each side ({need} weights): {len(train)} training clips with "
+                f"{n_train_frames} usable frames (after {n_val} clips for early stopping). It "
+                f"needs at least {need} training frames (one per weight): about {clips} clips "
+                f"of {per_clip:.0f} frames. Give more clips, or fewer hidden units or less "
+                f"context.")
 
-        theta0 = np.concatenate([glorot(n_in, H).ravel(), np.zeros(H),
-                                 glorot(H, K).ravel(), np.zeros(K)]
-                                + ([np.zeros(n_in * K)] if self.skip else []))
-        act, dact = ACTIVATIONS[self.activation]
-        N, alpha, f32 = len(Xtr), float(self.alpha), np.float32
-
-        def forward(theta, X):
-            W1, b1, W2, b2, *Wl = unpack(theta)
-            A = act(X @ W1.astype(f32) + b1.astype(f32))
-            out = A @ W2.astype(f32) + b2.astype(f32)
-            if Wl:
-                out += X @ Wl[0].astype(f32)
-            return A, out
-
-        def loss_grad(theta):
-            W1, _, W2, _, *Wl = unpack(theta)
-            A, out = forward(theta, Xtr)
-            E = out - Ytr
-            penalty = np.sum(W1 * W1) + np.sum(W2 * W2) + (np.sum(Wl[0] ** 2) if Wl else 0.0)
-            loss = 0.5 * np.mean(E * E, dtype=np.float64) + 0.5 * alpha * penalty / N
-            G = E / f32(E.size)                        # d loss / d output
-            gW2 = (A.T @ G).astype(np.float64) + alpha * W2 / N
-            gb2 = G.sum(0, dtype=np.float64)
-            GA = (G @ W2.astype(f32).T) * dact(A)
-            gW1 = (Xtr.T @ GA).astype(np.float64) + alpha * W1 / N
-            gb1 = GA.sum(0, dtype=np.float64)
-            grads = [gW1.ravel(), gb1, gW2.ravel(), gb2]
-            if Wl:
-                grads.append(((Xtr.T @ G).astype(np.float64) + alpha * Wl[0] / N).ravel())
-            return loss, np.concatenate(grads)
-
+    def _minimise(self, net, theta0, Xtr, Ytr, Xva, Yva):
+        """L-BFGS on the training rows, stopped early when the validation loss has not improved
+        for ``patience`` iterations; sets ``loss_curve_``, ``val_curve_``, ``train_s_``.
+        Returns ``{"theta": best weights, "it": their iteration, ...}``."""
         state = {"best": np.inf, "theta": theta0.copy(), "it": 0, "since": 0}
         self.loss_curve_, self.val_curve_ = [], []
 
@@ -312,7 +360,7 @@ class VoiceNetwork:
             if Xva is None:
                 state.update(theta=theta.copy(), it=it)
                 return
-            E = forward(theta, Xva)[1] - Yva
+            E = net.forward(theta, Xva)[1] - Yva
             v = 0.5 * float(np.mean(E * E, dtype=np.float64))
             self.val_curve_.append(v)
             if v < state["best"] - 1e-9:
@@ -328,29 +376,14 @@ class VoiceNetwork:
         # 16 ms per evaluation on 17k frames).
         with threadpoolctl.threadpool_limits(1, user_api="blas"):
             res = scipy.optimize.minimize(
-                loss_grad, theta0, jac=True, method="L-BFGS-B", callback=callback,
+                lambda theta: net.loss_grad(theta, Xtr, Ytr), theta0, jac=True,
+                method="L-BFGS-B", callback=callback,
                 options={"maxiter": int(self.max_iter), "maxcor": 20, "gtol": 1e-7,
                          "ftol": 1e-10})
         self.train_s_ = time.perf_counter() - t0
-        theta = state["theta"] if self.loss_curve_ else res.x
-        parts = [a.copy() for a in unpack(theta)]
-        self.W1_, self.b1_, self.W2_, self.b2_ = parts[:4]
-        self.Wl_ = parts[4] if self.skip else np.zeros((n_in, K))
-        self.n_iter_ = len(self.loss_curve_)
-        self.best_iter_ = state["it"]
-        self.train_clips_, self.val_clips_ = train, val
-        self.n_features_in_, self.n_outputs_ = D, K
-
-        # Articulation gain from the clips the weights were not fitted to.
-        self.gain_ = np.ones(K)
-        if self.articulation == "match":
-            Xg, Yg, cg = (Xva, Yva, cva) if Xva is not None else (Xtr, Ytr, ctr)
-            Pg = forward(theta, Xg)[1].astype(np.float64)
-            # Per clip, as the articulation figure is measured (movement within an utterance).
-            sd_pred = np.mean([Pg[cg == j].std(0) for j in np.unique(cg)], axis=0)
-            sd_real = np.mean([Yg[cg == j].astype(np.float64).std(0) for j in np.unique(cg)], 0)
-            self.gain_ = np.clip(sd_real / np.maximum(sd_pred, 1e-9), 1.0, self.max_gain)
-        return self
+        if not self.loss_curve_:
+            state["theta"] = res.x
+        return state
 
     # --- prediction ------------------------------------------------------------------------
     def _output_scale(self, sd):

@@ -75,6 +75,44 @@ def mouth_feature_map(shape_modes, n_app=0, app_sd=None, *, points=MOUTH_POINTS 
     return out
 
 
+def _instances(track, n_frames, converged, W, fps):
+    """``(phone id, start_s, end_s, context ids (2 W,))`` of every usable phone of a PhoneTrack
+    over a clip of ``n_frames``: non-empty, starting inside the clip, and (with ``converged``,
+    a bool array per frame) on converged frames only. The context is the W phones before
+    (nearest first) and the W after, silence past the ends."""
+    ids = np.array([PHONE_INDEX[p] for p in track["phone"]], dtype=int)
+    t0 = np.asarray(track["start_s"], float)
+    t1 = np.asarray(track["end_s"], float)
+    pad = np.full(W, PHONE_INDEX["SIL"])
+    padded = np.concatenate([pad, ids, pad])
+    for j in range(len(ids)):
+        if t1[j] <= t0[j] or t0[j] * fps > n_frames - 1:
+            continue
+        if converged is not None:
+            f0, f1 = int(t0[j] * fps), int(np.ceil(t1[j] * fps)) + 1
+            if not np.all(np.asarray(converged)[f0:min(f1, len(converged))]):
+                continue
+        left = padded[W + j - np.arange(1, W + 1)]
+        right = padded[W + j + np.arange(1, W + 1)]
+        yield ids[j], t0[j], t1[j], np.concatenate([left, right])
+
+
+def _overlap_add(frame, values, w, T):
+    """Weighted average per output frame of ``values`` (n_pairs, D) landing on ``frame``
+    (n_pairs,) with weights ``w``: (T, D). Frames nothing covers (gaps) take the nearest
+    covered frame's value."""
+    acc = np.zeros((T, values.shape[1]))
+    wsum = np.zeros(T)
+    np.add.at(acc, frame, values * w[:, None])
+    np.add.at(wsum, frame, w)
+    empty = wsum <= 0
+    if np.any(empty):
+        idx = np.flatnonzero(~empty)
+        near = idx[np.clip(np.searchsorted(idx, np.flatnonzero(empty)), 0, len(idx) - 1)]
+        acc[empty], wsum[empty] = acc[near], wsum[near]
+    return acc / wsum[:, None]
+
+
 class UnitIndex(ModelFolder):
     """An index of phone instances with contexts over a tracked, aligned corpus.
 
@@ -167,27 +205,13 @@ class UnitIndex(ModelFolder):
             starts.append(row)
             lens.append(len(P))
             row += len(P)
-            tr = phones[name]
-            ids = np.array([PHONE_INDEX[p] for p in tr["phone"]], dtype=int)
-            t0 = np.asarray(tr["start_s"], float)
-            t1 = np.asarray(tr["end_s"], float)
-            pad = np.full(W, PHONE_INDEX["SIL"])
-            padded = np.concatenate([pad, ids, pad])
             ok = converged.get(name) if converged is not None else None
-            for j in range(len(ids)):
-                if t1[j] <= t0[j] or t0[j] * self.fps > len(P) - 1:
-                    continue
-                if ok is not None:
-                    f0, f1 = int(t0[j] * self.fps), int(np.ceil(t1[j] * self.fps)) + 1
-                    if not np.all(np.asarray(ok)[f0:min(f1, len(ok))]):
-                        continue
-                left = padded[W + j - np.arange(1, W + 1)]
-                right = padded[W + j + np.arange(1, W + 1)]
-                ip.append(ids[j])
+            for phone, t0, t1, ctx in _instances(phones[name], len(P), ok, W, self.fps):
+                ip.append(phone)
                 ic.append(ci)
-                it0.append(t0[j])
-                it1.append(t1[j])
-                ictx.append(np.concatenate([left, right]))
+                it0.append(t0)
+                it1.append(t1)
+                ictx.append(ctx)
         if not ip:
             raise InputError("text.build_units: the alignments hold no usable phone instance")
         self.clip_names_ = clips
@@ -478,8 +502,24 @@ class UnitIndex(ModelFolder):
         if h == 0:  # hard joins: each frame from the phone it falls in
             w = ((t >= ps) & (t < pe)).astype(float)
             w[(pair_frame == n_total - 1) & (t >= pe)] = 1.0
-        # source times in each selected instance: warped inside, real-time outside
-        inst = sel[pair_phone]                                           # (n_pairs, k)
+        values = self._instance_values(sel[pair_phone], t, ps, pe)
+        body = _overlap_add(pair_frame - f0, values, w, f1 - f0)
+        T = f1 - f0
+        g = float(getattr(self, "articulation_", 1.0) if articulation is None else articulation)
+        if g != 1.0:
+            grand = self.frames_.mean(axis=0)
+            body = grand + g * (body - grand)
+        out = np.empty((T, 4 + body.shape[1]))
+        out[:, :4] = self.default_similarity_
+        out[:, 4:] = body
+        return out, report
+
+    def _instance_values(self, inst, t, ps, pe):
+        """The mean over the selected instances ``inst`` (n_pairs, k) of their parameters at
+        output times ``t`` (n_pairs,) of phones spanning ``[ps, pe]``: each instance is
+        time-warped to the phone's duration inside it and runs in real time outside it
+        (the cross-fade margins), sampled linearly between frames."""
+        fps = self.fps
         a, b = self.inst_t0_[inst], self.inst_t1_[inst]
         u = ((t - ps) / np.maximum(pe - ps, 1e-6))[:, None]
         src = np.where(u < 0, a + (t - ps)[:, None],
@@ -490,26 +530,7 @@ class UnitIndex(ModelFolder):
         i1 = np.minimum(i0 + 1, self.clip_len_[clip] - 1)
         frac = (pos - i0)[..., None]
         g0, g1 = self.clip_start_[clip] + i0, self.clip_start_[clip] + i1
-        values = ((1 - frac) * self.frames_[g0] + frac * self.frames_[g1]).mean(axis=1)
-        T = f1 - f0
-        acc = np.zeros((T, values.shape[1]))
-        wsum = np.zeros(T)
-        np.add.at(acc, pair_frame - f0, values * w[:, None])
-        np.add.at(wsum, pair_frame - f0, w)
-        empty = wsum <= 0
-        if np.any(empty):  # frames no phone covers (gaps): nearest covered frame
-            idx = np.flatnonzero(~empty)
-            near = idx[np.clip(np.searchsorted(idx, np.flatnonzero(empty)), 0, len(idx) - 1)]
-            acc[empty], wsum[empty] = acc[near], wsum[near]
-        body = acc / wsum[:, None]
-        g = float(getattr(self, "articulation_", 1.0) if articulation is None else articulation)
-        if g != 1.0:
-            grand = self.frames_.mean(axis=0)
-            body = grand + g * (body - grand)
-        out = np.empty((T, 4 + body.shape[1]))
-        out[:, :4] = self.default_similarity_
-        out[:, 4:] = body
-        return out, report
+        return ((1 - frac) * self.frames_[g0] + frac * self.frames_[g1]).mean(axis=1)
 
     # --- reporting ---------------------------------------------------------------------
     def similarity_report(self, *, n_visemes=12, top=3):
