@@ -101,10 +101,9 @@ def _functions(tree):
 
 
 def test_no_function_is_longer_than_80_lines():
-    """Counted from ``def`` to the last line, docstring included. nodes/ only for now: the
-    runtime's long functions (check_graph, batch.run, the stream worker) are being split."""
+    """Counted from ``def`` to the last line, docstring included (nodes/ and runtime/)."""
     long = []
-    for path in _modules("nodes"):
+    for path in _modules("nodes") + _modules("runtime"):
         for fn in _functions(ast.parse(path.read_text())):
             n = fn.end_lineno - fn.lineno + 1
             if n > MAX_LINES:
