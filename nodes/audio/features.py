@@ -240,7 +240,6 @@ def _warped_mel_basis(sr, n_fft, n_mels, fmin, fmax, warp):
     filter m sees ``S(f / warp)`` (linear interpolation between FFT bins, zero past Nyquist),
     i.e. every formant moved ``warp`` times higher, as from a vocal tract ``warp`` times
     shorter. One sparse matrix, so a warped MFCC costs what a plain one does."""
-    import scipy.sparse
     basis = _mel_basis(sr, n_fft, n_mels, fmin, fmax)
     if warp == 1.0:
         return basis
