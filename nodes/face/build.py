@@ -11,10 +11,16 @@ only the examined frames that passed the checks are kept (as JPEG in memory abov
 from __future__ import annotations
 
 import time
+from pathlib import Path
 
 import cv2
 import numpy as np
 
+from facegraph.nodes.aam import build_aam, Tracker
+from facegraph.nodes.detect.landmarks import get_detector, largest_face, mean_shape, REASONS
+from facegraph.nodes.geometry import apply_similarity, fit_similarity
+from facegraph.nodes.io.media import iter_video_frames, video_info
+from facegraph.nodes.retarget.measures import mouth_opening
 from facegraph.runtime import InputError
 
 from .folder import Face
@@ -82,7 +88,7 @@ def _estimate_frames(video, info):
     """Frames in the recording: declared, else from the container's duration."""
     if info["n_frames"]:
         return int(info["n_frames"])
-    import av
+    import av  # deferred: heavy (CONTRIBUTING.md, "Imports")
     try:
         with av.open(str(video)) as c:
             if c.duration:
@@ -94,8 +100,6 @@ def _estimate_frames(video, info):
 
 def _aligned(L):
     """Shapes (N, 68, 2) mapped by a similarity onto the unit mean face, flattened (N, 136)."""
-    from facegraph.nodes.geometry import apply_similarity, fit_similarity
-    from facegraph.nodes.detect.landmarks import mean_shape
     mean = mean_shape()
     return apply_similarity(fit_similarity(L, mean[None]), L).reshape(len(L), -1)
 
@@ -117,7 +121,6 @@ def choose_diverse(L, k):
 
 
 def _mouth(L):
-    from facegraph.nodes.retarget.measures import mouth_opening
     return mouth_opening(L)
 
 
@@ -130,7 +133,6 @@ def _neutral_index(L):
 
 def _placed_mean(aam, L):
     """The model's mean shape placed on detected landmarks by a similarity (a fit's start)."""
-    from facegraph.nodes.geometry import apply_similarity, fit_similarity
     return apply_similarity(fit_similarity(aam.shape_mean, L), aam.shape_mean)
 
 
@@ -180,11 +182,7 @@ def build_face(video, *, name=None, detector="dlib", start=0, stop=None, exclude
         No face in any examined frame, or fewer than 10 good detections (naming how many
         frames were examined and why they were rejected).
     """
-    from pathlib import Path
 
-    from facegraph.nodes.aam import Tracker, build_aam
-    from facegraph.nodes.detect.landmarks import REASONS, get_detector, largest_face
-    from facegraph.nodes.io.media import iter_video_frames, video_info
 
     unknown = set(options) - set(BUILD_DEFAULTS)
     if unknown:

@@ -25,8 +25,13 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from facegraph.nodes.aam import sample_model, AAM
+from facegraph.nodes.io.media import read_video
+from facegraph.nodes.io.pts import read_pts, write_pts
+from facegraph.nodes.retarget.targets import build_target, TARGETS
 from facegraph.runtime import InputError
 from facegraph.runtime.models import MANIFEST, ModelFolder, read_model, write_model
+from facegraph.runtime.paths import data_root as default_root, resolve_input_path
 
 __all__ = ["Face", "BUILTIN_FACES", "resolve_face", "load_face", "FACE_KIND", "FACE_FORMAT"]
 
@@ -72,7 +77,6 @@ class Face(ModelFolder):
 
     def save(self, folder):
         """Write the face folder atomically (checksummed by the model layer)."""
-        from facegraph.nodes.io.pts import write_pts
         if self.still is None or self.neutral is None:
             raise InputError(f"{folder}: a face folder needs a still and its landmarks")
 
@@ -93,8 +97,6 @@ class Face(ModelFolder):
     def load(cls, folder):
         """Read a face folder; :class:`InputError` naming the file for a missing or changed
         file, a newer format, or another kind of model."""
-        from facegraph.nodes.aam import AAM
-        from facegraph.nodes.io.pts import read_pts
         folder = Path(folder)
         stored = read_model(folder, FACE_KIND, FACE_FORMAT)
         name = stored.field("name", str)
@@ -134,7 +136,6 @@ def load_face(folder):
     Anything else (a dense model, a voice map, a folder that is no model) is an
     :class:`InputError` naming the manifest and what it holds.
     """
-    from facegraph.nodes.aam import AAM
     folder = Path(folder).expanduser()
     mpath = folder / MANIFEST
     if not folder.is_dir():
@@ -158,7 +159,6 @@ def load_face(folder):
 
 
 def _first_frame(video):
-    from facegraph.nodes.io.media import read_video
     return read_video(video, stop=1)[0][0]
 
 
@@ -181,16 +181,13 @@ def resolve_face(spec, *, source=None, data_root=None, base_dir=None, progress=N
     Face
         With ``still`` the person's own frame (``None`` only for a bare AAM folder).
     """
-    from facegraph.runtime.paths import data_root as default_root, resolve_input_path
     root = Path(data_root) if data_root else default_root()
     name = "grid_s1" if spec is None else str(spec)
     if name == "grid_s1":
-        from facegraph.nodes.aam import sample_model
         aam = sample_model(root)[0]
         still = _first_frame(root / _GRID_S1_STILL)
         return Face(aam, still, _still_landmarks(aam, still), name=name, source=name)
     if name in BUILTIN_FACES:
-        from facegraph.nodes.retarget.targets import TARGETS, build_target
         aam = build_target(name, source=source, augment=True, data_root=root,
                            progress=progress)
         still = _first_frame(root / TARGETS[name]["video"])

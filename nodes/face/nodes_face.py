@@ -12,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 
+from facegraph.nodes.retarget.mapping import Retargeting
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 from facegraph.runtime.paths import resolve_input_path
 
@@ -127,7 +128,6 @@ class SpeakAs(Node):
                              doc="clamp to +-clamp standard deviations of the face")}
 
     def setup(self, values):
-        from facegraph.nodes.retarget.mapping import Retargeting
         source, face = values.get("source"), values.get("face")
         if source is None or face is None:
             raise InputError(f"{self.ctx.node_id}: inputs 'source' and 'face' are needed")

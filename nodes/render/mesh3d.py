@@ -22,6 +22,7 @@ from __future__ import annotations
 import contextlib
 import os
 
+import cv2
 import numpy as np
 import scipy.ndimage
 import scipy.sparse
@@ -395,7 +396,6 @@ class TextureFill:
         """The nearest-pixel fill ``filled`` (h, w, 3) with its filled texels smoothed."""
         if self.smooth <= 0 or not self._outside.any():
             return filled
-        import cv2
         # Two box filters of width ~ sigma * sqrt(6): close to a Gaussian, several times faster
         # than cv2.GaussianBlur at this size on the shared machine.
         k = max(3, int(round(self.smooth * 6 ** 0.5)) | 1)
