@@ -30,7 +30,7 @@ from typing import NamedTuple
 
 import cv2
 import numpy as np
-from scipy import ndimage, sparse
+from scipy import sparse
 from scipy.spatial import Delaunay
 
 from facegraph.runtime import InputError
@@ -353,6 +353,7 @@ class ReferenceFrame:
                                    shape=(h * w, len(self.points)))
         self.B_masked = self.B[self.flat_index].tocsr()  # rows of the masked pixels only
         # nearest masked pixel of every rectangle pixel: fills the outside before a remap
+        import scipy.ndimage as ndimage  # deferred: heavy (CONTRIBUTING.md, "Imports")
         _, (ri, ci) = ndimage.distance_transform_edt(~self.mask, return_indices=True)
         pos = np.full(h * w, -1, dtype=np.int64)
         pos[self.flat_index] = np.arange(len(self.flat_index))
@@ -534,6 +535,7 @@ def bilinear_matrix(xy, pixels, size):
     h, w = int(size[0]), int(size[1])
     index = np.full((h, w), -1, np.int64)
     index[pixels[:, 0], pixels[:, 1]] = np.arange(len(pixels))
+    import scipy.ndimage as ndimage  # deferred: heavy (CONTRIBUTING.md, "Imports")
     _, (nr, nc) = ndimage.distance_transform_edt(index < 0, return_indices=True)
     nearest = index[nr, nc]
     x = np.clip(xy[:, 0], 0, w - 1)
