@@ -63,7 +63,7 @@ from .files import atomic_folder, sha256_file
 from .node import Node, Param, value
 from .paths import resolve_input_path
 
-__all__ = ["ModelFolder", "StoredModel", "write_model", "read_model", "read_manifest",
+__all__ = ["ModelFolder", "EstimatorFolder", "StoredModel", "write_model", "read_model", "read_manifest",
            "manifest_checksum", "LoadModel", "SaveModel", "model_codec",
            "LAYOUT_VERSION", "MANIFEST", "ARRAYS"]
 
@@ -95,6 +95,44 @@ class ModelFolder:
     @classmethod
     def load(cls, folder):  # pragma: no cover - the protocol
         raise NotImplementedError
+
+
+class EstimatorFolder(ModelFolder):
+    """:class:`ModelFolder` for a scikit-learn-style estimator: ``save``/``load`` from the class's
+    declared ``_PARAMS`` (``__init__`` parameters, kept under ``fields.params``) and ``_ARRAYS``
+    (learned array attributes), plus whatever :meth:`_fields` adds and :meth:`_set_fields` reads
+    back. The estimator provides ``_check_fitted()``."""
+
+    _PARAMS: ClassVar[tuple] = ()
+    _ARRAYS: ClassVar[tuple] = ()
+
+    def _fields(self):
+        """The kind's own JSON fields beside ``params``."""
+        return {}
+
+    def _set_fields(self, m):
+        """Set the learned attributes :meth:`_fields` saved, from a :class:`StoredModel`."""
+
+    def save(self, folder):
+        """Write the model folder (``manifest.json`` + ``arrays.npz``) atomically."""
+        self._check_fitted()
+        return write_model(folder, self.model_kind, self.format_version,
+                           arrays={k: getattr(self, k) for k in self._ARRAYS},
+                           fields={"params": {k: getattr(self, k) for k in self._PARAMS},
+                                   **self._fields()},
+                           built_by={"module": type(self).__module__})
+
+    @classmethod
+    def load(cls, folder):
+        """Read a folder written by :meth:`save` (:class:`InputError` naming the file and the
+        field or array for anything missing, malformed, changed or from another format)."""
+        m = read_model(folder, cls.model_kind, cls.format_version,
+                       min_version=cls.format_version)
+        obj = cls(**{k: m.field(f"params.{k}") for k in cls._PARAMS})
+        for k in cls._ARRAYS:
+            setattr(obj, k, m.array(k))
+        obj._set_fields(m)
+        return obj
 
 
 # --- writing -------------------------------------------------------------------------------

@@ -50,7 +50,7 @@ import copy
 import numpy as np
 
 from facegraph.runtime import InputError
-from facegraph.runtime.models import ModelFolder, read_model, write_model
+from facegraph.runtime.models import EstimatorFolder
 
 from ..aam.shape import project_shape
 from ..constraints import Interval, Options, validate_params
@@ -160,7 +160,7 @@ def _common_frame(s0_s, s0_t, tri, sname, tname):
 # --------------------------------------------------------------------------------------------
 # the estimator
 # --------------------------------------------------------------------------------------------
-class Retargeting(ModelFolder):
+class Retargeting(EstimatorFolder):
     """Map source-AAM parameters onto a target AAM (expression cloning).
 
     Parameters
@@ -530,28 +530,12 @@ class Retargeting(ModelFolder):
     _INTS = ("n_shape_source_", "n_app_source_", "n_shape_target_", "n_app_target_")
     _PARAMS = tuple(_parameter_constraints)  # the estimator parameters a folder keeps
 
-    def save(self, folder):
-        """Write the model folder (``manifest.json`` + ``arrays.npz``) atomically (runtime
-        model layer)."""
-        self._check_fitted()
-        return write_model(folder, self.model_kind, self.format_version,
-                           arrays={k: getattr(self, k) for k in self._ARRAYS},
-                           fields={"params": {k: getattr(self, k) for k in self._PARAMS},
-                                   "counts": {k: int(getattr(self, k)) for k in self._INTS},
-                                   "alignment": self.alignment_, "report": self.report_},
-                           built_by={"module": __name__})
+    def _fields(self):
+        return {"counts": {k: int(getattr(self, k)) for k in self._INTS},
+                "alignment": self.alignment_, "report": self.report_}
 
-    @classmethod
-    def load(cls, folder):
-        """Read a folder written by :meth:`save` (:class:`InputError` naming the file and the
-        field or array for anything missing, malformed, changed or from another format)."""
-        m = read_model(folder, cls.model_kind, cls.format_version,
-                       min_version=cls.format_version)
-        self = cls(**{k: m.field(f"params.{k}") for k in cls._PARAMS})
-        for k in cls._ARRAYS:
-            setattr(self, k, m.array(k))
-        for k in cls._INTS:
+    def _set_fields(self, m):
+        for k in self._INTS:
             setattr(self, k, m.field(f"counts.{k}", int))
         self.alignment_ = m.field("alignment")
         self.report_ = m.field("report")
-        return self

@@ -20,7 +20,7 @@ import numpy as np
 
 from facegraph.nodes.geometry import similarity_matrix
 from facegraph.runtime import InputError
-from facegraph.runtime.models import ModelFolder, read_model, write_model
+from facegraph.runtime.models import EstimatorFolder
 
 __all__ = ["MotionIndex", "apply_motion", "prosody", "eye_opening", "detect_blinks",
            "head_centre", "region_weights", "UPPER_POINTS"]
@@ -161,7 +161,7 @@ def compose_pose(sim, rel, gain=1.0):
     return _sim_params(S @ R)
 
 
-class MotionIndex(ModelFolder):
+class MotionIndex(EstimatorFolder):
     """Whole-face trajectories and prosody of a corpus, for speech-driven head motion and blinks.
 
     Parameters
@@ -343,29 +343,13 @@ class MotionIndex(ModelFolder):
                "pose_sd_")
     _PARAMS = ("fps", "segment_s", "overlap_s", "top", "join_weight", "weights")
 
-    def save(self, folder):
-        """Write the model folder (``manifest.json`` + ``arrays.npz``) atomically (runtime
-        model layer)."""
-        self._check_fitted()
-        return write_model(folder, self.model_kind, self.format_version,
-                           arrays={k: getattr(self, k) for k in self._ARRAYS},
-                           fields={"params": {k: getattr(self, k) for k in self._PARAMS},
-                                   "clip_names": self.clip_names_, "n_shape": self.n_shape_,
-                                   "blinks_per_min": self.blinks_per_min_},
-                           built_by={"module": __name__})
+    def _fields(self):
+        return {"clip_names": self.clip_names_, "n_shape": self.n_shape_,
+                "blinks_per_min": self.blinks_per_min_}
 
-    @classmethod
-    def load(cls, folder):
-        """Read a folder written by :meth:`save` (:class:`InputError` naming the file and the
-        field or array for anything missing, malformed, changed or from another format)."""
-        m = read_model(folder, cls.model_kind, cls.format_version,
-                       min_version=cls.format_version)
-        obj = cls(**{k: m.field(f"params.{k}") for k in cls._PARAMS})
-        for k in cls._ARRAYS:
-            setattr(obj, k, m.array(k))
-        obj.clip_names_, obj.n_shape_ = m.field("clip_names", list), m.field("n_shape", int)
-        obj.blinks_per_min_ = m.field("blinks_per_min", float)
-        return obj
+    def _set_fields(self, m):
+        self.clip_names_, self.n_shape_ = m.field("clip_names", list), m.field("n_shape", int)
+        self.blinks_per_min_ = m.field("blinks_per_min", float)
 
 
 def apply_motion(params, motion, projectors, *, gain=1.0, n_shape):

@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from facegraph.runtime import InputError
-from facegraph.runtime.models import ModelFolder, read_model, write_model
+from facegraph.runtime.models import EstimatorFolder
 
 from . import similarity as sim
 from .phones import PHONE_INDEX, PHONES, check_track
@@ -113,7 +113,7 @@ def _overlap_add(frame, values, w, T):
     return acc / wsum[:, None]
 
 
-class UnitIndex(ModelFolder):
+class UnitIndex(EstimatorFolder):
     """An index of phone instances with contexts over a tracked, aligned corpus.
 
     Parameters
@@ -562,32 +562,16 @@ class UnitIndex(ModelFolder):
     _PARAMS = ("max_context", "n_shape_features", "n_app_features", "app_weight", "fps",
                "centre_clips", "random_state")
 
-    def save(self, folder):
-        """Write the model folder (``manifest.json`` + ``arrays.npz``) atomically (runtime
-        model layer)."""
-        self._check_fitted()
-        return write_model(folder, self.model_kind, self.format_version,
-                           arrays={k: getattr(self, k) for k in self._ARRAYS},
-                           fields={"params": {k: getattr(self, k) for k in self._PARAMS},
-                                   "clip_names": self.clip_names_, "n_shape": self.n_shape_,
-                                   "n_app": self.n_app_, "phone_set": list(PHONES)},
-                           built_by={"module": __name__})
+    def _fields(self):
+        return {"clip_names": self.clip_names_, "n_shape": self.n_shape_,
+                "n_app": self.n_app_, "phone_set": list(PHONES)}
 
-    @classmethod
-    def load(cls, folder):
-        """Read a folder written by :meth:`save` (:class:`InputError` naming the file and the
-        field or array for anything missing, malformed, changed or from another format)."""
-        m = read_model(folder, cls.model_kind, cls.format_version,
-                       min_version=cls.format_version)
+    def _set_fields(self, m):
         if m.field("phone_set", list) != list(PHONES):
             raise InputError(f"{m.folder / 'manifest.json'}: field 'fields.phone_set': the unit "
                              "index uses a different phone set")
-        obj = cls(**{k: m.field(f"params.{k}") for k in cls._PARAMS})
-        for k in cls._ARRAYS:
-            setattr(obj, k, m.array(k))
-        obj.clip_names_ = m.field("clip_names", list)
-        obj.n_shape_, obj.n_app_ = m.field("n_shape", int), m.field("n_app", int)
-        return obj
+        self.clip_names_ = m.field("clip_names", list)
+        self.n_shape_, self.n_app_ = m.field("n_shape", int), m.field("n_app", int)
 
 
 def build_units(aam, tracks, alignment, clips=None, *, max_context=2, n_app_features=3,
