@@ -224,6 +224,30 @@ def test_train_node_and_load_node(voice, tmp_path):
     np.testing.assert_array_equal(loaded.W1_, net.W1_)
 
 
+def test_cancel_stops_training_within_an_iteration(voice, tmp_path):
+    """Ctrl-C's flag (ctx.cancelled) reaches the L-BFGS loop: training stops at the iteration
+    it is set in, raises Cancelled and writes no model folder (issue 12)."""
+    from facegraph.runtime import RunContext
+    from facegraph.runtime.cancel import Cancellation
+    from facegraph.runtime.errors import Cancelled
+    cancellation, seen = Cancellation(), []
+
+    def emit(event, **fields):
+        if event == "progress" and fields.get("what") == "training":
+            seen.append(fields["done"])
+            if fields["done"] == 3:
+                cancellation.cancel.set()  # as the scheduler's SIGINT handler does
+    ctx = RunContext(node_id="train", emit=emit, cancellation=cancellation,
+                     cache_root=str(tmp_path / "cache"))
+    with pytest.raises(Cancelled):
+        run_node(TrainNetwork, {"hidden": 4, "context": 1, "max_iter": 400,
+                                "out": str(tmp_path / "m")},
+                 {"corpus": voice["corpus"], "tracks": voice["tracks"], "model": voice["aam"]},
+                 ctx=ctx)
+    assert seen == [1, 2, 3]  # not one iteration more
+    assert not (tmp_path / "m").exists()
+
+
 def test_too_little_training_data_is_a_clear_error(voice):
     with pytest.raises(InputError, match=r"needs at least \d+ training frames.*about \d+ clips"):
         train_voice_network(voice["feats"], voice["tracks"], voice["train"][:3],

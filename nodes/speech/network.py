@@ -248,7 +248,7 @@ class VoiceNetwork:
             bad("validation_fraction", "in [0, 1)")
 
     # --- training --------------------------------------------------------------------------
-    def fit(self, X_clips, Y_clips, masks=None, groups=None):
+    def fit(self, X_clips, Y_clips, masks=None, groups=None, progress=None):
         """Train on whole clips.
 
         Parameters
@@ -264,6 +264,9 @@ class VoiceNetwork:
             The recording each clip comes from (augmented copies of a clip share its group):
             clips held back for early stopping are whole groups, so no copy of a validation
             clip is fitted. Default: every clip its own group.
+        progress : callable or None
+            ``progress(iteration, max_iter)`` after every L-BFGS iteration (a node passes
+            ``ctx.progress``, which raises Cancelled after Ctrl-C: training stops at once).
 
         Returns
         -------
@@ -308,7 +311,7 @@ class VoiceNetwork:
         n_in = Xtr.shape[1]
         net = _MLP(n_in, H, K, self.skip, self.activation, float(self.alpha), len(Xtr))
         theta0 = net.init(rng)
-        state = self._minimise(net, theta0, Xtr, Ytr, Xva, Yva)
+        state = self._minimise(net, theta0, Xtr, Ytr, Xva, Yva, progress)
         theta = state["theta"]
         parts = [a.copy() for a in net.unpack(theta)]
         self.W1_, self.b1_, self.W2_, self.b2_ = parts[:4]
@@ -346,7 +349,7 @@ class VoiceNetwork:
                 f"of {per_clip:.0f} frames. Give more clips, or fewer hidden units or less "
                 f"context.")
 
-    def _minimise(self, net, theta0, Xtr, Ytr, Xva, Yva):
+    def _minimise(self, net, theta0, Xtr, Ytr, Xva, Yva, progress=None):
         """L-BFGS on the training rows, stopped early when the validation loss has not improved
         for ``patience`` iterations; sets ``loss_curve_``, ``val_curve_``, ``train_s_``.
         Returns ``{"theta": best weights, "it": their iteration, ...}``."""
@@ -357,6 +360,8 @@ class VoiceNetwork:
             theta = intermediate_result.x
             self.loss_curve_.append(float(intermediate_result.fun))
             it = len(self.loss_curve_)
+            if progress is not None:  # scipy passes any exception but StopIteration on
+                progress(it, int(self.max_iter))
             if Xva is None:
                 state.update(theta=theta.copy(), it=it)
                 return
@@ -551,7 +556,7 @@ def _check_clips(X_clips, Y_clips, masks):
 
 def train_voice_network(features, tracks, clips, *, feature="mfcc", feature_options=None,
                         aam=None, sr=16000, fps=25.0, window_s=0.040, augmented=None,
-                        **params):
+                        progress=None, **params):
     """Fit a :class:`VoiceNetwork` on the given clips of a tracked corpus.
 
     Parameters
@@ -574,6 +579,8 @@ def train_voice_network(features, tracks, clips, *, feature="mfcc", feature_opti
         vocal-tract-length warps of :func:`augment_warps`), each trained on with the clip's own
         visual targets; a clip and its copies are held back for early stopping together.
         Recorded in ``meta["augmented"]``.
+    progress : callable or None
+        Passed to :meth:`VoiceNetwork.fit` (per L-BFGS iteration; may raise to stop).
     **params
         :class:`VoiceNetwork` parameters (``hidden``, ``context``, ``alpha``, ...).
 
@@ -606,7 +613,7 @@ def train_voice_network(features, tracks, clips, *, feature="mfcc", feature_opti
         params.setdefault("n_shape", int(aam.n_shape))
     # MFCC 0 and log energy are the frame's energy: floor inputs to the corpus's silence.
     params.setdefault("silence_column", 0 if feature in ("mfcc", "energy") else None)
-    net = VoiceNetwork(**params).fit(X, Y, M, groups=G)
+    net = VoiceNetwork(**params).fit(X, Y, M, groups=G, progress=progress)
     sims = np.concatenate([np.asarray(tracks[c]["params"], float)[:, :N_SIMILARITY]
                            for c in clips])
     meta = {"feature": feature, "feature_options": dict(feature_options or {}), "sr": sr,

@@ -105,7 +105,8 @@ class TrainNetwork(Node):
                 hidden=p["hidden"], context=p["context"], activation=p["activation"],
                 alpha=p["alpha"], max_iter=p["max_iter"],
                 validation_fraction=p["validation_fraction"], patience=p["patience"],
-                articulation=p["articulation"], random_state=p["seed"])
+                articulation=p["articulation"], random_state=p["seed"],
+                progress=lambda d, t: self.ctx.progress(d, t, "training"))
         except InputError as exc:
             raise InputError(f"{self.ctx.node_id}: {exc}") from None
         if p["out"]:
