@@ -12,7 +12,7 @@ import networkx as nx
 ROOT = Path(__file__).resolve().parents[1]
 MAX_LINES = 80
 # Functions known to be longer, to split next (the check covers everything else).
-LONG_FOR_NOW = {"nodes/face/build.py:build_face"}
+LONG_FOR_NOW = set()
 
 
 def _modules(folder):

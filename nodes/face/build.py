@@ -182,151 +182,201 @@ def build_face(video, *, name=None, detector="dlib", start=0, stop=None, exclude
         No face in any examined frame, or fewer than 10 good detections (naming how many
         frames were examined and why they were rejected).
     """
-
-
-    unknown = set(options) - set(BUILD_DEFAULTS)
-    if unknown:
-        raise InputError(f"build_face: unknown option(s) {sorted(unknown)}; known: "
-                         f"{sorted(BUILD_DEFAULTS)}")
-    opt = {**BUILD_DEFAULTS, **options}
+    opt = _options(options)
     video = Path(video)
     report_progress = progress or (lambda *a: None)
     t_start = time.perf_counter()
     info = video_info(video)
-    fps = info["fps"]
     n_est = _estimate_frames(video, info)
     start = int(start)
-    exclude = frozenset(int(i) for i in exclude)
     if n_est:
         n_est = max(0, min(n_est, stop or n_est) - start)
     det = get_detector(detector)
-    want = int(np.clip(n_est / fps * opt["per_second"] if n_est else opt["min_examined"],
+    want = int(np.clip(n_est / info["fps"] * opt["per_second"] if n_est else opt["min_examined"],
                        opt["min_examined"], opt["max_examined"]))
-    step = max(1, n_est // want) if n_est else 1
 
-    # 1. detect on a spread of frames
-    store = _FrameStore()
-    examined, good_idx, good_L, good_score = 0, [], [], []
-    rejected = {r: 0 for r in REASONS}
-    rejected_examples = []
-    several = 0
-    n_frames = 0
-    size = None
-    for i, (_, frame) in enumerate(iter_video_frames(video, start, stop), start):
-        n_frames = i + 1 - start
-        size = frame.shape[:2]
-        if (i - start) % step or i in exclude:
-            continue
-        examined += 1
-        faces = det.detect(frame)
-        several += len(faces) > 1
-        L, score, _, why = largest_face(faces, size, min_score=opt["min_score"],
-                                        max_shape_error=opt["max_shape_error"])
-        if why is None:
-            good_idx.append(i)
-            good_L.append(L)
-            good_score.append(score)
-            store.put(i, frame)
-        else:
-            rejected[why] += 1
-            if len(rejected_examples) < 8:
-                rejected_examples.append((i, why, cv2.resize(frame, (96 * frame.shape[1]
-                                          // frame.shape[0], 96), interpolation=cv2.INTER_AREA)))
-        if examined % 10 == 0:
-            report_progress(n_frames, n_est or None, "detecting landmarks")
-    t_detect = time.perf_counter() - t_start
-    why = ", ".join(f"{v} {k}" for k, v in rejected.items() if v)
-    if not good_idx:
-        raise InputError(f"{video}: no face found: {examined} frames examined of {n_frames}"
-                         + (f" ({why})" if why else ""))
-    if len(good_idx) < MIN_GOOD:
-        raise InputError(f"{video}: a face was found in too few frames to build a model: "
-                         f"{len(good_idx)} good detections in the {examined} frames examined "
-                         f"(rejected: {why}); at least {MIN_GOOD} are needed")
-    good_idx = np.array(good_idx)
-    good_L = np.stack(good_L)
+    step = max(1, n_est // want) if n_est else 1
+    d = _detect(_numbered(video, start, stop), det, opt, start, step,
+                frozenset(int(i) for i in exclude), n_est, report_progress)
+    d.check(video)
+    d.seconds["detect"] = time.perf_counter() - t_start
 
     # 2. diverse frames for the model; a spread of the rest held out to measure agreement
+    chosen, held = _model_and_heldout(d.L, opt)
+    t0 = time.perf_counter()
+    aam_options = dict(aam_options or {})
+    aam = build_aam(d.L[chosen], _Frames(d.store, d.idx[chosen]), **aam_options)
+    d.seconds["build"] = time.perf_counter() - t0
+    report_progress(1, 1, "model built")
+
+    t0 = time.perf_counter()
+    tracked = _track(_numbered(video, start, stop), start, aam, d, chosen, held, opt,
+                     report_progress)
+    d.seconds["track"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    aam, rebuild = _rebuild(aam, d, chosen, held, tracked, opt, aam_options)
+    d.seconds["rebuild"] = time.perf_counter() - t0
+
+    # 5. the neutral still
+    k = _neutral_index(d.L)
+    d.seconds["total"] = time.perf_counter() - t_start
+    report = _report(video, name, info["fps"], start, det, detector, d, chosen, held, tracked,
+                     rebuild, aam, k)
+    contact = contact_sheet(d.store, d.idx[chosen], d.L[chosen], d.rejected_examples)
+    return Face(aam, d.store[int(d.idx[k])], d.L[k], name=report["name"], report=report,
+                contact=contact, source=str(video))
+
+
+def _options(options):
+    """:data:`BUILD_DEFAULTS` updated by ``options`` (an unknown one is an InputError)."""
+    unknown = set(options) - set(BUILD_DEFAULTS)
+    if unknown:
+        raise InputError(f"build_face: unknown option(s) {sorted(unknown)}; known: "
+                         f"{sorted(BUILD_DEFAULTS)}")
+    return {**BUILD_DEFAULTS, **options}
+
+
+def _numbered(video, start, stop):
+    """(frame number, frame) of ``video[start:stop]`` (decoded afresh on each call)."""
+    for i, (_, frame) in enumerate(iter_video_frames(video, start, stop), start):
+        yield i, frame
+
+
+class _Detections:
+    """What step 1 found: the good detections (frame numbers ``idx``, landmarks ``L``, kept
+    frames in ``store``) and the counts the report and the errors give."""
+
+    def __init__(self):
+        self.store = _FrameStore()
+        self.idx, self.L, self.score = [], [], []
+        self.rejected = {r: 0 for r in REASONS}
+        self.rejected_examples = []
+        self.examined = self.several = self.n_frames = 0
+        self.size = None
+        self.seconds = {}
+
+    def check(self, video):
+        """Raise when too few frames passed; else turn the lists into arrays."""
+        why = ", ".join(f"{v} {k}" for k, v in self.rejected.items() if v)
+        if not self.idx:
+            raise InputError(f"{video}: no face found: {self.examined} frames examined of "
+                             f"{self.n_frames}" + (f" ({why})" if why else ""))
+        if len(self.idx) < MIN_GOOD:
+            raise InputError(f"{video}: a face was found in too few frames to build a model: "
+                             f"{len(self.idx)} good detections in the {self.examined} frames "
+                             f"examined (rejected: {why}); at least {MIN_GOOD} are needed")
+        self.idx, self.L = np.array(self.idx), np.stack(self.L)
+
+
+def _detect(frames, det, opt, start, step, exclude, n_est, report_progress):
+    """1. Detect on every ``step``-th frame (not in ``exclude``), keeping the good ones."""
+    d = _Detections()
+    for i, frame in frames:
+        d.n_frames = i + 1 - start
+        d.size = frame.shape[:2]
+        if (i - start) % step or i in exclude:
+            continue
+        d.examined += 1
+        faces = det.detect(frame)
+        d.several += len(faces) > 1
+        L, score, _, why = largest_face(faces, d.size, min_score=opt["min_score"],
+                                        max_shape_error=opt["max_shape_error"])
+        if why is None:
+            d.idx.append(i)
+            d.L.append(L)
+            d.score.append(score)
+            d.store.put(i, frame)
+        else:
+            d.rejected[why] += 1
+            if len(d.rejected_examples) < 8:
+                d.rejected_examples.append((i, why, cv2.resize(frame, (96 * frame.shape[1]
+                                            // frame.shape[0], 96), interpolation=cv2.INTER_AREA)))
+        if d.examined % 10 == 0:
+            report_progress(d.n_frames, n_est or None, "detecting landmarks")
+    return d
+
+
+def _model_and_heldout(good_L, opt):
+    """Indices (into the good detections) of the frames the model is built from and of a
+    spread of the rest, held out to measure agreement and the rebuild."""
     chosen = choose_diverse(good_L, int(opt["max_model"]))
-    rest = np.setdiff1d(np.arange(len(good_idx)), chosen)
-    if len(rest) < 3 and len(good_idx) >= 2 * MIN_GOOD:  # keep a few held out when we can
+    rest = np.setdiff1d(np.arange(len(good_L)), chosen)
+    if len(rest) < 3 and len(good_L) >= 2 * MIN_GOOD:  # keep a few held out when we can
         rest = chosen[1::4]
         chosen = np.setdiff1d(chosen, rest)
     held = rest[np.unique(np.linspace(0, len(rest) - 1, min(len(rest), opt["max_heldout"]))
                           .round().astype(int))] if len(rest) else rest
-    t0 = time.perf_counter()
-    aam_options = dict(aam_options or {})
-    aam = build_aam(good_L[chosen], _Frames(store, good_idx[chosen]), **aam_options)
-    t_build = time.perf_counter() - t0
-    report_progress(1, 1, "model built")
+    return chosen, held
 
-    # 3. track the whole recording (restarting from the model's own labels when lost)
-    t0 = time.perf_counter()
-    labels_at = {int(good_idx[j]): good_L[j] for j in chosen}
-    held_at = {int(good_idx[j]): j for j in held}
+
+def _track(frames, start, aam, d, chosen, held, opt, report_progress):
+    """3. Track the whole recording (restarting from the model's own labels when lost);
+    keep a spread of converged frames for the rebuild (in ``d.store`` under ``("t", i)``)."""
+    labels_at = {int(d.idx[j]): d.L[j] for j in chosen}
+    held_at = {int(d.idx[j]): j for j in held}
     tracker = Tracker(aam.fitter)
-    tracked_held = {}
-    converged = 0
-    conv_keep = max(1, n_frames // max(1, int(opt["max_rebuild"])))  # a spread of them
-    extra_idx, extra_L = [], []
-    for i, (_, frame) in enumerate(iter_video_frames(video, start, stop), start):
+    out = {"held": {}, "converged": 0, "extra_idx": [], "extra_L": []}
+    conv_keep = max(1, d.n_frames // max(1, int(opt["max_rebuild"])))  # a spread of them
+    for i, frame in frames:
         init = labels_at.get(i) if tracker.previous is None else None  # else warm / detection
         res = tracker.step(frame, init)
-        converged += res["converged"]
+        out["converged"] += res["converged"]
         if i in held_at:
-            tracked_held[held_at[i]] = res["landmarks"]
+            out["held"][held_at[i]] = res["landmarks"]
         if (opt["rebuild"] and res["converged"] and i not in labels_at and i not in held_at
                 and i % conv_keep == 0):
-            extra_idx.append(i)
-            extra_L.append(res["landmarks"])
-            store.put(("t", i), frame)
+            out["extra_idx"].append(i)
+            out["extra_L"].append(res["landmarks"])
+            d.store.put(("t", i), frame)
         if i % 250 == 0:
-            report_progress(i + 1 - start, n_frames, "tracking")
-    t_track = time.perf_counter() - t0
-    agree = np.array([iod_error(tracked_held[j], good_L[j]) for j in held]) if len(held) else []
+            report_progress(i + 1 - start, d.n_frames, "tracking")
+    out["agree"] = (np.array([iod_error(out["held"][j], d.L[j]) for j in held])
+                    if len(held) else [])
+    return out
 
-    # 4. rebuild from labels + converged tracked frames, kept only when held-out fits improve
-    t0 = time.perf_counter()
-    rebuild = {"tried": False}
-    if opt["rebuild"] and extra_idx and len(held):
-        pick = np.unique(np.linspace(0, len(extra_idx) - 1,
-                                     min(len(extra_idx), int(opt["max_rebuild"]))).round()
-                         .astype(int))
-        keys = [int(good_idx[j]) for j in chosen] + [("t", extra_idx[k]) for k in pick]
-        L2 = np.concatenate([good_L[chosen], np.stack([extra_L[k] for k in pick])])
-        aam2 = build_aam(L2, _Frames(store, keys), **aam_options)
-        hf = _Frames(store, good_idx[held])
-        e1 = heldout_error(aam, hf, good_L[held])
-        e2 = heldout_error(aam2, hf, good_L[held])
-        keep = bool(e2 < (1.0 - opt["rebuild_gain"]) * e1)
-        rebuild = {"tried": True, "tracked_frames_added": int(len(pick)),
-                   "heldout_fit_error_iod": {"first": e1, "rebuilt": e2}, "kept": keep}
-        if keep:
-            aam = aam2
-    t_rebuild = time.perf_counter() - t0
 
-    # 5. the neutral still
-    k = _neutral_index(good_L)
-    still, neutral = store[int(good_idx[k])], good_L[k]
-    total = time.perf_counter() - t_start
+def _rebuild(aam, d, chosen, held, tracked, opt, aam_options):
+    """4. Rebuild from the labels + converged tracked frames; keep the rebuilt model only when
+    it fits the held-out frames better by ``rebuild_gain``. Returns (model, report entry)."""
+    extra_idx, extra_L = tracked["extra_idx"], tracked["extra_L"]
+    if not (opt["rebuild"] and extra_idx and len(held)):
+        return aam, {"tried": False}
+    pick = np.unique(np.linspace(0, len(extra_idx) - 1,
+                                 min(len(extra_idx), int(opt["max_rebuild"]))).round()
+                     .astype(int))
+    keys = [int(d.idx[j]) for j in chosen] + [("t", extra_idx[k]) for k in pick]
+    L2 = np.concatenate([d.L[chosen], np.stack([extra_L[k] for k in pick])])
+    aam2 = build_aam(L2, _Frames(d.store, keys), **aam_options)
+    hf = _Frames(d.store, d.idx[held])
+    e1 = heldout_error(aam, hf, d.L[held])
+    e2 = heldout_error(aam2, hf, d.L[held])
+    keep = bool(e2 < (1.0 - opt["rebuild_gain"]) * e1)
+    return (aam2 if keep else aam), {
+        "tried": True, "tracked_frames_added": int(len(pick)),
+        "heldout_fit_error_iod": {"first": e1, "rebuilt": e2}, "kept": keep}
+
+
+def _report(video, name, fps, start, det, detector, d, chosen, held, tracked, rebuild, aam, k):
+    """The build report (see README), ``k`` the neutral still's detection."""
+    n_frames, agree, total = d.n_frames, tracked["agree"], d.seconds["total"]
     duration = n_frames / fps
     p_var = np.asarray(aam.manifest.get("shape_variance", []), float)
-    report = {
+    return {
         "name": name or video.stem, "video": str(video), "fps": fps, "frames": int(n_frames),
         "range": [start, start + int(n_frames)],
-        "duration_s": duration, "frame_size": [int(size[0]), int(size[1])],
+        "duration_s": duration, "frame_size": [int(d.size[0]), int(d.size[1])],
         "detector": getattr(det, "name", str(detector)),
-        "examined": int(examined), "good_detections": int(len(good_idx)),
-        "rejected": {k: v for k, v in rejected.items() if v},
-        "several_faces_frames": int(several),
+        "examined": int(d.examined), "good_detections": int(len(d.idx)),
+        "rejected": {r: v for r, v in d.rejected.items() if v},
+        "several_faces_frames": int(d.several),
         "several_faces_note": ("several faces in some frames: the largest was used"
-                               if several else ""),
-        "frames_used": [int(i) for i in good_idx[chosen]],
-        "heldout_frames": [int(i) for i in good_idx[held]],
+                               if d.several else ""),
+        "frames_used": [int(i) for i in d.idx[chosen]],
+        "heldout_frames": [int(i) for i in d.idx[held]],
         "label_vs_track_iod": ({"mean": float(np.mean(agree)), "median": float(np.median(agree)),
                                 "max": float(np.max(agree)), "n": int(len(agree))}
                                if len(agree) else None),
-        "converged_fraction": float(converged / max(n_frames, 1)),
+        "converged_fraction": float(tracked["converged"] / max(n_frames, 1)),
         "rebuild": rebuild,
         "model": {"n_shape": int(aam.n_shape), "n_app": int(aam.n_app),
                   "shape_variance": p_var.tolist(),
@@ -334,14 +384,10 @@ def build_face(video, *, name=None, detector="dlib", start=0, stop=None, exclude
                   "variance_target": {"shape": aam.manifest["build_params"]["shape_variance"],
                                       "app": aam.manifest["build_params"]["app_variance"]},
                   "n_training_frames": int(aam.manifest["n_training_frames"])},
-        "still_frame": int(good_idx[k]),
-        "seconds": {"detect": t_detect, "build": t_build, "track": t_track,
-                    "rebuild": t_rebuild, "total": total},
+        "still_frame": int(d.idx[k]),
+        "seconds": dict(d.seconds),
         "realtime_factor": duration / total if total > 0 else None,
     }
-    contact = contact_sheet(store, good_idx[chosen], good_L[chosen], rejected_examples)
-    return Face(aam, still, neutral, name=report["name"], report=report, contact=contact,
-                source=str(video))
 
 
 def contact_sheet(store, indices, landmarks, rejected=(), *, height=96, columns=10):
