@@ -12,8 +12,9 @@ a graph is checked against exactly what the estimator accepts, before anything r
     class RetargetBuild(Node):
         params = node_params(Retargeting, clamp="clamp to +-clamp standard deviations", ...)
 
-A constraint is an :class:`Interval`, :class:`Options`, a Python type (``bool``, ``str``, ...)
-or ``None`` (the value ``None`` is allowed).
+A constraint is an :class:`Interval`, :class:`Options`, :class:`Items` (a fixed-length list,
+for Python callers only: no node parameter has that form), a Python type (``bool``, ``str``,
+...) or ``None`` (the value ``None`` is allowed).
 """
 
 from __future__ import annotations
@@ -25,7 +26,8 @@ from numbers import Integral, Real
 
 from facegraph.runtime import InputError, Param
 
-__all__ = ["Interval", "Options", "validate_params", "node_params"]
+__all__ = ["Interval", "Options", "Items", "validate_params", "node_param",
+           "node_params"]
 
 _CLOSED = ("both", "left", "right", "neither")
 
@@ -75,6 +77,21 @@ class Options:
         return f"one of {self.values}"
 
 
+class Items:
+    """A list or tuple of ``n`` values, each accepted by ``constraint`` (e.g. a
+    ``(before, after)`` pair, three weights)."""
+
+    def __init__(self, constraint, n):
+        self.constraint, self.n = constraint, n
+
+    def accepts(self, value):
+        return (isinstance(value, (list, tuple)) and len(value) == self.n
+                and all(_accepts(self.constraint, v) for v in value))
+
+    def __str__(self):
+        return f"a list of {self.n} values {_describe([self.constraint])}"
+
+
 def _accepts(constraint, value):
     if constraint is None:
         return value is None
@@ -108,33 +125,40 @@ def validate_params(estimator):
 _PARAM_TYPES = (bool, int, float, str, list, dict)
 
 
+def node_param(estimator_cls, key, doc, default=...):
+    """One :class:`facegraph.runtime.Param` from ``estimator_cls._parameter_constraints[key]``
+    (``default``: the ``__init__`` default unless given).
+
+    The node's parameter takes the one constraint (besides None) a Param can express; an
+    :class:`Items` form next to it is for Python callers only.
+    """
+    if default is ...:
+        default = inspect.signature(estimator_cls.__init__).parameters[key].default
+    constraints = estimator_cls._parameter_constraints[key]
+    real = [c for c in constraints if c is not None and not isinstance(c, Items)]
+    if len(real) != 1:
+        raise ValueError(f"{estimator_cls.__name__}.{key}: a node parameter needs exactly one "
+                         f"constraint besides None, got {constraints}")
+    c, nullable = real[0], None in constraints
+    if isinstance(c, Interval):
+        rng = None if c.lo is None and c.hi is None else (c.lo, c.hi)
+        return Param(c.type, default, range=rng, closed=c.closed, doc=doc, nullable=nullable)
+    if isinstance(c, Options):
+        kind = type(c.values[0])
+        return Param(kind if kind in _PARAM_TYPES else "any", default, choices=c.values,
+                     doc=doc, nullable=nullable)
+    if c in _PARAM_TYPES:
+        return Param(c, default, doc=doc, nullable=nullable)
+    raise ValueError(f"{estimator_cls.__name__}.{key}: no node parameter for {c!r}")
+
+
 def node_params(estimator_cls, **docs):
     """:class:`facegraph.runtime.Param` declarations derived from an estimator's constraint table
     and ``__init__`` defaults, one per keyword of ``docs`` (parameter name -> one-line doc).
 
     A doc may be a ``(doc, default)`` pair to give the node another default (e.g. ``None``:
-    "keep the fitted value") than the estimator's.
+    "keep the fitted value") than the estimator's. A node parameter named otherwise than the
+    estimator's (``seed`` for ``random_state``) is declared with :func:`node_param`.
     """
-    defaults = {k: p.default for k, p in inspect.signature(estimator_cls.__init__).parameters.items()}
-    out = {}
-    for key, doc in docs.items():
-        doc, default = doc if isinstance(doc, tuple) else (doc, defaults[key])
-        constraints = estimator_cls._parameter_constraints[key]
-        real = [c for c in constraints if c is not None]
-        if len(real) != 1:
-            raise ValueError(f"{estimator_cls.__name__}.{key}: a node parameter needs exactly one "
-                             f"constraint besides None, got {constraints}")
-        c, nullable = real[0], None in constraints
-        if isinstance(c, Interval):
-            rng = None if c.lo is None and c.hi is None else (c.lo, c.hi)
-            out[key] = Param(c.type, default, range=rng, closed=c.closed, doc=doc,
-                             nullable=nullable)
-        elif isinstance(c, Options):
-            kind = type(c.values[0])
-            out[key] = Param(kind if kind in _PARAM_TYPES else "any", default, choices=c.values,
-                             doc=doc, nullable=nullable)
-        elif c in _PARAM_TYPES:
-            out[key] = Param(c, default, doc=doc, nullable=nullable)
-        else:
-            raise ValueError(f"{estimator_cls.__name__}.{key}: no node parameter for {c!r}")
-    return out
+    return {key: node_param(estimator_cls, key, *(doc if isinstance(doc, tuple) else (doc,)))
+            for key, doc in docs.items()}

@@ -23,6 +23,8 @@ import numpy as np
 
 from facegraph.runtime import InputError
 
+from ..constraints import Interval, validate_params
+
 
 def _inv_sqrt(C):
     w, V = np.linalg.eigh(C)
@@ -69,18 +71,21 @@ class CCA:
     correlations_ : (k,)  canonical correlations, decreasing, in [0, 1]
     """
 
+    _parameter_constraints = {"n_components": [Interval(int, 1, None), None],
+                              "reg": [Interval(float, 0, 10)],  # x the mean variance
+                              "scale": [bool]}
+
     def __init__(self, n_components=None, *, reg=1e-3, scale=True):
         self.n_components = n_components
         self.reg = reg
         self.scale = scale
 
     def fit(self, X, Y):
+        validate_params(self)
         X, Y = _check_xy(X, Y)
-        if self.reg < 0:
-            raise InputError(f"CCA: reg must be >= 0, got {self.reg}")
         p, q = X.shape[1], Y.shape[1]
         k = min(p, q) if self.n_components is None else int(self.n_components)
-        if not 1 <= k <= min(p, q):
+        if k > min(p, q):  # the bound the data sets
             raise InputError(f"CCA: n_components must be in [1, {min(p, q)}], got "
                              f"{self.n_components}")
         self.x_mean_, self.y_mean_ = X.mean(0), Y.mean(0)

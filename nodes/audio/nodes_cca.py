@@ -7,7 +7,8 @@ import numpy as np
 from facegraph.nodes.common import split_clips
 from facegraph.runtime import InputError, Node, Param, value
 
-from .cca import FIGURE5_SIZES, correlation_vs_frames, figure5_table, write_figure5
+from ..constraints import node_param
+from .cca import CCA, FIGURE5_SIZES, correlation_vs_frames, figure5_table, write_figure5
 from .corpus import corpus_features_many, training_pairs
 from .features import KINDS
 
@@ -56,7 +57,7 @@ class CCAAnalysis(Node):
         "sizes": Param(list, list(FIGURE5_SIZES), doc="numbers of frames drawn"),
         "draws": Param(int, 100, range=(1, 10000), doc="random draws per size"),
         "seed": Param(int, 0, doc="random seed"),
-        "reg": Param(float, 1e-3, range=(0.0, 10.0), doc="CCA ridge, fraction of mean variance"),
+        "reg": node_param(CCA, "reg", "CCA ridge, fraction of mean variance"),
         "clips": Param(str, "all", choices=("all", "train"),
                        doc="frames of every tracked clip, or the training clips only"),
         "csv": Param("outpath", "out/cca_figure5.csv", doc="CSV to write"),

@@ -26,6 +26,8 @@ from facegraph.nodes.audio.corpus import (corpus_features, corpus_features_many,
 from facegraph.nodes.common import N_SIMILARITY, full_params, split_clips, visual_params
 from facegraph.runtime import InputError
 
+from ..constraints import Interval, validate_params
+
 
 # --------------------------------------------------------------------------------------------
 # context and scaling
@@ -39,10 +41,13 @@ class Standardizer:
     scale_ : np.ndarray [shape=(D,)]
     """
 
+    _parameter_constraints = {"eps": [Interval(float, 0, None)]}
+
     def __init__(self, eps=1e-8):
         self.eps = eps
 
     def fit(self, X):
+        validate_params(self)
         X = np.asarray(X, dtype=np.float64)
         self.mean_ = X.mean(axis=0)
         sd = X.std(axis=0)
@@ -91,11 +96,15 @@ class SilenceFloor:
     row_ : np.ndarray [shape=(D,)]
     """
 
+    _parameter_constraints = {"column": [Interval(int, 0, None), None],
+                              "quantile": [Interval(float, 0, 1, closed="neither")]}
+
     def __init__(self, column=0, quantile=0.02):
         self.column = column
         self.quantile = quantile
 
     def fit(self, X):
+        validate_params(self)
         X = np.asarray(X, dtype=np.float64)
         if self.column is None:
             self.floor_, self.row_ = np.nan, np.zeros(X.shape[1])

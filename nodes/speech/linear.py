@@ -23,23 +23,24 @@ from pathlib import Path
 import numpy as np
 
 from facegraph.nodes.audio.cca import CCA
+from facegraph.nodes.audio.features import KINDS
 from facegraph.runtime import InputError
 from facegraph.runtime.models import read_model, write_model
 
+from ..constraints import Interval, Items, Options, validate_params
 from .common import SilenceFloor, full_params, stack_context, training_pairs
 
 MODEL_KIND = "speech.linear"
 FORMAT_VERSION = 2  # 2: the runtime's model layer (runtime/models.py)
 MAX_CONTEXT = 5  # frames either side that speech.map_linear can supply (its declared context)
+_CONTEXT = Interval(int, 0, MAX_CONTEXT)
 
 
 def _context_pair(context):
+    """(before, after) of a checked ``context`` (one number for both sides, or a pair)."""
     if isinstance(context, (int, np.integer)):
-        context = (int(context), int(context))
+        return int(context), int(context)
     before, after = (int(c) for c in context)
-    if not (0 <= before <= MAX_CONTEXT and 0 <= after <= MAX_CONTEXT):
-        raise InputError(f"LinearVoiceMap: context must be within 0..{MAX_CONTEXT} frames each "
-                         f"side, got {context}")
     return before, after
 
 
@@ -75,6 +76,15 @@ class LinearVoiceMap:
         ``frame_size``, ``sr``, ``fps``, ``window_s`` (filled by :func:`train_linear_map`)
     """
 
+    _parameter_constraints = {
+        "n_components": [Interval(int, 1, None), None],
+        "context": [_CONTEXT, Items(_CONTEXT, 2)],
+        "reg": [Interval(float, 0, 10)],
+        "feature": [Options(*KINDS)],
+        "feature_options": [dict, None],
+        "silence_column": [Interval(int, 0, None), None],
+    }
+
     def __init__(self, n_components=None, *, context=0, reg=1e-3, feature="mfcc",
                  feature_options=None, silence_column=None):
         self.n_components = n_components
@@ -91,6 +101,7 @@ class LinearVoiceMap:
     def fit(self, X, Y):
         """Fit on audio rows ``X`` (N, D) (context already stacked) and visual rows ``Y``
         (N, n_shape + n_app). Returns self."""
+        validate_params(self)
         X = np.asarray(X, dtype=np.float64)
         Y = np.asarray(Y, dtype=np.float64)
         before, after = _context_pair(self.context)
@@ -172,6 +183,7 @@ class LinearVoiceMap:
                 feature=f("params.feature", str),
                 feature_options=f("params.feature_options", dict),
                 silence_column=f("params.silence_column", (int, type(None)), default=None))
+        validate_params(m)
         c = CCA(n, reg=reg)
         c.x_mean_, c.x_scale_, c.x_weights_ = a("x_mean"), a("x_scale"), a("x_weights")
         c.correlations_ = a("correlations")
@@ -210,6 +222,7 @@ def train_linear_map(features, tracks, clips, *, feature="mfcc", feature_options
     model = LinearVoiceMap(n_components, context=context, reg=reg, feature=feature,
                            feature_options=feature_options,
                            silence_column=0 if feature in ("mfcc", "energy") else None)
+    validate_params(model)  # before the training pairs are built
     pairs = [training_pairs(f, tracks, clips, context=_context_pair(context))
              for f in [features, *(augmented or {}).values()]]
     X = np.concatenate([x for x, _ in pairs])

@@ -22,6 +22,8 @@ from facegraph.nodes.geometry import similarity_matrix
 from facegraph.runtime import InputError
 from facegraph.runtime.models import EstimatorFolder
 
+from ..constraints import Interval, Items, validate_params
+
 __all__ = ["MotionIndex", "apply_motion", "prosody", "eye_opening", "detect_blinks",
            "head_centre", "region_weights", "UPPER_POINTS"]
 
@@ -186,6 +188,15 @@ class MotionIndex(EstimatorFolder):
     pose_sd_ : np.ndarray [shape=(4,)]                 spread of the relative pose
     """
 
+    _parameter_constraints = {
+        "fps": [Interval(float, 0, None, closed="neither")],
+        "segment_s": [Interval(float, 0.2, 3.0)],
+        "overlap_s": [Interval(float, 0, None)],
+        "top": [Interval(int, 1, 100)],
+        "join_weight": [Interval(float, 0, None)],
+        "weights": [Items(Interval(float, 0, None), 3)],
+    }
+
     def __init__(self, *, fps=25.0, segment_s=1.0, overlap_s=0.24, top=5, join_weight=1.0,
                  weights=(1.0, 0.5, 0.5)):
         self.fps = fps
@@ -193,7 +204,7 @@ class MotionIndex(EstimatorFolder):
         self.overlap_s = overlap_s
         self.top = top
         self.join_weight = join_weight
-        self.weights = tuple(float(w) for w in weights)
+        self.weights = weights
 
     def fit(self, params, landmarks, audio, *, n_shape, converged=None):
         """Index recordings.
@@ -209,6 +220,7 @@ class MotionIndex(EstimatorFolder):
         -------
         self
         """
+        validate_params(self)
         clips = [c for c in sorted(set(params) & set(landmarks) & set(audio))
                  if converged is None or np.all(converged.get(c, True))]
         if not clips:
@@ -341,7 +353,7 @@ class MotionIndex(EstimatorFolder):
     format_version = 2  # 2: the runtime's model layer (1: motion.json + motion.npz)
     _ARRAYS = ("pose_", "shape_", "app_", "prosody_", "blink_", "clip_start_", "clip_len_",
                "pose_sd_")
-    _PARAMS = ("fps", "segment_s", "overlap_s", "top", "join_weight", "weights")
+    _PARAMS = tuple(_parameter_constraints)
 
     def _fields(self):
         return {"clip_names": self.clip_names_, "n_shape": self.n_shape_,

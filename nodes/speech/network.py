@@ -32,11 +32,14 @@ import threadpoolctl
 from facegraph.runtime import InputError
 from facegraph.runtime.models import read_model, write_model
 
+from ..constraints import Interval, Options, validate_params
+
 from .common import (N_SIMILARITY, SilenceFloor, full_params, stack_context,
                      stack_context_valid, visual_params)
 
 KIND = "voice_network"   # the model folder's kind (runtime model layer)
 FORMAT_VERSION = 2       # 2: the runtime's model layer (runtime/models.py)
+MAX_CONTEXT = 12         # frames each side speech.map_network can declare as its context
 
 # Activation functions and their derivatives written in terms of the activation's output a.
 ACTIVATIONS = {
@@ -192,6 +195,24 @@ class VoiceNetwork:
         with the model.
     """
 
+    _parameter_constraints = {
+        "hidden": [Interval(int, 1, 1000)],
+        "context": [Interval(int, 0, MAX_CONTEXT)],
+        "activation": [Options(*ACTIVATIONS)],
+        "alpha": [Interval(float, 0, None)],
+        "max_iter": [Interval(int, 1, 100000)],
+        "validation_fraction": [Interval(float, 0, 0.9)],
+        "patience": [Interval(int, 1, None)],
+        "articulation": [Options("match", "none")],
+        "max_gain": [Interval(float, 1, None)],
+        "output_scaling": [Options("each", "block")],
+        "n_shape": [Interval(int, 0, None), None],
+        "skip": [bool],
+        "silence_column": [Interval(int, 0, None), None],
+        "random_state": [Interval(int, 0, 2**32 - 1)],  # what np.random.RandomState takes
+    }
+    _PARAMS = tuple(_parameter_constraints)  # the estimator parameters a folder keeps
+
     def __init__(self, hidden=10, context=6, *, activation="tanh", alpha=100.0, max_iter=400,
                  validation_fraction=0.15, patience=50, articulation="match", max_gain=3.0,
                  output_scaling="each", n_shape=None, skip=False, silence_column=None,
@@ -212,40 +233,8 @@ class VoiceNetwork:
         self.random_state = random_state
         self.meta = {}
 
-    _PARAMS = ("hidden", "context", "activation", "alpha", "max_iter", "validation_fraction",
-               "patience", "articulation", "max_gain", "output_scaling", "n_shape", "skip",
-               "silence_column", "random_state")
-
     def get_params(self):
         return {k: getattr(self, k) for k in self._PARAMS}
-
-    def _validate_params(self):
-        def bad(name, what):
-            raise InputError(f"VoiceNetwork: {name} must be {what}, got {getattr(self, name)!r}")
-
-        for name, lo in (("hidden", 1), ("context", 0), ("max_iter", 1), ("patience", 1)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-                bad(name, f"an integer >= {lo}")
-        if self.activation not in ACTIVATIONS:
-            bad("activation", f"one of {sorted(ACTIVATIONS)}")
-        if self.articulation not in ("match", "none"):
-            bad("articulation", "'match' or 'none'")
-        if self.output_scaling not in ("each", "block"):
-            bad("output_scaling", "'each' or 'block'")
-        if self.n_shape is not None and (isinstance(self.n_shape, bool) or not isinstance(
-                self.n_shape, (int, np.integer)) or self.n_shape < 0):
-            bad("n_shape", "None or an integer >= 0")
-        if self.silence_column is not None and (isinstance(self.silence_column, bool) or not
-                                                isinstance(self.silence_column, (int, np.integer))
-                                                or self.silence_column < 0):
-            bad("silence_column", "None or an integer >= 0")
-        if not (self.alpha >= 0):
-            bad("alpha", ">= 0")
-        if not (self.max_gain >= 1):
-            bad("max_gain", ">= 1")
-        if not (0 <= self.validation_fraction < 1):
-            bad("validation_fraction", "in [0, 1)")
 
     # --- training --------------------------------------------------------------------------
     def fit(self, X_clips, Y_clips, masks=None, groups=None, progress=None):
@@ -272,7 +261,7 @@ class VoiceNetwork:
         -------
         self
         """
-        self._validate_params()
+        validate_params(self)
         X_clips, Y_clips, masks = _check_clips(X_clips, Y_clips, masks)
         C, H = int(self.context), int(self.hidden)
         D, K = X_clips[0].shape[1], Y_clips[0].shape[1]
@@ -492,7 +481,7 @@ class VoiceNetwork:
             self.silence_ = SilenceFloor(self.silence_column)
             self.silence_.floor_ = float(st.array("silence_floor"))
             self.silence_.row_ = st.array("silence_row", ndim=1, dtype=np.float64)
-        self._validate_params()
+        validate_params(self)
         manifest = st.fields
         tr = manifest.get("training", {})
         self.n_iter_, self.best_iter_ = tr.get("n_iter", 0), tr.get("best_iter", 0)

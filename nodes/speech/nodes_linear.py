@@ -13,14 +13,14 @@ from pathlib import Path
 
 import numpy as np
 
-from facegraph.nodes.audio.features import KINDS
 from facegraph.runtime import InputError, Node, Param, Port, value
 from facegraph.runtime.models import LoadModel, model_codec
 
+from ..constraints import node_param, node_params
 from ._mapnode import VoiceMapNode
 from .common import (corpus_features, full_params, select_training_clips,
                      stack_context_valid)
-from .linear import MAX_CONTEXT, LinearVoiceMap, train_linear_map
+from .linear import LinearVoiceMap, train_linear_map
 
 # Chosen on validation clips taken from the training clips (the last 40 of split_clips' 270;
 # the held-out 30 never used): context 0/2/4 x components 3/5/8/all, best mean correlation of
@@ -61,15 +61,15 @@ class TrainLinear(Node):
     }
     outputs = {"linear": value("LinearVoiceMap", "the fitted map (a model folder)")}
     params = {
-        "feature": Param(str, "mfcc", choices=KINDS, doc="audio feature set"),
+        "feature": node_param(LinearVoiceMap, "feature", "audio feature set"),
         "n_mfcc": Param(int, 13, range=(2, 64), doc="MFCC coefficients (feature mfcc)"),
         "deltas": Param(bool, False, doc="append MFCC deltas (feature mfcc)"),
         "order": Param(int, 12, range=(2, 48), doc="LPC order (features lpc, lsf, formants)"),
-        "n_components": Param(int, DEFAULT_COMPONENTS, range=(1, None),
-                              doc="canonical factors kept (null: all)"),
-        "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
-                         doc="frames of audio context stacked on each side"),
-        "reg": Param(float, 1e-3, range=(0.0, 10.0), doc="CCA ridge, fraction of mean variance"),
+        **node_params(
+            LinearVoiceMap,
+            n_components=("canonical factors kept (null: all)", DEFAULT_COMPONENTS),
+            context=("frames of audio context stacked on each side", DEFAULT_CONTEXT),
+            reg="CCA ridge, fraction of mean variance"),
         "clips": Param(str, "train", choices=("train", "all"),
                        doc="train: the training clips of split_clips (held-out never used)"),
         "n_clips": Param(int, None, range=(2, None), doc="only the first n training clips"),
@@ -120,8 +120,8 @@ class MapLinear(VoiceMapNode):
                "landmarks": Port("Landmarks", doc="(T, n_points, 2) 0-based frame pixels of "
                                                   "the predicted shape (needs 'model')")}
     params = {
-        "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
-                         doc="frames of context on each side: at least the model's"),
+        "context": node_param(LinearVoiceMap, "context", "frames of context on each side: at "
+                              "least the model's", DEFAULT_CONTEXT),
     }
     context = (DEFAULT_CONTEXT, DEFAULT_CONTEXT)  # per instance: from the parameter
 

@@ -14,6 +14,7 @@ from facegraph.nodes.io.media import read_audio
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 from facegraph.runtime.models import model_codec
 
+from ..constraints import node_params
 from .common import select_training_clips
 from .motion import MotionIndex, apply_motion, prosody, region_weights
 
@@ -42,8 +43,8 @@ class BuildMotion(Node):
     params = {
         "split": Param(str, "train", choices=("train", "all"),
                        doc="index the training clips of split_clips only (held-out stay unseen)"),
-        "segment_s": Param(float, 1.0, range=(0.2, 3.0), doc="length of one picked window, s"),
-        "top": Param(int, 5, range=(1, 100), doc="windows drawn at random among the best N"),
+        **node_params(MotionIndex, segment_s="length of one picked window, s",
+                      top="windows drawn at random among the best N"),
     }
 
     def setup(self, values):

@@ -17,9 +17,10 @@ import numpy as np
 from facegraph.runtime import InputError, Node, Param, Port, value
 from facegraph.runtime.models import LoadModel, SaveModel, model_codec
 
+from ..constraints import node_param, node_params
 from ._mapnode import VoiceMapNode
 from .common import corpus_features, select_training_clips, warped_features
-from .network import ACTIVATIONS, VoiceNetwork, predict_params, train_voice_network
+from .network import VoiceNetwork, predict_params, train_voice_network
 from .nodes_linear import feature_options, MapLinear
 
 DEFAULT_CONTEXT = 6   # frames each side, chosen from the study (docs/speech_network.md)
@@ -29,7 +30,6 @@ DEFAULT_ALPHA = 100.0
 # they are): the copies teach the network that formants moved up or down by 10-20% are the
 # same mouth, so voices other than GRID s1's drive it (benchmarks/bench_voice.py).
 DEFAULT_WARPS = (0.85, 0.9, 1.0, 1.1, 1.2)
-MAX_CONTEXT = 12
 
 
 def register_types(types):
@@ -51,19 +51,18 @@ class TrainNetwork(Node):
     }
     outputs = {"network": value("VoiceNetwork", "the trained network (a model folder)")}
     params = {
-        "hidden": Param(int, DEFAULT_HIDDEN, range=(1, 1000), doc="hidden units"),
-        "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
-                         doc="frames of audio context on each side"),
-        "activation": Param(str, "tanh", choices=tuple(ACTIVATIONS), doc="hidden activation"),
-        "alpha": Param(float, DEFAULT_ALPHA, range=(0, None), doc="L2 weight penalty"),
-        "max_iter": Param(int, 400, range=(1, 100000), doc="maximum L-BFGS iterations"),
-        "validation_fraction": Param(float, 0.15, range=(0, 0.9),
-                                     doc="fraction of clips held back for early stopping"),
-        "patience": Param(int, 50, range=(1, None),
-                          doc="iterations without a better validation loss before stopping"),
-        "articulation": Param(str, "match", choices=("match", "none"),
-                              doc="scale output movement to the real one (validation clips)"),
-        "seed": Param(int, 0, doc="random seed (initial weights, validation clips)"),
+        **node_params(
+            VoiceNetwork,
+            hidden=("hidden units", DEFAULT_HIDDEN),
+            context=("frames of audio context on each side", DEFAULT_CONTEXT),
+            activation="hidden activation",
+            alpha=("L2 weight penalty", DEFAULT_ALPHA),
+            max_iter="maximum L-BFGS iterations",
+            validation_fraction="fraction of clips held back for early stopping",
+            patience="iterations without a better validation loss before stopping",
+            articulation="scale output movement to the real one (validation clips)"),
+        "seed": node_param(VoiceNetwork, "random_state",
+                           "random seed (initial weights, validation clips)"),
         "feature": Param(str, "mfcc", choices=("mfcc", "lpc", "lsf", "formants", "energy"),
                          doc="audio feature set"),
         "n_mfcc": Param(int, 13, range=(2, 64), doc="MFCC coefficients (feature mfcc)"),
@@ -135,8 +134,8 @@ class MapNetwork(VoiceMapNode):
                "landmarks": Port("Landmarks", doc="(T, n_points, 2) 0-based frame pixels of "
                                                   "the predicted shape (needs 'model')")}
     params = {
-        "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
-                         doc="frames of context on each side: the network's context (at least)"),
+        "context": node_param(VoiceNetwork, "context", "frames of context on each side: the "
+                              "network's context (at least)", DEFAULT_CONTEXT),
     }
     context = (DEFAULT_CONTEXT, DEFAULT_CONTEXT)  # per instance: from the parameter
 
@@ -210,8 +209,8 @@ class MapVoice(VoiceMapNode):
     outputs = dict(MapNetwork.outputs)
     params = {
         "map": Param(str, "network", choices=("network", "linear"), doc="which map drives the face"),
-        "context": Param(int, DEFAULT_CONTEXT, range=(0, MAX_CONTEXT),
-                         doc="frames of context on each side: at least the chosen map's"),
+        "context": node_param(VoiceNetwork, "context", "frames of context on each side: at "
+                              "least the chosen map's", DEFAULT_CONTEXT),
     }
     context = (DEFAULT_CONTEXT, DEFAULT_CONTEXT)
 

@@ -12,10 +12,11 @@ from facegraph.nodes.io.writers import write_track
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 from facegraph.runtime.paths import resolve_input_path
 
+from ..constraints import node_params
 from . import align as A
 from . import espeak as E
 from . import export as X
-from .unitsel import build_units
+from .unitsel import build_units, UnitIndex
 
 
 def _path(node, name):
@@ -173,9 +174,9 @@ class BuildUnits(Node):
     params = {
         "split": Param(str, "train", choices=("all", "train"),
                        doc="index the training clips only (held-out ones stay unseen)"),
-        "max_context": Param(int, 2, range=(0, 5), doc="context phones stored on each side"),
-        "n_app_features": Param(int, 3, range=(0, None),
-                                doc="appearance parameters in the similarity features"),
+        **node_params(
+            UnitIndex, max_context="context phones stored on each side",
+            n_app_features=("appearance parameters in the similarity features", 3)),
         "features": Param(str, "mouth", choices=("mouth", "params"),
                           doc="similarity features: lip/chin landmarks or scaled parameters"),
         "n_visemes": Param(int, 12, range=(2, 41), doc="viseme clusters"),

@@ -16,6 +16,8 @@ import numpy as np
 from facegraph.runtime import InputError
 from facegraph.runtime.models import EstimatorFolder
 
+from ..constraints import Interval, validate_params
+
 from . import similarity as sim
 from .phones import PHONE_INDEX, PHONES, check_track
 
@@ -151,6 +153,16 @@ class UnitIndex(EstimatorFolder):
     default_similarity_ : np.ndarray [shape=(4,)]
     """
 
+    _parameter_constraints = {
+        "max_context": [Interval(int, 0, 5)],
+        "n_shape_features": [Interval(int, 0, None), None],
+        "n_app_features": [Interval(int, 0, None), None],
+        "app_weight": [Interval(float, 0, None)],
+        "fps": [Interval(float, 0, None, closed="neither")],
+        "centre_clips": [bool],
+        "random_state": [Interval(int, 0, 2**32 - 1)],  # what np.random.RandomState takes
+    }
+
     def __init__(self, *, max_context=2, n_shape_features=None, n_app_features=5,
                  app_weight=0.5, fps=25.0, centre_clips=True, random_state=0):
         self.max_context = max_context
@@ -189,6 +201,7 @@ class UnitIndex(EstimatorFolder):
         -------
         self
         """
+        validate_params(self)
         clips = sorted(set(params) & set(phones))
         if not clips:
             raise InputError("text.build_units: no clip has both a track and an alignment")
@@ -559,8 +572,7 @@ class UnitIndex(EstimatorFolder):
     _ARRAYS = ("frames_", "clip_start_", "clip_len_", "inst_phone_", "inst_clip_", "inst_t0_",
                "inst_t1_", "inst_ctx_", "distance_", "raw_distance_", "similarity_", "counts_",
                "default_similarity_", "feature_scale_", "feature_map_", "articulation_")
-    _PARAMS = ("max_context", "n_shape_features", "n_app_features", "app_weight", "fps",
-               "centre_clips", "random_state")
+    _PARAMS = tuple(_parameter_constraints)
 
     def _fields(self):
         return {"clip_names": self.clip_names_, "n_shape": self.n_shape_,
