@@ -190,3 +190,20 @@ def test_speak_as_passes_the_same_face_through_and_clones_another(woman_face, gr
     q = other["params"].data
     assert q.shape == (len(tr["params"]), face.aam.n_params) and np.isfinite(q).all()
     assert pearson(mouth_opening(face.aam.landmarks(q)), mouth_opening(tr["landmarks"])) > 0.6
+
+
+def test_face_load_keeps_built_in_faces_in_the_runs_cache(tmp_path):
+    """face.load (the one node for a face a graph names) builds a built-in target into the
+    run's cache (--cache), not the default one, and a second run loads that entry."""
+    from facegraph.nodes.face.nodes_face import LoadFace
+    from facegraph.nodes.retarget.targets import build_target
+    from facegraph.runtime import RunContext, run_node
+    cache = tmp_path / "cache"
+    out = run_node(LoadFace, {"face": "woman", "augment": False}, {},
+                   ctx=RunContext(node_id="face", cache_root=str(cache)))
+    entries = list(cache.rglob("key.json"))
+    assert len(entries) == 1 and json.loads(entries[0].read_text())["name"] == "woman"
+    assert out["still"].shape == (288, 360, 3) and out["neutral"].shape == (68, 2)
+    again = build_target("woman", augment=False, cache=cache)   # the same entry, loaded
+    assert len(list(cache.rglob("key.json"))) == 1
+    np.testing.assert_array_equal(again.shape_modes, out["aam"].shape_modes)

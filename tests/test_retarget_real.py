@@ -210,7 +210,8 @@ def test_build_node_reads_neutral_pts_and_performer_reads_the_video(source, woma
                                                                     tmp_path):
     from facegraph.nodes.io.pts import read_pts
     from facegraph.nodes.retarget.mapping import shape_params_from_landmarks
-    from facegraph.nodes.retarget.nodes_sources import RetargetPerformer, RetargetTarget
+    from facegraph.nodes.face.nodes_face import LoadFace
+    from facegraph.nodes.retarget.nodes_sources import RetargetPerformer
     pts = grid_s1 / "landmarks" / "bbie8n" / "0000.pts"
     her = grid_s1.parent / "grid_others" / "landmarks" / "brbk7n" / "0030.pts"
     built = run_node(RetargetBuild, {"source_neutral": str(pts), "target_neutral": str(her)},
@@ -228,7 +229,7 @@ def test_build_node_reads_neutral_pts_and_performer_reads_the_video(source, woma
     assert out["frames"].data.shape == (5, 288, 360, 3) and out["audio"].sr > 0
     with pytest.raises(InputError, match="video or a camera"):
         RetargetPerformer({})
-    # a target from a model folder
+    # a target from a model folder (face.load: the one node for a face a graph names)
     woman.save(tmp_path / "w")
-    got = run_node(RetargetTarget, {"path": str(tmp_path / "w")}, {})["model"]
-    assert got.n_shape == woman.n_shape
+    got = run_node(LoadFace, {"face": str(tmp_path / "w")}, {})
+    assert got["aam"].n_shape == woman.n_shape and got["still"] is None

@@ -162,7 +162,8 @@ def _first_frame(video):
     return read_video(video, stop=1)[0][0]
 
 
-def resolve_face(spec, *, source=None, data_root=None, base_dir=None, progress=None):
+def resolve_face(spec, *, source=None, data_root=None, base_dir=None, cache=None, augment=True,
+                 progress=None):
     """The one resolver of the face-name convention: a built-in name or a path -> :class:`Face`.
 
     Parameters
@@ -175,6 +176,11 @@ def resolve_face(spec, *, source=None, data_root=None, base_dir=None, progress=N
         For ``woman`` and ``man``: the model whose directions help track their short clip
         (see :func:`facegraph.nodes.retarget.targets.build_target`).
     data_root : path or None
+    cache : path or None
+        The cache root (``--cache``) the built-in faces are kept in (default:
+        :func:`facegraph.runtime.paths.cache_root`).
+    augment : bool
+        For ``woman`` and ``man``: augment their short clip's labels by tracking it.
 
     Returns
     -------
@@ -184,11 +190,11 @@ def resolve_face(spec, *, source=None, data_root=None, base_dir=None, progress=N
     root = Path(data_root) if data_root else default_root()
     name = "grid_s1" if spec is None else str(spec)
     if name == "grid_s1":
-        aam = sample_model(root)[0]
+        aam = sample_model(root, cache)[0]
         still = _first_frame(root / _GRID_S1_STILL)
         return Face(aam, still, _still_landmarks(aam, still), name=name, source=name)
     if name in BUILTIN_FACES:
-        aam = build_target(name, source=source, augment=True, data_root=root,
+        aam = build_target(name, source=source, augment=augment, data_root=root, cache=cache,
                            progress=progress)
         still = _first_frame(root / TARGETS[name]["video"])
         return Face(aam, still, _still_landmarks(aam, still), name=name, source=name)

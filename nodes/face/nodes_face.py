@@ -16,6 +16,7 @@ from facegraph.nodes.retarget.mapping import Retargeting
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 from facegraph.runtime.paths import resolve_input_path
 
+from ..constraints import node_param
 from .build import BUILD_DEFAULTS, build_face
 from .folder import BUILTIN_FACES, resolve_face
 
@@ -42,7 +43,9 @@ class LoadFace(Node):
                               "bare AAM folder)", optional=True),
                "neutral": value("Array", "float64 (68, 2): the still's landmarks (None for a "
                                 "bare AAM folder)", optional=True)}
-    params = {"face": face_param()}
+    params = {"face": face_param(),
+              "augment": Param(bool, True, doc="woman, man: augment the short clip's labels "
+                                               "by tracking it (helped by 'source')")}
 
     def finish(self):
         spec = self.p["face"]
@@ -50,6 +53,7 @@ class LoadFace(Node):
             spec = resolve_input_path(str(spec), None, self.ctx.data_root or None)
         face = resolve_face(spec, source=(self.values or {}).get("source"),
                             data_root=self.ctx.data_root or None,
+                            cache=self.ctx.cache_root or None, augment=self.p["augment"],
                             progress=lambda d, n, w: self.ctx.progress(d, n, w))
         if face.still is None:
             self.ctx.warn(f"{face.source}: a bare AAM folder has no still of its own; the face "
@@ -124,8 +128,9 @@ class SpeakAs(Node):
               "source": value("AAMModel", "the model the parameters belong to"),
               "face": value("AAMModel", "the face to speak with")}
     outputs = {"params": Port("AAMParams", doc="float64 (T, n_params) of the face")}
-    params = {"clamp": Param(float, 3.0, range=(0.1, None),
-                             doc="clamp to +-clamp standard deviations of the face")}
+    params = {"clamp": node_param(Retargeting, "clamp",
+                                  "clamp to +-clamp standard deviations of the face (null: no "
+                                  "clamp)")}
 
     def setup(self, values):
         source, face = values.get("source"), values.get("face")

@@ -1,7 +1,6 @@
-"""Source nodes of the cloning graphs: the target face model and the performer's frames.
+"""The source node of the cloning graphs: the performer's frames (the target face is
+``face.load``: one node for every face a graph names).
 
-``retarget.target``     a target AAMModel value: one of the shipped targets (built from the
-                        sparse labels of ../shared/data and cached) or a model folder.
 ``retarget.performer``  the performer's frames: a video file replayed (``io.read_video``) or,
                         when ``camera`` is set, a camera (``io.camera``): one graph serves both
                         (``--set camera=0``), since graph files have no conditional nodes.
@@ -9,52 +8,8 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
-from facegraph.nodes.aam import AAM
-from facegraph.nodes.io.media import read_video
 from facegraph.nodes.io.nodes_read import Camera, ReadVideo
 from facegraph.runtime import InputError, Node, Param, Port, value
-from facegraph.runtime.paths import data_root as default_root
-
-from .targets import TARGETS, build_target
-
-
-class RetargetTarget(Node):
-    """A target face model for cloning: ``woman`` (GRID brbk7n), ``man`` (GRID swiz3n) or
-    ``fgnet`` (the FGNET talking face), built from their sparse labels (short clips augmented by
-    tracking, helped by the source model when connected) and cached; or any AAM folder."""
-
-    type_name = "retarget.target"
-    version = "2"
-    inputs = {"source": value("AAMModel", "the source model, whose directions help track a "
-                                          "short target clip (optional)", optional=True)}
-    outputs = {"model": value("AAMModel", "the target AAM"),
-               "still": value("Array", "uint8 (H, W, 3) RGB: the first frame of the target's "
-                                       "own video, a background for aam.render (None for a "
-                                       "model folder)", optional=True)}
-    params = {
-        "name": Param(str, "woman", choices=tuple(sorted(TARGETS)), doc="a shipped target"),
-        "path": Param("path", None, doc="an AAM model folder instead of a shipped target"),
-        "augment": Param(bool, True, doc="augment a short clip's labels by tracking it"),
-    }
-
-    def finish(self):
-        if self.p["path"]:
-            return {"model": AAM.load(self.p["path"]), "still": None}
-        source = (self.values or {}).get("source")
-        model = build_target(self.p["name"], source=source, augment=self.p["augment"],
-                             data_root=self.ctx.data_root or None,
-                             cache=self.ctx.cache_root or None,
-                             progress=lambda d, n, w: self.ctx.progress(d, n, w))
-        return {"model": model, "still": _first_frame(self.p["name"], self.ctx.data_root)}
-
-
-def _first_frame(name, data_root):
-    """The first frame of a shipped target's video."""
-    root = Path(data_root) if data_root else default_root()
-    frames, _, _ = read_video(root / TARGETS[name]["video"], stop=1)
-    return frames[0]
 
 
 class RetargetPerformer(Node):
