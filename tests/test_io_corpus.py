@@ -6,8 +6,9 @@ import numpy as np
 import pytest
 
 from facegraph.nodes.common import split_clips
-from facegraph.nodes.io.corpus import (grid_sentence, read_align, read_clip_landmarks,
-                                       read_grid_corpus, stack_landmarks)
+from facegraph.nodes.io.corpus import (SOUND_SR, corpus_sound, grid_sentence, read_align,
+                                       read_clip_landmarks, read_grid_corpus, stack_landmarks)
+from facegraph.nodes.io.media import read_audio
 from facegraph.nodes.io.pts import read_pts, write_pts
 from facegraph.runtime import InputError
 
@@ -143,3 +144,19 @@ def test_pts_nan_and_outside(tmp_path, pts_text, corpus):
     with pytest.raises(InputError, match="0000.pts.*outside the 360x288"):
         read_clip_landmarks(far, image_size=(288, 360))
     assert len(read_clip_landmarks(far, image_size=None)) == 1
+
+
+def test_corpus_sound_is_decoded_once_and_read_back_from_the_cache(corpus, tmp_path):
+    names = corpus.names()[:3]
+    calls = []
+    first = corpus_sound(corpus, names, cache=tmp_path,
+                         progress=lambda done, total: calls.append((done, total)))
+    assert calls == [(1, 3), (2, 3), (3, 3)]
+    want = read_audio(corpus.clips[0].video, sr=SOUND_SR, mono=True).mono()
+    assert first[names[0]].dtype == np.float32 and np.array_equal(first[names[0]], want)
+    assert 2.5 < len(want) / SOUND_SR < 3.5           # a GRID clip is 3 s
+    again = corpus_sound(corpus, names[::-1], cache=tmp_path,   # any order: the same entry
+                         progress=lambda done, total: calls.append("decoded again"))
+    assert len(calls) == 3 and all(np.array_equal(first[n], again[n]) for n in names)
+    with pytest.raises(InputError, match="no clips named"):
+        corpus_sound(corpus, ["nosuchclip"], cache=tmp_path)

@@ -18,11 +18,14 @@ from pathlib import Path
 import numpy as np
 
 from facegraph.nodes.common import Clip, Corpus, split_clips
-from facegraph.nodes.io.media import video_info
+from facegraph.nodes.io.media import read_audio, video_info
 from facegraph.nodes.io.pts import read_pts
 from facegraph.runtime import InputError
+from facegraph.runtime.cache import memo
 from facegraph.runtime.paths import resolve_input_path
 
+SOUND_SR = 16000  # the corpus sound's rate: pocketsphinx's model rate, and the prosody's
+SOUND_VERSION = 1  # bump when corpus_sound's decoding changes (invalidates caches)
 ALIGN_UNITS_PER_S = 25000.0  # GRID .align times: 1000 units = one 40 ms video frame
 SILENCE = ("sil", "sp")
 VIDEO_EXTENSIONS = (".mpg", ".mpeg", ".mp4", ".avi", ".mov", ".mkv", ".webm")
@@ -239,3 +242,50 @@ def stack_landmarks(landmarks):
         return np.zeros(0, np.int64), np.zeros((0, 0, 2))
     keys = np.array(sorted(landmarks), dtype=np.int64)
     return keys, np.stack([landmarks[k] for k in keys])
+
+
+def corpus_sound(corpus, clips=None, *, cache=None, progress=None):
+    """The clips' sound as mono float32 samples at :data:`SOUND_SR` (16 kHz), decoded once
+    (FFmpeg's resampler) and kept in the runtime's cache (memo, keyed by the clips' files as
+    they are on disk): the corpus alignment (``text.align_corpus``) and the motion index
+    (``speech.build_motion``) of the same clips read the same samples instead of decoding the
+    videos twice.
+
+    Parameters
+    ----------
+    corpus : Corpus
+    clips : list of str or None
+        The clips (default: all of the corpus).
+    cache : path or None
+        The cache root (``--cache``; default :func:`facegraph.runtime.paths.cache_root`).
+    progress : callable or None
+        ``progress(done, total)`` while decoding.
+
+    Returns
+    -------
+    dict {clip name: np.ndarray [shape=(n,), dtype=float32]}
+    """
+    by_name = {c.name: c for c in corpus.clips}
+    names = list(by_name) if clips is None else list(clips)
+    unknown = [n for n in names if n not in by_name]
+    if unknown:
+        raise InputError(f"corpus {corpus.root}: no clips named {unknown[:5]}")
+    files = []
+    for n in names:
+        try:
+            st = Path(by_name[n].video).stat()
+        except OSError:
+            raise InputError(f"{by_name[n].video}: no such video (clip {n})") from None
+        files.append([n, str(by_name[n].video), st.st_size, st.st_mtime_ns])
+    key = {"what": "io.corpus_sound", "version": SOUND_VERSION, "sr": SOUND_SR,
+           "files": sorted(files)}
+
+    def decode():
+        out = {}
+        for i, n in enumerate(names):
+            out[n] = read_audio(by_name[n].video, sr=SOUND_SR, mono=True).mono()
+            if progress is not None:
+                progress(i + 1, len(names))
+        return out
+
+    return memo(key, decode, root=cache)

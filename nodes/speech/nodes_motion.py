@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from facegraph.nodes.io.media import read_audio
+from facegraph.nodes.io.corpus import SOUND_SR, corpus_sound
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 from facegraph.runtime.models import model_codec
 
@@ -57,11 +57,11 @@ class BuildMotion(Node):
                 raise InputError(f"{self.ctx.node_id}: connect the {k!r} input")
         clips = select_training_clips(self.corpus, self.tracks, self.p["split"],
                                       where=self.ctx.node_id)
-        by_name = {c.name: c for c in self.corpus.clips}
-        audio = {}
-        for i, c in enumerate(clips):
-            audio[c] = (read_audio(by_name[c].video, sr=16000, mono=True).mono(), 16000)
-            self.ctx.progress(i + 1, len(clips), "reading the corpus sound")
+        # the same samples text.align_corpus decoded (cached once for both)
+        sound = corpus_sound(self.corpus, clips, cache=self.ctx.cache_root or None,
+                             progress=lambda i, n: self.ctx.progress(i, n, "reading the "
+                                                                            "corpus sound"))
+        audio = {c: (sound[c], SOUND_SR) for c in clips}
         t = self.tracks
         motion = MotionIndex(segment_s=self.p["segment_s"], top=self.p["top"]).fit(
             {c: np.asarray(t[c]["params"]) for c in clips},

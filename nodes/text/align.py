@@ -31,7 +31,7 @@ from pathlib import Path
 import numpy as np
 from pocketsphinx import Decoder, get_model_path
 
-from facegraph.nodes.io.media import read_audio
+from facegraph.nodes.io.corpus import SOUND_SR, corpus_sound, read_grid_corpus
 from facegraph.runtime import InputError
 from facegraph.runtime.parallel import cpu_workers, process_map
 
@@ -310,7 +310,7 @@ def recognised_track(segments, n_frames):
 
 
 def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progress=None,
-                 min_score=0.05, workers=None):
+                 min_score=0.05, workers=None, sound=None, cache=None):
     """Forced-align GRID clips to their ``.align`` transcripts.
 
     Parameters
@@ -331,6 +331,10 @@ def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progre
         Processes to spread the clips over (default: the cores available,
         :func:`facegraph.runtime.parallel.process_map`); the result does not depend on it
         (each clip is decoded on its own, ``cmn="batch"``).
+    sound : dict, optional
+        ``{clip: mono float32 samples at 16 kHz}`` of the clips (default:
+        :func:`facegraph.nodes.io.corpus.corpus_sound`, decoded once and cached, ``cache``
+        its cache root).
 
     Returns
     -------
@@ -339,24 +343,27 @@ def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progre
         word], ...]}, "scores": {clip: score}, "failed": [clip, ...],
         "phone_set": "arpabet-nostress"}``.
     """
-    if corpus is not None:
-        items = [(c.name, str(c.video), str(c.align) if c.align else None)
-                 for c in corpus.clips if clips is None or c.name in set(clips)]
-    else:
+    if corpus is None:
         if root is None:
             raise InputError("text.align_corpus: give a corpus folder or a Corpus value")
-        root = Path(root)
         names = grid_clips(root) if clips is None else list(clips)
-        items = [(n, str(root / "video" / f"{n}.mpg"), str(root / "align" / f"{n}.align"))
-                 for n in names]
+        corpus = read_grid_corpus(root, clips=names)
+    chosen = [c for c in corpus.clips if clips is None or c.name in set(clips)]
+    items = [(c.name, str(c.align) if c.align else None) for c in chosen]
+    if sound is None:
+        sound = corpus_sound(corpus, [c.name for c in chosen], cache=cache)
     workers = cpu_workers() if workers is None else max(1, int(workers))
     per_task = 10
     parts = [items[i:i + per_task] for i in range(0, len(items), per_task)]
     if workers <= 1 or len(parts) <= 1:
-        return _align_items(items, confidence, min_score, progress)
+        return _align_items(items, sound, confidence, min_score, progress)
     with tempfile.TemporaryDirectory(prefix="facegraph-align-") as tmp:
-        tasks = [(part, confidence, min_score, str(Path(tmp) / f"part{i:03d}.json"))
-                 for i, part in enumerate(parts)]
+        tasks = []
+        for i, part in enumerate(parts):   # each worker reads its clips' sound from a file
+            samples = Path(tmp) / f"part{i:03d}.npz"
+            np.savez(samples, **{name: sound[name] for name, _ in part})
+            tasks.append((part, str(samples), confidence, min_score,
+                          str(Path(tmp) / f"part{i:03d}.json")))
         tell = None if progress is None else (
             lambda done, total: progress(sum(len(p) for p in parts[:done]), len(items)))
         paths, _ = process_map(_align_part, tasks, workers=workers, progress=tell)
@@ -370,24 +377,27 @@ def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progre
     return out
 
 
-def _align_part(items, confidence, min_score, out_path):
-    """Worker task of :func:`align_corpus`: align ``items``, write the result as JSON."""
-    Path(out_path).write_text(json.dumps(_align_items(items, confidence, min_score)))
+def _align_part(items, samples, confidence, min_score, out_path):
+    """Worker task of :func:`align_corpus`: align ``items`` (their sound in the ``.npz`` file
+    ``samples``), write the result as JSON."""
+    with np.load(samples, allow_pickle=False) as z:
+        sound = {name: z[name] for name, _ in items}
+    Path(out_path).write_text(json.dumps(_align_items(items, sound, confidence, min_score)))
     return out_path
 
 
-def _align_items(items, confidence, min_score, progress=None):
-    """Align ``(name, video path, align path or None)`` items one after another."""
+def _align_items(items, sound, confidence, min_score, progress=None):
+    """Align ``(name, align path or None)`` items one after another (``sound``: their 16 kHz
+    samples)."""
     aligner = Aligner(confidence=confidence)
     out = {"clips": {}, "grid_words": {}, "scores": {}, "failed": [],
            "phone_set": "arpabet-nostress"}
-    for i, (name, video, align_path) in enumerate(items):
+    for i, (name, align_path) in enumerate(items):
         if align_path is None or not Path(align_path).exists():
             out["failed"].append(name)
             continue
         rows = read_grid_align(align_path)
-        wav = read_audio(video)
-        track = aligner.align(wav.mono(), wav.sr, grid_transcript(rows), source=name)
+        track = aligner.align(sound[name], SOUND_SR, grid_transcript(rows), source=name)
         out["grid_words"][name] = [[a, b, w] for a, b, w in rows if w not in ("sil", "sp")]
         out["scores"][name] = track["score"]
         if track["ok"] and track["score"] >= min_score:

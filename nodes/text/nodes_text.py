@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 
 from facegraph.nodes.common import split_clips
+from facegraph.nodes.io.corpus import corpus_sound, read_grid_corpus
 from facegraph.nodes.io.writers import write_track
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 from facegraph.runtime.paths import resolve_input_path
@@ -116,7 +117,7 @@ class AlignCorpus(Node):
     word boundaries kept beside GRID's own for checking. JSON-able, so the runtime caches it."""
 
     type_name = "text.align_corpus"
-    version = "1"
+    version = "2"  # 2: the corpus sound decoded at 16 kHz by FFmpeg (io.corpus_sound)
     inputs = {"corpus": value("Corpus", "clips with video and .align (default: root)",
                               optional=True)}
     outputs = {"alignment": value("Json", "{clips: {clip: PhoneTrack}, grid_words, scores, "
@@ -147,9 +148,13 @@ class AlignCorpus(Node):
         names = {"all": sorted(names), "train": train, "heldout": held}[self.p["split"]]
         if self.p["count"]:
             names = names[:self.p["count"]]
-        out = A.align_corpus(_path(self, "root"), names, corpus=self.corpus,
-                             confidence=self.p["confidence"],
-                             progress=_progress(self, "align"))
+        corpus = (self.corpus if self.corpus is not None
+                  else read_grid_corpus(_path(self, "root"), clips=names))
+        cache = self.ctx.cache_root or None
+        sound = corpus_sound(corpus, names, cache=cache,   # shared with speech.build_motion
+                             progress=_progress(self, "decoding the corpus sound"))
+        out = A.align_corpus(corpus=corpus, clips=names, confidence=self.p["confidence"],
+                             progress=_progress(self, "align"), sound=sound)
         if out["failed"]:
             self.ctx.warn(f"{len(out['failed'])} clips did not align: {out['failed'][:5]}")
         return {"alignment": out}
