@@ -20,6 +20,12 @@ face_track_error_iod_grid_others_labels   a model from the same 5 labels (its ow
 clone_other_performer_mouth_corr  FGNET (the build_face model of frames 0-2399) performing
                                 frames 2400-2999, cloned onto the woman target: Pearson r of
                                 the target's and the performer's mouth opening
+enrol_switch_drops              graphs/clone_live.json --set source_model=enrol on FGNET frames
+                                0-719 (30 s; quick: 0-479) replayed paced at 24 fps: frames the
+                                flow limiter dropped in the first second after the switch from
+                                detector to AAM tracking (the note gives the drops before)
+enrol_fps                       the same graph free-running: frames per second through the whole
+                                graph (fit, map, render, side by side, encode) once enrolled
 """
 
 from __future__ import annotations
@@ -30,7 +36,7 @@ import numpy as np
 
 FIGURES = ["build_face_rtf", "face_track_error_iod_fgnet", "face_track_error_iod_fgnet_labels",
            "face_track_error_iod_grid_others", "face_track_error_iod_grid_others_labels",
-           "clone_other_performer_mouth_corr"]
+           "clone_other_performer_mouth_corr", "enrol_switch_drops", "enrol_fps"]
 SPLIT = 2400  # FGNET: build from [0, SPLIT), measure on [SPLIT, 4800)
 
 
@@ -125,7 +131,67 @@ def run(quick=False):
         "value": round(corr, 4), "unit": "r", "aim": ">= 0.8",
         "note": f"FGNET frames {SPLIT}-{SPLIT + n - 1} tracked by its build_face model, cloned "
                 f"onto the woman: target vs performer mouth opening ({int(ok.sum())} frames)"}
+    out.update(enrol_figures(quick))
     return out
+
+
+def _enrol_run(paced, stop, tmp):
+    """clone_live.json enrolling the FGNET performer: (enrolment info, drop times, stats)."""
+    import io
+    from facegraph.runtime import default_environment
+    from facegraph.runtime.events import Events
+    from facegraph.runtime.graphfile import load_graph_doc
+    from facegraph.runtime.paths import project_root
+    from facegraph.runtime.stream import StreamScheduler
+    from facegraph.runtime.validate import build_graph
+    env = default_environment()
+    path = project_root() / "graphs" / "clone_live.json"
+    sets = [("video", "data:talking_face/franck.mp4"), ("source_model", "enrol"),
+            ("paced", paced), ("src.stop", stop), ("out", f"{tmp}/live_{paced}.mp4"),
+            ("enrol_face", f"{tmp}/face_{paced}")]
+    gdoc = load_graph_doc(path, sets)
+    events = Events(stream=io.StringIO(), tty=False, keep=True)
+    mif = int(gdoc.doc["meta"]["max_in_flight"])
+    res = StreamScheduler(env, events=events, max_in_flight=mif).run(build_graph(gdoc, env))
+    drops = [e["t_us"] for e in events.log if e.get("event") == "drop"]
+    return res.values[("drive", "enrolment")], drops, res.stats
+
+
+def enrol_figures(quick=False):
+    import os
+    import tempfile
+    stop = 480 if quick else 720
+    with tempfile.TemporaryDirectory() as tmp:
+        info, drops, stats = _enrol_run(True, stop, tmp)
+        free, _, _ = _enrol_run(False, 2 * stop, tmp)  # fast: the switch comes later
+    load = os.getloadavg()[0]
+    sw = info["switch"]
+    if sw is None:
+        raise RuntimeError(f"enrolment did not switch to tracking within {stop} frames: {info}")
+    t = np.array(drops, float)
+    after = int(((t >= sw["t_us"]) & (t < sw["t_us"] + 1e6)).sum())
+    before = int((t < sw["t_us"]).sum())
+    later = int((t >= sw["t_us"] + 1e6).sum())
+    fs = free["switch"]
+    if fs is None:
+        raise RuntimeError(f"free-running enrolment did not switch within {2 * stop} frames")
+    return {
+        "enrol_switch_drops": {
+            "value": after, "unit": "frames", "aim": "0",
+            "note": f"FGNET 0-{stop - 1} paced at 24 fps, 5 s enrolment: switch at frame "
+                    f"{sw['frame']} ({sw['t_us'] / 1e6:.1f} s; face built in "
+                    f"{info['build_seconds']:.1f} s in a child process); drops while the "
+                    f"detector drove the target {before}, after the first second of tracking "
+                    f"{later}; {stats['write']['out']} of {stop} frames written; load average "
+                    f"{load:.1f} on {os.cpu_count()} cores"},
+        "enrol_fps": {
+            "value": round(free["tracked_frames"] / free["tracked_seconds"], 1),
+            "unit": "frames/s", "aim": ">= 25",
+            "note": f"the same graph free-running: {free['tracked_frames']} frames after the "
+                    f"switch (frame {fs['frame'] if fs else '-'}) in "
+                    f"{free['tracked_seconds']:.1f} s, whole graph (track, map, render, side "
+                    f"by side, H.264); load average {load:.1f}"},
+    }
 
 
 if __name__ == "__main__":  # pragma: no cover

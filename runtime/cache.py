@@ -223,6 +223,8 @@ class Cache:
                     if port not in values:
                         raise _Skip(f"output {port!r} was not produced")
                     codec, save, _ = codec_for(self.types, p.type)
+                    if values[port] is None:  # an optional output left empty: no codec needed
+                        codec, save = "builtin", save_builtin
                     try:
                         save(values[port], tmp / port)
                     except NotCacheable as exc:

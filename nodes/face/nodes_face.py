@@ -22,6 +22,7 @@ from .folder import BUILTIN_FACES, resolve_face
 
 FACE_PARAM_DOC = ("a face: " + ", ".join(BUILTIN_FACES) + ", or a face folder "
                   "(graphs/build_face.json) or AAM folder")
+ENROL = "enrol"  # a performer without a model yet: face.drive enrols them live
 
 
 def face_param(default=None):
@@ -43,12 +44,16 @@ class LoadFace(Node):
                               "bare AAM folder)", optional=True),
                "neutral": value("Array", "float64 (68, 2): the still's landmarks (None for a "
                                 "bare AAM folder)", optional=True)}
-    params = {"face": face_param(),
+    params = {"face": Param("path", None, names=tuple(BUILTIN_FACES) + (ENROL,),
+                            doc=FACE_PARAM_DOC + f"; {ENROL!r}: none yet (a live performer "
+                                "enrolled by face.drive)"),
               "augment": Param(bool, True, doc="woman, man: augment the short clip's labels "
                                                "by tracking it (helped by 'source')")}
 
     def finish(self):
         spec = self.p["face"]
+        if spec is not None and str(spec) == ENROL:
+            return {"aam": None, "still": None, "neutral": None}
         if spec is not None and str(spec) not in BUILTIN_FACES:
             spec = resolve_input_path(str(spec), None, self.ctx.data_root or None)
         face = resolve_face(spec, source=(self.values or {}).get("source"),

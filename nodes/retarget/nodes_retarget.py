@@ -27,12 +27,16 @@ class RetargetBuild(Node):
 
     type_name = "retarget.build"
     version = "1"
-    inputs = {"source": value("AAMModel", "the performer's model (e.g. GRID s1)"),
+    inputs = {"source": value("AAMModel", "the performer's model (e.g. GRID s1); absent for a "
+                              "performer enrolled live (face.drive): no mapping, the target "
+                              "as it is", optional=True),
               "target": value("AAMModel", "the face to animate")}
-    outputs = {"retargeting": value("Retargeting", "the fitted mapping"),
+    outputs = {"retargeting": value("Retargeting", "the fitted mapping (None without a source)",
+                                    optional=True),
                "target": value("AAMModel", "the target to render the mapped parameters with "
                                            "(with the appended modes when append_missing)"),
-               "report": value("Json", "captured fraction per source mode, mode counts")}
+               "report": value("Json", "captured fraction per source mode, mode counts",
+                               optional=True)}
     params = {
         **node_params(
             Retargeting,
@@ -52,12 +56,13 @@ class RetargetBuild(Node):
 
     def setup(self, values):
         self.values = values
-        for port in ("source", "target"):
-            if values.get(port) is None:
-                raise InputError(f"{self.ctx.node_id}: input {port!r} (AAMModel) is missing")
+        if values.get("target") is None:
+            raise InputError(f"{self.ctx.node_id}: input 'target' (AAMModel) is missing")
 
     def finish(self):
         p = self.p
+        if self.values.get("source") is None:  # enrolled live: face.drive maps it later
+            return {"retargeting": None, "target": self.values["target"], "report": None}
         neutrals = {k: (read_pts(p[k]) if p[k] else None)
                     for k in ("source_neutral", "target_neutral")}
         r = Retargeting(**{k: p[k] for k in Retargeting._parameter_constraints}, **neutrals)
