@@ -182,7 +182,7 @@ def enrol_figures(quick=False):
                     f"{sw['frame']} ({sw['t_us'] / 1e6:.1f} s; face built in "
                     f"{info['build_seconds']:.1f} s in a child process); drops while the "
                     f"detector drove the target {before}, after the first second of tracking "
-                    f"{later}; {stats['write']['out']} of {stop} frames written; load average "
+                    f"{later}; {stats['write']['packets']} of {stop} frames written; load average "
                     f"{load:.1f} on {os.cpu_count()} cores"},
         "enrol_fps": {
             "value": round(free["tracked_frames"] / free["tracked_seconds"], 1),

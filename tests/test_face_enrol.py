@@ -104,9 +104,9 @@ def test_clone_live_enrols_a_paced_fgnet_replay(target, tmp_path):
     info = res.values[("drive", "enrolment")]
     assert info["switch"] is not None, info
     drops = np.array([e["t_us"] for e in events.log if e.get("event") == "drop"], int)
-    written = res.stats["write"]["out"]
+    written = res.stats["write"]["packets"]
     assert written + len(drops) == n and res.stats["src"]["drops"] == len(drops)
-    assert res.stats["drive"]["out"] == written and info["tracked_frames"] >= 1
+    assert res.stats["drive"]["packets"] == written and info["tracked_frames"] >= 1
     assert info["switch"]["t_us"] not in drops  # the switch frame itself was processed
     frames, _, _ = read_video(tmp_path / "live.mp4")
     assert len(frames) == written
