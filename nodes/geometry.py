@@ -30,8 +30,6 @@ from typing import NamedTuple
 
 import cv2
 import numpy as np
-from scipy import sparse
-from scipy.spatial import Delaunay
 
 from facegraph.runtime import InputError
 
@@ -272,6 +270,7 @@ def signed_areas(points, triangles):
 def delaunay(points):
     """Delaunay triangles (n_tri, 3) int of ``points`` (n, 2), counter-clockwise in x-right,
     y-down image coordinates dropped of degenerate (zero-area) triangles."""
+    from scipy.spatial import Delaunay  # deferred: heavy (CONTRIBUTING.md, "Imports")
     tri = Delaunay(np.asarray(points, dtype=np.float64)).simplices.astype(np.int64)
     area = signed_areas(points, tri)
     tri = tri[np.abs(area) > 1e-9]
@@ -349,6 +348,7 @@ class ReferenceFrame:
         self.flat_index = np.flatnonzero(inside)
         self.pixels = np.stack(np.divmod(self.flat_index, w), axis=1)
         rows = np.repeat(np.arange(h * w), 3)
+        import scipy.sparse as sparse  # deferred: heavy (CONTRIBUTING.md, "Imports")
         self.B = sparse.csr_matrix((bary.ravel(), (rows, self.triangles[tri].ravel())),
                                    shape=(h * w, len(self.points)))
         self.B_masked = self.B[self.flat_index].tocsr()  # rows of the masked pixels only
@@ -536,6 +536,7 @@ def bilinear_matrix(xy, pixels, size):
     index = np.full((h, w), -1, np.int64)
     index[pixels[:, 0], pixels[:, 1]] = np.arange(len(pixels))
     import scipy.ndimage as ndimage  # deferred: heavy (CONTRIBUTING.md, "Imports")
+    import scipy.sparse as sparse  # deferred: heavy (CONTRIBUTING.md, "Imports")
     _, (nr, nc) = ndimage.distance_transform_edt(index < 0, return_indices=True)
     nearest = index[nr, nc]
     x = np.clip(xy[:, 0], 0, w - 1)

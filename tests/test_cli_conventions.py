@@ -52,6 +52,30 @@ def test_version_and_graph_help_through_a_real_process():
     assert r.returncode == 0 and "--max-in-flight" in r.stdout
 
 
+# What the quick commands must not load (CONTRIBUTING.md, "Imports": each costs 0.15-3.5 s)
+HEAVY = ("scipy", "librosa", "av", "matplotlib", "pyvista", "vtkmodules", "sklearn", "numba")
+_LOADED = f"""import sys
+from facegraph.runtime.cli import main
+try:
+    code = main(sys.argv[1:])
+finally:
+    print(sorted({{m.split('.')[0] for m in sys.modules}} & set({HEAVY!r})), file=sys.stderr)
+sys.exit(code)"""
+
+
+@pytest.mark.parametrize("args", [["nodes"], ["validate", "graphs/text_to_face.json"],
+                                  ["--help"]])
+def test_quick_commands_load_none_of_the_heavy_modules(args):
+    """CLI start-up stays well under a second because validate, nodes and --help import no
+    scipy, librosa, PyAV, matplotlib or VTK (the node modules defer them to the functions that
+    use them); checked in a fresh process, so no timing is involved."""
+    r = subprocess.run([sys.executable, "-c", _LOADED, *args], cwd=ROOT, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip(), "the command printed nothing"
+    assert r.stderr.strip().splitlines()[-1] == "[]", r.stderr
+
+
 def test_graph_help_in_process(cli, tmp_path, capsys):
     p = graph_file(tmp_path)
     with pytest.raises(SystemExit) as stop:   # argparse's help exits

@@ -31,8 +31,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import scipy.linalg
-import scipy.spatial
 
 from facegraph.runtime import InputError
 from facegraph.runtime.models import ModelFolder, read_model, write_model
@@ -219,6 +217,8 @@ class RBFMeshFitter:
         C = mesh.landmarks
         self.size_ = float(np.sqrt(((C - C.mean(0)) ** 2).sum(1).mean()))
         sigma = self.width * self.size_
+        import scipy.linalg  # deferred: heavy (CONTRIBUTING.md, "Imports")
+        import scipy.spatial.distance  # deferred: heavy (CONTRIBUTING.md, "Imports")
         K = np.exp(-scipy.spatial.distance.cdist(C, C, "sqeuclidean") / sigma ** 2)
         K[np.diag_indices_from(K)] += self.reg
         self.condition_ = float(np.linalg.cond(K))

@@ -23,7 +23,6 @@ import itertools
 from functools import lru_cache
 
 import numpy as np
-import scipy.sparse
 from numpy.polynomial import chebyshev
 
 from facegraph.nodes.common import Waveform
@@ -219,6 +218,7 @@ def _mel_basis(sr, n_fft, n_mels, fmin, fmax):
     # Sparse (each triangle spans a few bins): the product is ~0.1 ms for a clip; the dense
     # (T, 513) @ (513, 40) product goes through multi-threaded BLAS, whose thread start-up costs
     # tens of times more than the arithmetic at this size (measured on the shared 2-core box).
+    import scipy.sparse  # deferred: heavy (CONTRIBUTING.md, "Imports")
     return scipy.sparse.csr_matrix(
         librosa.filters.mel(sr=sr, n_fft=n_fft, n_mels=n_mels, fmin=fmin, fmax=fmax).astype(
             np.float64))
@@ -251,6 +251,7 @@ def _warped_mel_basis(sr, n_fft, n_mels, fmin, fmax, warp):
     rows = np.concatenate([np.nonzero(keep)[0]] * 2)
     cols = np.concatenate([lo[keep], lo[keep] + 1])
     vals = np.concatenate([1.0 - frac[keep], frac[keep]])
+    import scipy.sparse  # deferred: heavy (CONTRIBUTING.md, "Imports")
     interp = scipy.sparse.csr_matrix((vals, (rows, cols)), shape=(n_bins, n_bins))
     return scipy.sparse.csr_matrix(basis @ interp)
 

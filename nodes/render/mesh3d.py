@@ -24,8 +24,6 @@ import os
 
 import cv2
 import numpy as np
-import scipy.ndimage
-import scipy.sparse
 
 from facegraph.nodes.aam.nrsfm import _poses
 from facegraph.runtime import InputError
@@ -54,6 +52,7 @@ def vertex_normals_operator(triangles, n_vertices):
     tri = np.asarray(triangles)
     rows = tri.reshape(-1)
     cols = np.repeat(np.arange(len(tri)), 3)
+    import scipy.sparse  # deferred: heavy (CONTRIBUTING.md, "Imports")
     return scipy.sparse.csr_matrix((np.ones(len(rows)), (rows, cols)),
                                    shape=(n_vertices, len(tri)))
 
@@ -383,6 +382,7 @@ class TextureFill:
         mask = np.asarray(mask, bool)
         if not mask.any():
             raise InputError("texture fill: the mask is empty")
+        import scipy.ndimage  # deferred: heavy (CONTRIBUTING.md, "Imports")
         inner = scipy.ndimage.binary_erosion(mask, iterations=erode) if erode else mask
         if not inner.any():
             inner = mask

@@ -26,7 +26,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import scipy.optimize
 import threadpoolctl
 
 from facegraph.runtime import InputError
@@ -369,6 +368,7 @@ class VoiceNetwork:
         # machine OpenBLAS threads cost several times more than they save (measured: 3 ms vs
         # 16 ms per evaluation on 17k frames).
         with threadpoolctl.threadpool_limits(1, user_api="blas"):
+            import scipy.optimize  # deferred: heavy (CONTRIBUTING.md, "Imports")
             res = scipy.optimize.minimize(
                 lambda theta: net.loss_grad(theta, Xtr, Ytr), theta0, jac=True,
                 method="L-BFGS-B", callback=callback,

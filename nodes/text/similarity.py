@@ -13,8 +13,6 @@ is that distance scaled to 0..1 over pairs of different phones (1 = the closest 
 from __future__ import annotations
 
 import numpy as np
-from scipy.cluster.hierarchy import fcluster, linkage
-from scipy.spatial.distance import squareform
 
 from .phones import PHONES
 
@@ -190,6 +188,8 @@ def viseme_clusters(distance, *, n_visemes=12, phones=PHONES):
     sub = d[np.ix_(present, present)]
     sub = 0.5 * (sub + sub.T)
     np.fill_diagonal(sub, 0.0)
+    from scipy.cluster.hierarchy import fcluster, linkage  # deferred: heavy (CONTRIBUTING.md, "Imports")
+    from scipy.spatial.distance import squareform  # deferred: heavy (CONTRIBUTING.md, "Imports")
     z = linkage(squareform(sub, checks=False), method="average")
     labels = fcluster(z, t=min(n_visemes, len(present)), criterion="maxclust")
     groups = {}
