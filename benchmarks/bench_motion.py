@@ -3,8 +3,9 @@
 All on GRID s1's held-out clips (``split_clips``), with the sample AAM (built from training clips)
 and a unit index and a motion index built from the training clips only:
 
-- text: each held-out transcript spoken by espeak-ng, unit selection + ``speech.add_motion``
-  (seed = clip number), against the clip's own AAM track: head-centre and eye-opening standard
+- text: each held-out transcript spoken by espeak-ng, unit selection carrying the whole face
+  (pose, brows, eyes, blinks) of the recordings it selects (``UnitIndex.motion_path``, seed = clip
+  number), against the clip's own AAM track: head-centre and eye-opening standard
   deviation ratios, blinks per minute, mouth-opening standard deviation ratio.
 - lip-sync: unit selection from the clip's own aligned phones (pocketsphinx), + motion: mouth
   opening Pearson r and standard deviation ratio against the track.
@@ -61,7 +62,9 @@ def _stats(L):
     from facegraph.nodes.retarget.measures import mouth_opening
     from facegraph.nodes.speech import motion as M
     eye = M.eye_opening(L)
-    return {"head": float(np.linalg.norm(M.head_centre(L).std(0))), "eye": float(eye.std()),
+    head = M.head_centre(L)
+    return {"head": float(np.linalg.norm(head.std(0))), "eye": float(eye.std()),
+            "head_step": float(np.linalg.norm(np.diff(head, axis=0), axis=1).mean()),
             "blinks": M.detect_blinks(eye)[1], "mouth": mouth_opening(L), "frames": len(L)}
 
 
@@ -105,9 +108,8 @@ def run(quick=False):
         real.append(_stats(L))
         # text: espeak-ng's voice and timing
         wav, phones = speak(corpus[c].transcript)
-        p, _ = units.synthesize(phones)
-        mot = index.synthesize(M.prosody(wav.mono(), wav.sr, len(p)), seed=i)
-        text.append(_stats(aam.landmarks(M.apply_motion(p, mot, proj, n_shape=aam.n_shape))))
+        p, _ = units.synthesize(phones, path=units.motion_path(phones, seed=i))
+        text.append(_stats(aam.landmarks(p)))
         # lip-sync: the clip's own sound, aligned
         if c in alignment["clips"]:
             ph = alignment["clips"][c]
@@ -147,7 +149,9 @@ def run(quick=False):
         "text_head_motion_ratio": {
             "value": ratio("head", text), "unit": "ratio", "aim": "0.5 .. 2",
             "note": f"{n}: head-centre (eye corners, nose bridge) standard deviation, espeak-ng "
-                    f"text + motion / the clip's track (real {np.mean([r['head'] for r in real]):.4f} IOD)"},
+                    f"text, unit selection carrying the selected recordings' whole face / the "
+                    f"clip's track (real {np.mean([r['head'] for r in real]):.4f} IOD); mean "
+                    f"frame-to-frame head step {ratio('head_step', text):.2f}x the real one"},
         "text_eye_motion_ratio": {
             "value": ratio("eye", text), "unit": "ratio", "aim": ">= 0.7",
             "note": f"{n}: eyelid-gap standard deviation, synthesised / tracked"},

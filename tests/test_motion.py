@@ -184,10 +184,13 @@ def test_add_motion_node(grid_aam, motion_setup, grid_s1):
         run_node(AddMotion, {}, dict(values, motion=None))
 
 
-@pytest.mark.parametrize("graph", ["text_to_face", "lipsync", "voice_to_face",
-                                   "voice_to_face_linear"])
-def test_graphs_wire_the_motion_controls(graph):
-    """Every speaking-face graph passes motion, blinks and seed to speech.add_motion, whose
+@pytest.mark.parametrize("graph,node,kind", [
+    ("text_to_face", "select", "text.unit_select"), ("lipsync", "move", "speech.add_motion"),
+    ("voice_to_face", "move", "speech.add_motion"),
+    ("voice_to_face_linear", "move", "speech.add_motion")])
+def test_graphs_wire_the_motion_controls(graph, node, kind):
+    """Every speaking-face graph passes motion, blinks and seed to the node that makes the
+    motion (unit selection itself for text, speech.add_motion for a recorded voice), whose
     output is what is rendered; an out-of-range gain is a validation problem."""
     from pathlib import Path
 
@@ -197,10 +200,12 @@ def test_graphs_wire_the_motion_controls(graph):
     path = Path(__file__).resolve().parents[1] / "graphs" / f"{graph}.json"
     g = build_graph(load_graph_doc(path, sets=["motion=0.5", "blinks=false", "seed=7"]),
                     default_environment())
-    move = g.nodes["move"]
-    assert move.cls.type_name == "speech.add_motion"
+    move = g.nodes[node]
+    assert move.cls.type_name == kind
     assert (move.params["motion"], move.params["blinks"], move.params["seed"]) == (0.5, False, 7)
     raw = json.loads(path.read_text())["nodes"]
-    assert "move.params" in [v for n in raw.values() for v in (n.get("in") or {}).values()]
+    assert f"{node}.params" in [v for n in raw.values() for v in (n.get("in") or {}).values()]
+    if graph == "lipsync":   # the recorded sound's prosody moves the head, not unit selection
+        assert g.nodes["select"].params["whole_face"] is False
     with pytest.raises(Exception, match="motion"):
         build_graph(load_graph_doc(path, sets=["motion=9"]), default_environment())

@@ -69,6 +69,53 @@ def test_heldout_synthesis_follows_the_tracked_mouth(text_corpus, units):
     assert np.mean(rs) > 0.4, rs
 
 
+def test_unit_selection_carries_the_whole_face_of_its_recordings(text_corpus, units):
+    """Head pose, brows, eyes and blinks run on from the recordings of one selected instance
+    per phone: the head moves (about as much as the speaker's on unseen clips), the eyes
+    too, the mouth stays the k-instance average, the pieces of a long track join up, seeds
+    give other performances and the controls work."""
+    from facegraph.nodes.retarget.measures import mouth_opening
+    from facegraph.nodes.speech import motion as M
+    aam, tracks, alignment, _, held = text_corpus
+    head, eye, follow = [], [], []
+    for i, c in enumerate(c for c in held if c in alignment["clips"]):
+        tr = alignment["clips"][c]
+        path = units.motion_path(tr, seed=i)
+        sel = units.select(np.array([PHONE_INDEX[units.backoff(p)] for p in tr["phone"]]),
+                           np.subtract(tr["end_s"], tr["start_s"]), k=12)
+        assert all(j in row for j, row in zip(path, sel))   # one of each phone's selected
+        follow.append(np.mean(units._follows(path[:-1], path[1:])))
+        moving, _ = units.synthesize(tr, path=path)
+        plain, _ = units.synthesize(tr)
+        L, real = aam.landmarks(moving), np.asarray(tracks[c]["landmarks"])
+        head.append(np.linalg.norm(M.head_centre(L).std(0))
+                    / np.linalg.norm(M.head_centre(real).std(0)))
+        eye.append(M.eye_opening(L).std() / M.eye_opening(real).std())
+        assert np.corrcoef(mouth_opening(L), mouth_opening(aam.landmarks(plain)))[0, 1] > 0.9
+    assert 0.4 < np.median(head) < 2.5, head
+    assert np.median(eye) > 0.6, eye
+    assert np.mean(follow) > 0.2          # recordings run on over several phones
+    _, tr = E.synthesize("place green with q nine soon please")
+    path = units.motion_path(tr, seed=0)
+    whole, _ = units.synthesize(tr, path=path)
+    pieces = np.vstack([units.synthesize(tr, path=path, frame_range=(f, f + 17))[0]
+                        for f in range(0, len(whole), 17)])
+    np.testing.assert_allclose(pieces, whole, atol=1e-9)
+    assert not np.array_equal(path, units.motion_path(tr, seed=1))
+    still, _ = units.synthesize(tr, path=path, motion=0.0)
+    np.testing.assert_allclose(still[:, :4], np.tile(aam.default_similarity, (len(still), 1)),
+                               atol=1e-9)
+    assert np.std(whole[:, 2]) > 1e-3
+    calm = units.motion_path(tr, seed=0, blinks=False)
+    cum = np.r_[0, np.cumsum(units.blink_)]
+    g = units.clip_start_[units.inst_clip_[calm]]
+    f0 = g + np.round(units.inst_t0_[calm] * units.fps).astype(int)
+    f1 = g + np.ceil(units.inst_t1_[calm] * units.fps).astype(int)
+    assert np.mean(cum[f1] > cum[f0]) < 0.2    # instances without a blink where there are
+    with pytest.raises(InputError, match="motion path"):
+        units.synthesize(tr, path=path[:-1])
+
+
 def test_missing_phone_backs_off_and_is_reported(units):
     track = {"phone": ["SIL", "ZH", "OY", "SIL"], "start_s": [0, 0.2, 0.3, 0.5],
              "end_s": [0.2, 0.3, 0.5, 0.8]}
@@ -99,6 +146,9 @@ def test_save_load_roundtrip(units, tmp_path):
     units.save(tmp_path / "u")
     again = UnitIndex.load(tmp_path / "u")
     assert np.allclose(units.synthesize(tr)[0], again.synthesize(tr)[0])
+    path = units.motion_path(tr, seed=3)
+    assert np.array_equal(path, again.motion_path(tr, seed=3))
+    assert np.allclose(units.synthesize(tr, path=path)[0], again.synthesize(tr, path=path)[0])
     with pytest.raises(InputError, match=r"manifest\.json: missing \(not a model folder\)"):
         UnitIndex.load(tmp_path)
     with pytest.raises(InputError, match="field 'kind' is 'voice_network', expected a "

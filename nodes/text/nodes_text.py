@@ -166,7 +166,7 @@ class BuildUnits(Node):
     trajectories), Table 1 and viseme clusters."""
 
     type_name = "text.build_units"
-    version = "4"
+    version = "5"  # 5: pose, blinks and upper-face projectors for the whole-face trajectories
     inputs = {
         "model": value("AAMModel", "the AAM the tracks belong to"),
         "tracks": value("CorpusTracks", "{clip: {params, converged, ...}}"),
@@ -215,11 +215,13 @@ class BuildUnits(Node):
 
 class UnitSelect(Node):
     """Phones -> AAM parameter trajectory at 25 Hz by unit selection: k instances in the most
-    visually similar contexts, time-warped, averaged, cross-faded across joins. Phones missing
-    from the index back off to the most similar present phone (reported)."""
+    visually similar contexts, time-warped, averaged, cross-faded across joins (the mouth); the
+    head pose, brows, eyes and blinks run on from the recordings of one selected instance per
+    phone (a Viterbi path that keeps recordings running). Phones missing from the index back
+    off to the most similar present phone (reported)."""
 
     type_name = "text.unit_select"
-    version = "3"
+    version = "4"
     inputs = {
         "phones": value("PhoneTrack", "target phones with times"),
         "units": value("UnitIndex", "text.build_units output"),
@@ -241,6 +243,13 @@ class UnitSelect(Node):
         "articulation": Param(float, None, range=(0.0, 5.0),
                               doc="scale of the mouth's deviations from the mean (default: the "
                                   "index's, fitted on its own clips; 1: plain average)"),
+        "whole_face": Param(bool, True, doc="pose, brows, eyes and blinks from the selected "
+                            "recordings (False: the mean pose and the averaged upper face)"),
+        "motion": Param(float, 1.0, range=(0.0, 5.0),
+                        doc="head motion gain (1: as much as the recorded speaker, 0: still)"),
+        "blinks": Param(bool, True, doc="keep the recordings' blinks (False: instances "
+                                        "without one where a phone has them)"),
+        "seed": Param(int, 0, range=(0, None), doc="another seed, another performance"),
     }
 
     def setup(self, values):
@@ -261,13 +270,16 @@ class UnitSelect(Node):
         if self.model is not None:
             meta["frame_size"] = tuple(int(x) for x in self.model.frame_size)
         backoff = {}
+        kw = {"k": self.p["k"], "context": self.p["context"],
+              "duration_weight": self.p["duration_weight"]}
+        path = (u.motion_path(self.phones, seed=self.p["seed"], blinks=self.p["blinks"], **kw)
+                if self.p["whole_face"] else None)   # once: the pieces join up
         for f0 in range(0, n, step):
             f1 = min(n, f0 + step)
-            params, rep = u.synthesize(self.phones, k=self.p["k"], context=self.p["context"],
-                                       smoothing=self.p["smoothing"],
-                                       duration_weight=self.p["duration_weight"],
-                                       frame_range=(f0, f1),
-                                       articulation=self.p["articulation"])
+            params, rep = u.synthesize(self.phones, smoothing=self.p["smoothing"],
+                                       frame_range=(f0, f1), path=path,
+                                       motion=self.p["motion"],
+                                       articulation=self.p["articulation"], **kw)
             backoff.update(rep["backoff"])
             self.ctx.progress(f1, n, "unit selection (frames)")
             t_us = (np.arange(f0, f1) * (1e6 / fps)).round().astype(np.int64)

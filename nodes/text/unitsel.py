@@ -7,12 +7,21 @@ are visually most similar to the target's (and whose durations are closest), war
 target duration, averages them and cross-fades neighbouring phones over ``smoothing`` seconds
 around each join. Everything per frame is vectorised (one gather and one weighted sum for the
 whole utterance), so synthesis runs far faster than real time.
+
+The mouth is the average of the ``k`` instances; the rest of the face (head pose, brows, eyes and
+their blinks) cannot be averaged without going still, so :meth:`UnitIndex.motion_path` picks *one*
+of each phone's selected instances by dynamic programming (Hunt & Black's unit selection: the
+selection cost plus a join cost that is zero where the next phone's instance follows on in the
+same recording and the pose jump otherwise), and :meth:`UnitIndex.synthesize` carries those
+recordings' whole-face trajectories, time-warped and cross-faded like the mouth, onto the output.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from facegraph.nodes.speech.motion import (apply_motion, detect_blinks, eye_opening,
+                                            region_weights, relative_pose)
 from facegraph.runtime import InputError
 from facegraph.runtime.models import EstimatorFolder
 
@@ -151,6 +160,13 @@ class UnitIndex(EstimatorFolder):
     counts_ : np.ndarray [shape=(P,)]                   instances per phone
     n_shape_, n_app_ : int
     default_similarity_ : np.ndarray [shape=(4,)]
+    pose_ : np.ndarray [shape=(N, 4), dtype=float32]
+        Every frame's similarity relative to its clip's mean pose
+        (:func:`~facegraph.nodes.speech.motion.relative_pose`); ``pose_sd_`` its spread (4,).
+    blink_ : np.ndarray [shape=(N,), dtype=bool]   frames inside a blink (from the landmarks)
+    upper_shape_, upper_app_ : np.ndarray
+        Projectors onto the upper face (:func:`~facegraph.nodes.speech.motion.region_weights`;
+        (0, 0) when not given): what the whole-face trajectories replace.
     """
 
     _parameter_constraints = {
@@ -175,7 +191,8 @@ class UnitIndex(EstimatorFolder):
 
     # --- fitting -----------------------------------------------------------------------
     def fit(self, params, phones, *, n_shape, shape_sd=None, app_sd=None,
-            default_similarity=None, converged=None, feature_map=None, progress=None):
+            default_similarity=None, converged=None, feature_map=None, landmarks=None,
+            projectors=None, progress=None):
         """Index the instances of ``phones`` over the trajectories ``params``.
 
         Parameters
@@ -196,6 +213,11 @@ class UnitIndex(EstimatorFolder):
             Linear map from a frame's (p, lambda) to its visual features (e.g.
             :func:`mouth_feature_map`: the lip landmarks); default: the leading parameters
             divided by their standard deviations (see the class parameters).
+        landmarks : dict clip -> np.ndarray [shape=(T, 68, 2)], optional
+            The tracks as points, for the blinks (none marked without).
+        projectors : (Ms, Ma), optional
+            Upper-face projectors of the model (:func:`~facegraph.nodes.speech.motion.
+            region_weights`); without them synthesis carries no whole-face trajectory.
 
         Returns
         -------
@@ -206,7 +228,7 @@ class UnitIndex(EstimatorFolder):
         if not clips:
             raise InputError("text.build_units: no clip has both a track and an alignment")
         W = self.max_context
-        frames, starts, lens = [], [], []
+        frames, starts, lens, poses, blinks = [], [], [], [], []
         ip, ic, it0, it1, ictx = [], [], [], [], []
         row = 0
         for ci, name in enumerate(clips):
@@ -215,6 +237,10 @@ class UnitIndex(EstimatorFolder):
                 raise InputError(f"text.build_units: track of {name} has shape {P.shape} or "
                                  "non-finite values")
             frames.append(P[:, 4:])
+            poses.append(relative_pose(P[:, :4]))
+            L = None if landmarks is None else landmarks.get(name)
+            blinks.append(detect_blinks(eye_opening(L), fps=self.fps)[0]
+                          if L is not None and len(L) == len(P) else np.zeros(len(P), bool))
             starts.append(row)
             lens.append(len(P))
             row += len(P)
@@ -232,6 +258,12 @@ class UnitIndex(EstimatorFolder):
             grand = np.concatenate(frames).mean(axis=0)
             frames = [f - f.mean(axis=0) + grand for f in frames]
         self.frames_ = np.concatenate(frames).astype(np.float32)
+        self.pose_ = np.concatenate(poses).astype(np.float32)
+        self.pose_sd_ = self.pose_.std(0).astype(np.float64) + 1e-9
+        self.blink_ = np.concatenate(blinks)
+        Ms, Ma = projectors if projectors is not None else (np.zeros((0, 0)), np.zeros((0, 0)))
+        self.upper_shape_ = np.asarray(Ms, np.float32)
+        self.upper_app_ = np.asarray(Ma, np.float32)
         self.clip_start_ = np.asarray(starts, dtype=np.int64)
         self.clip_len_ = np.asarray(lens, dtype=np.int64)
         self.inst_phone_ = np.asarray(ip, dtype=np.int64)
@@ -396,7 +428,7 @@ class UnitIndex(EstimatorFolder):
         return np.nan_to_num(s, nan=0.0)
 
     def select(self, phone_ids, durations, *, which=None, k=12, context=1,
-               duration_weight=0.2, decay=0.5, exclude_clip=None):
+               duration_weight=0.2, decay=0.5, exclude_clip=None, return_cost=False):
         """The ``k`` best instances for each target phone.
 
         Parameters
@@ -412,10 +444,13 @@ class UnitIndex(EstimatorFolder):
         exclude_clip : int, optional   never pick instances of this clip (synthesising a clip
                                        of the index as if it were unseen)
 
+        return_cost : bool       also return each pick's selection cost
+
         Returns
         -------
         np.ndarray [shape=(len(which), k), dtype=int]
-            Instance indices (a phone with fewer than ``k`` instances repeats its best ones).
+            Instance indices, cheapest first (a phone with fewer than ``k`` instances repeats
+            its best ones); with ``return_cost``, ``(indices, costs)`` of that shape.
         """
         self._check_fitted()
         W = self.max_context
@@ -425,6 +460,7 @@ class UnitIndex(EstimatorFolder):
         pad = np.full(W, PHONE_INDEX["SIL"])
         padded = np.concatenate([pad, phone_ids, pad])
         out = np.zeros((len(which), k), dtype=np.int64)
+        out_cost = np.zeros((len(which), k))
         inst_dur = self.inst_t1_ - self.inst_t0_
         order = np.argsort(self.inst_phone_, kind="stable")
         bounds = np.searchsorted(self.inst_phone_[order], np.arange(len(PHONES) + 1))
@@ -443,15 +479,75 @@ class UnitIndex(EstimatorFolder):
                 cost = cost + ((1 - s[left[None, :], ctx[:, :context]]) * weights).sum(1)
                 cost = cost + ((1 - s[right[None, :], ctx[:, W:W + context]]) * weights).sum(1)
             if len(cand) > k:
-                best = cand[np.argpartition(cost, k - 1)[:k]]
+                keep = np.argpartition(cost, k - 1)[:k]
+                keep = keep[np.argsort(cost[keep], kind="stable")]
             else:
-                best = cand[np.argsort(cost)]
-                best = np.resize(best, k)
-            out[row] = best
-        return out
+                keep = np.resize(np.argsort(cost, kind="stable"), k)
+            out[row], out_cost[row] = cand[keep], cost[keep]
+        return (out, out_cost) if return_cost else out
+
+    def motion_path(self, track, *, k=12, context=1, duration_weight=0.2, seed=0, blinks=True,
+                    break_cost=0.5, join_weight=1.0, jitter=0.3, exclude_clip=None):
+        """One instance per target phone, among its ``k`` selected ones, whose recording the
+        whole face (pose, brows, eyes, blinks) is taken from.
+
+        A Viterbi search over the phones: each pick costs its selection cost (:meth:`select`)
+        plus seeded uniform noise of ``jitter`` (another seed, another performance), and each
+        join between consecutive picks costs nothing when the second follows the first in
+        the same recording (the recorded motion runs on), else ``break_cost`` plus
+        ``join_weight`` times the mean squared jump of the relative pose (in standard
+        deviations) from the end of one to the start of the other. ``blinks=False`` avoids
+        instances with a blink in them (when a phone has another).
+
+        Returns
+        -------
+        np.ndarray [shape=(n_phones,), dtype=int]   instance indices (for ``synthesize(path=)``)
+        """
+        self._check_fitted()
+        ids, ts, te = self._targets(track)
+        sel, cost = self.select(ids, te - ts, k=k, context=context, exclude_clip=exclude_clip,
+                                duration_weight=duration_weight, return_cost=True)
+        cost = cost + jitter * np.random.default_rng(seed).random(cost.shape)
+        clip = self.inst_clip_
+        start = self.clip_start_[clip]
+        last = self.clip_len_[clip] - 1
+        g0 = start + np.clip(np.round(self.inst_t0_ * self.fps).astype(int), 0, last)
+        g1 = start + np.clip(np.ceil(self.inst_t1_ * self.fps).astype(int) - 1, 0, last)
+        cum = np.r_[0, np.cumsum(self.blink_)]
+        if not blinks:
+            cost = cost + 1e3 * (cum[g1[sel] + 1] - cum[g0[sel]] > 0)
+        feat = self.pose_ / self.pose_sd_.astype(np.float32)
+        acc, back = cost[0], []
+        for i in range(1, len(ids)):
+            a, b = sel[i - 1], sel[i]
+            jump = ((feat[g0[b]][None] - feat[g1[a]][:, None]) ** 2).mean(-1)       # (k, k)
+            follows = self._follows(a[:, None], b[None])
+            total = acc[:, None] + np.where(follows, 0.0, break_cost + join_weight * jump)
+            j = np.argmin(total, axis=0)
+            back.append(j)
+            acc = total[j, np.arange(total.shape[1])] + cost[i]
+        pick = [int(np.argmin(acc))]
+        for j in reversed(back):
+            pick.append(int(j[pick[-1]]))
+        return sel[np.arange(len(ids)), pick[::-1]]
+
+    def _follows(self, a, b):
+        """True where instance ``b`` is the next phone after ``a`` in the same recording."""
+        return ((b == a + 1) & (self.inst_clip_[a] == self.inst_clip_[np.minimum(
+            b, len(self.inst_clip_) - 1)]) & (np.abs(self.inst_t0_[np.minimum(
+                b, len(self.inst_t0_) - 1)] - self.inst_t1_[a]) < 1.0 / self.fps))
+
+    def _targets(self, track):
+        """Target phone ids (after back-off), start and end times of a PhoneTrack."""
+        check_track(track)
+        if not track["phone"]:
+            raise InputError("text.unit_select: the phone track is empty")
+        ids = np.array([PHONE_INDEX[self.backoff(p)] for p in track["phone"]], dtype=np.int64)
+        return ids, np.asarray(track["start_s"], float), np.asarray(track["end_s"], float)
 
     def synthesize(self, track, *, k=12, context=1, smoothing=0.1, duration_weight=0.2,
-                   frame_range=None, articulation=None, exclude_clip=None):
+                   frame_range=None, articulation=None, exclude_clip=None, path=None,
+                   motion=1.0):
         """AAM parameters for a PhoneTrack at the index's frame rate.
 
         Parameters
@@ -469,26 +565,30 @@ class UnitIndex(EstimatorFolder):
             shrinks them); default the index's ``articulation_`` fitted on its own clips
             (:meth:`fit_articulation`), 1 when not fitted.
         exclude_clip : int, optional   see :meth:`select`
+        path : np.ndarray [shape=(n_phones,), dtype=int], optional
+            :meth:`motion_path` of the same track: the head pose, brows and eyes come from
+            these instances' recordings (warped and cross-faded as the mouth is), the mouth
+            stays the average. Default: the mean pose and the averaged upper face.
+        motion : float          head-motion gain with ``path`` (0: the mean pose)
 
         Returns
         -------
         params : np.ndarray [shape=(T, 4 + n_shape + n_app)]
-            Frame ``f`` is at ``f / fps`` s; similarity columns are ``default_similarity_``.
+            Frame ``f`` is at ``f / fps`` s; similarity columns are ``default_similarity_``
+            (composed with the recorded relative pose with ``path``).
         report : dict
             ``backoff``: {phone: used phone} for phones with no instance; ``n_frames``.
         """
         self._check_fitted()
-        check_track(track)
-        if not track["phone"]:
-            raise InputError("text.unit_select: the phone track is empty")
         if k < 1:
             raise InputError("text.unit_select: k must be >= 1")
         fps = self.fps
-        used = [self.backoff(p) for p in track["phone"]]
-        report = {"backoff": {p: u for p, u in zip(track["phone"], used) if p != u}}
-        ids = np.array([PHONE_INDEX[u] for u in used], dtype=np.int64)
-        ts = np.asarray(track["start_s"], float)
-        te = np.asarray(track["end_s"], float)
+        ids, ts, te = self._targets(track)
+        report = {"backoff": {p: PHONES[i] for p, i in zip(track["phone"], ids)
+                              if p != PHONES[i]}}
+        if path is not None and (len(path) != len(ids) or not self.upper_shape_.size):
+            raise InputError("text.unit_select: the motion path does not fit the phones, or "
+                             "the unit index has no upper-face projectors (rebuild it)")
         n_total = int(np.ceil(te[-1] * fps))
         f0, f1 = (0, n_total) if frame_range is None else (max(0, frame_range[0]),
                                                           min(n_total, frame_range[1]))
@@ -525,6 +625,24 @@ class UnitIndex(EstimatorFolder):
         out = np.empty((T, 4 + body.shape[1]))
         out[:, :4] = self.default_similarity_
         out[:, 4:] = body
+        if path is not None:
+            # the whole face runs in real time through each run of picks that follow on in
+            # one recording (its head motion and blinks unwarped), cross-faded between runs
+            path = np.asarray(path, np.int64)
+            run = np.maximum.accumulate(np.where(np.r_[False, self._follows(path[:-1], path[1:])],
+                                                 0, np.arange(len(path))))
+            first = run[live][pair_phone]
+            src = self.inst_t0_[path[first]] + (t - ts[first])
+            rec = self.inst_clip_[path[first]]
+            pose = _overlap_add(pair_frame - f0, self._sample(rec, src, self.pose_), w, T)
+            # a blink on either side of a join wins its cross-fade (not halved into a droop)
+            blink = self._sample(rec, src, self.blink_[:, None].astype(np.float32))[:, 0]
+            face = _overlap_add(pair_frame - f0, self._sample(rec, src),
+                                w * (1.0 + 50.0 * blink), T)
+            out = apply_motion(out, {"pose": pose, "shape": face[:, :self.n_shape_],
+                                     "app": face[:, self.n_shape_:]},
+                               (self.upper_shape_, self.upper_app_), gain=motion,
+                               n_shape=self.n_shape_)
         return out, report
 
     def _instance_values(self, inst, t, ps, pe):
@@ -532,18 +650,22 @@ class UnitIndex(EstimatorFolder):
         output times ``t`` (n_pairs,) of phones spanning ``[ps, pe]``: each instance is
         time-warped to the phone's duration inside it and runs in real time outside it
         (the cross-fade margins), sampled linearly between frames."""
-        fps = self.fps
         a, b = self.inst_t0_[inst], self.inst_t1_[inst]
         u = ((t - ps) / np.maximum(pe - ps, 1e-6))[:, None]
         src = np.where(u < 0, a + (t - ps)[:, None],
                        np.where(u > 1, b + (t - pe)[:, None], a + u * (b - a)))
-        clip = self.inst_clip_[inst]
-        pos = np.clip(src * fps, 0, self.clip_len_[clip] - 1)
+        return self._sample(self.inst_clip_[inst], src).mean(axis=1)
+
+    def _sample(self, clip, src, source=None):
+        """Rows of ``source`` (default ``frames_``) in recordings ``clip`` at times ``src`` (s,
+        same shape), linear between frames, held at the recording's ends."""
+        source = self.frames_ if source is None else source
+        pos = np.clip(src * self.fps, 0, self.clip_len_[clip] - 1)
         i0 = np.floor(pos).astype(np.int64)
         i1 = np.minimum(i0 + 1, self.clip_len_[clip] - 1)
         frac = (pos - i0)[..., None]
         g0, g1 = self.clip_start_[clip] + i0, self.clip_start_[clip] + i1
-        return ((1 - frac) * self.frames_[g0] + frac * self.frames_[g1]).mean(axis=1)
+        return (1 - frac) * source[g0] + frac * source[g1]
 
     # --- reporting ---------------------------------------------------------------------
     def similarity_report(self, *, n_visemes=12, top=3):
@@ -568,10 +690,13 @@ class UnitIndex(EstimatorFolder):
 
     # --- persistence (no pickle) --------------------------------------------------------
     model_kind = "unit_index"
-    format_version = 3  # 3: articulation_; 2: the runtime's model layer (1: units.json + .npz)
+    # 4: pose_, blink_ and the upper-face projectors; 3: articulation_; 2: the runtime's model
+    # layer (1: units.json + .npz)
+    format_version = 4
     _ARRAYS = ("frames_", "clip_start_", "clip_len_", "inst_phone_", "inst_clip_", "inst_t0_",
                "inst_t1_", "inst_ctx_", "distance_", "raw_distance_", "similarity_", "counts_",
-               "default_similarity_", "feature_scale_", "feature_map_", "articulation_")
+               "default_similarity_", "feature_scale_", "feature_map_", "articulation_",
+               "pose_", "pose_sd_", "blink_", "upper_shape_", "upper_app_")
     _PARAMS = tuple(_parameter_constraints)
 
     def _fields(self):
@@ -615,5 +740,8 @@ def build_units(aam, tracks, alignment, clips=None, *, max_context=2, n_app_feat
         n_shape=aam.n_shape, shape_sd=aam.shape_sd, app_sd=aam.app_sd,
         default_similarity=aam.default_similarity,
         converged={c: np.asarray(tracks[c]["converged"]) for c in names
-                   if "converged" in tracks[c]}, feature_map=fmap, progress=progress)
+                   if "converged" in tracks[c]}, feature_map=fmap,
+        landmarks={c: np.asarray(tracks[c]["landmarks"]) for c in names
+                   if "landmarks" in tracks[c]},
+        projectors=region_weights(aam) if aam.n_points == 68 else None, progress=progress)
     return units.fit_articulation(aligned) if articulation else units
