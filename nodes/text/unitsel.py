@@ -124,6 +124,27 @@ def _overlap_add(frame, values, w, T):
     return acc / wsum[:, None]
 
 
+def _pairs(ts, te, h, fps, frames, n_total):
+    """``(phone, frame, weight)`` pairs: every output frame in ``frames`` = [f0, f1) within
+    ``[ts - h, te + h]`` of a phone, weighted 1 inside the phone and by a raised cosine to 0
+    over ``h`` outside (the cross-fade); ``h = 0``: each frame from the phone it falls in."""
+    f0, f1 = frames
+    lo = np.maximum(np.ceil((ts - h) * fps - 1e-9).astype(int), f0)
+    hi = np.minimum(np.floor((te + h) * fps - 1e-9).astype(int) + 1, f1)
+    cnt = np.maximum(hi - lo, 0)
+    phone = np.repeat(np.arange(len(ts)), cnt)
+    frame = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt) + np.repeat(lo, cnt)
+    t = frame / fps
+    ps, pe = ts[phone], te[phone]
+    outside = np.maximum(ps - t, 0) + np.maximum(t - pe, 0)
+    if h == 0:
+        w = ((t >= ps) & (t < pe)).astype(float)
+        w[(frame == n_total - 1) & (t >= pe)] = 1.0
+    else:
+        w = np.where(outside <= 0, 1.0, 0.5 * (1 + np.cos(np.pi * np.minimum(outside / h, 1))))
+    return phone, frame, w
+
+
 class UnitIndex(EstimatorFolder):
     """An index of phone instances with contexts over a tracked, aligned corpus.
 
@@ -228,8 +249,8 @@ class UnitIndex(EstimatorFolder):
         if not clips:
             raise InputError("text.build_units: no clip has both a track and an alignment")
         W = self.max_context
-        frames, starts, lens, poses, blinks = [], [], [], [], []
-        ip, ic, it0, it1, ictx = [], [], [], [], []
+        frames, starts, lens = [], [], []
+        inst = []   # (phone, clip, t0, t1, context) of every usable instance
         row = 0
         for ci, name in enumerate(clips):
             P = np.asarray(params[name], dtype=np.float64)
@@ -237,46 +258,30 @@ class UnitIndex(EstimatorFolder):
                 raise InputError(f"text.build_units: track of {name} has shape {P.shape} or "
                                  "non-finite values")
             frames.append(P[:, 4:])
-            poses.append(relative_pose(P[:, :4]))
-            L = None if landmarks is None else landmarks.get(name)
-            blinks.append(detect_blinks(eye_opening(L), fps=self.fps)[0]
-                          if L is not None and len(L) == len(P) else np.zeros(len(P), bool))
             starts.append(row)
             lens.append(len(P))
             row += len(P)
             ok = converged.get(name) if converged is not None else None
-            for phone, t0, t1, ctx in _instances(phones[name], len(P), ok, W, self.fps):
-                ip.append(phone)
-                ic.append(ci)
-                it0.append(t0)
-                it1.append(t1)
-                ictx.append(ctx)
-        if not ip:
+            inst += [(ph, ci, t0, t1, ctx) for ph, t0, t1, ctx in _instances(
+                phones[name], len(P), ok, W, self.fps)]
+        if not inst:
             raise InputError("text.build_units: the alignments hold no usable phone instance")
         self.clip_names_ = clips
         if self.centre_clips:
             grand = np.concatenate(frames).mean(axis=0)
             frames = [f - f.mean(axis=0) + grand for f in frames]
         self.frames_ = np.concatenate(frames).astype(np.float32)
-        self.pose_ = np.concatenate(poses).astype(np.float32)
-        self.pose_sd_ = self.pose_.std(0).astype(np.float64) + 1e-9
-        self.blink_ = np.concatenate(blinks)
-        Ms, Ma = projectors if projectors is not None else (np.zeros((0, 0)), np.zeros((0, 0)))
-        self.upper_shape_ = np.asarray(Ms, np.float32)
-        self.upper_app_ = np.asarray(Ma, np.float32)
+        self._index_whole_face(params, landmarks, projectors, default_similarity)
         self.clip_start_ = np.asarray(starts, dtype=np.int64)
         self.clip_len_ = np.asarray(lens, dtype=np.int64)
+        ip, ic, it0, it1, ictx = zip(*inst)
         self.inst_phone_ = np.asarray(ip, dtype=np.int64)
         self.inst_clip_ = np.asarray(ic, dtype=np.int64)
-        self.inst_t0_ = np.asarray(it0)
-        self.inst_t1_ = np.asarray(it1)
+        self.inst_t0_ = np.asarray(it0, dtype=float)
+        self.inst_t1_ = np.asarray(it1, dtype=float)
         self.inst_ctx_ = np.asarray(ictx, dtype=np.int64).reshape(len(ip), 2 * W)
         self.n_shape_ = int(n_shape)
         self.n_app_ = int(self.frames_.shape[1] - n_shape)
-        all_params = np.concatenate([np.asarray(params[c], float) for c in clips])
-        self.default_similarity_ = (np.asarray(default_similarity, float).reshape(4)
-                                    if default_similarity is not None
-                                    else all_params[:, :4].mean(axis=0))
         self.feature_scale_ = self._feature_scale(shape_sd, app_sd)
         self.feature_map_ = (np.zeros((0, 0), np.float32) if feature_map is None
                              else np.asarray(feature_map, np.float32))
@@ -286,6 +291,26 @@ class UnitIndex(EstimatorFolder):
         self._fit_similarity(progress)
         self.articulation_ = np.float64(1.0)   # until fit_articulation
         return self
+
+    def _index_whole_face(self, params, landmarks, projectors, default_similarity):
+        """``pose_``, ``pose_sd_``, ``blink_``, the upper-face projectors and
+        ``default_similarity_`` (the corpus mean unless given) of the clips."""
+        sims = np.concatenate([np.asarray(params[c], float)[:, :4] for c in self.clip_names_])
+        self.default_similarity_ = (sims.mean(0) if default_similarity is None else
+                                    np.asarray(default_similarity, float).reshape(4))
+        poses, blinks = [], []
+        for name in self.clip_names_:
+            P = np.asarray(params[name], float)
+            poses.append(relative_pose(P[:, :4]))
+            L = None if landmarks is None else landmarks.get(name)
+            blinks.append(detect_blinks(eye_opening(L), fps=self.fps)[0]
+                          if L is not None and len(L) == len(P) else np.zeros(len(P), bool))
+        self.pose_ = np.concatenate(poses).astype(np.float32)
+        self.pose_sd_ = self.pose_.std(0).astype(np.float64) + 1e-9
+        self.blink_ = np.concatenate(blinks)
+        Ms, Ma = projectors if projectors is not None else (np.zeros((0, 0)), np.zeros((0, 0)))
+        self.upper_shape_ = np.asarray(Ms, np.float32)
+        self.upper_app_ = np.asarray(Ma, np.float32)
 
     def _feature_scale(self, shape_sd, app_sd):
         """Per-column weights of ``frames_`` for the visual features (0 = unused)."""
@@ -599,22 +624,9 @@ class UnitIndex(EstimatorFolder):
         live = np.flatnonzero((te + h >= t_lo) & (ts - h <= t_hi))
         sel = self.select(ids, te - ts, which=live, k=k, context=context, exclude_clip=exclude_clip,
                           duration_weight=duration_weight) if len(live) else np.zeros((0, k), int)
-        # (frame, phone) pairs: every frame within [ts - h, te + h] of a live phone
-        lo = np.maximum(np.ceil((ts[live] - h) * fps - 1e-9).astype(int), f0)
-        hi = np.minimum(np.floor((te[live] + h) * fps - 1e-9).astype(int) + 1, f1)
-        cnt = np.maximum(hi - lo, 0)
-        pair_phone = np.repeat(np.arange(len(live)), cnt)
-        pair_frame = (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-                      + np.repeat(lo, cnt))
+        pair_phone, pair_frame, w = _pairs(ts[live], te[live], h, fps, (f0, f1), n_total)
         t = pair_frame / fps
         ps, pe = ts[live][pair_phone], te[live][pair_phone]
-        # cross-fade weight: 1 inside the phone, raised cosine to 0 over h outside
-        outside = np.maximum(ps - t, 0) + np.maximum(t - pe, 0)
-        w = np.where(outside <= 0, 1.0, 0.5 * (1 + np.cos(np.pi * np.minimum(outside / h, 1.0)))
-                     if h > 0 else 0.0)
-        if h == 0:  # hard joins: each frame from the phone it falls in
-            w = ((t >= ps) & (t < pe)).astype(float)
-            w[(pair_frame == n_total - 1) & (t >= pe)] = 1.0
         values = self._instance_values(sel[pair_phone], t, ps, pe)
         body = _overlap_add(pair_frame - f0, values, w, f1 - f0)
         T = f1 - f0
@@ -626,24 +638,31 @@ class UnitIndex(EstimatorFolder):
         out[:, :4] = self.default_similarity_
         out[:, 4:] = body
         if path is not None:
-            # the whole face runs in real time through each run of picks that follow on in
-            # one recording (its head motion and blinks unwarped), cross-faded between runs
-            path = np.asarray(path, np.int64)
-            run = np.maximum.accumulate(np.where(np.r_[False, self._follows(path[:-1], path[1:])],
-                                                 0, np.arange(len(path))))
-            first = run[live][pair_phone]
-            src = self.inst_t0_[path[first]] + (t - ts[first])
-            rec = self.inst_clip_[path[first]]
-            pose = _overlap_add(pair_frame - f0, self._sample(rec, src, self.pose_), w, T)
-            # a blink on either side of a join wins its cross-fade (not halved into a droop)
-            blink = self._sample(rec, src, self.blink_[:, None].astype(np.float32))[:, 0]
-            face = _overlap_add(pair_frame - f0, self._sample(rec, src),
-                                w * (1.0 + 50.0 * blink), T)
-            out = apply_motion(out, {"pose": pose, "shape": face[:, :self.n_shape_],
-                                     "app": face[:, self.n_shape_:]},
-                               (self.upper_shape_, self.upper_app_), gain=motion,
-                               n_shape=self.n_shape_)
+            first = np.asarray(path, np.int64)
+            out = self._whole_face(out, first, live[pair_phone], pair_frame - f0, t, ts, w,
+                                   motion)
         return out, report
+
+    def _whole_face(self, out, path, phone, frame, t, ts, w, gain):
+        """``out`` (T, n_params) with the pose and upper face of the ``path`` recordings, from
+        the (output frame ``frame``, target ``phone``) pairs at times ``t`` with cross-fade
+        weights ``w`` (as the mouth's): the whole face runs in real time through each run of
+        picks that follow on in one recording (its head motion and blinks unwarped),
+        cross-faded between runs."""
+        run = np.maximum.accumulate(np.where(np.r_[False, self._follows(path[:-1], path[1:])],
+                                             0, np.arange(len(path))))
+        first = run[phone]
+        src = self.inst_t0_[path[first]] + (t - ts[first])
+        rec = self.inst_clip_[path[first]]
+        T = len(out)
+        pose = _overlap_add(frame, self._sample(rec, src, self.pose_), w, T)
+        # a blink on either side of a join wins its cross-fade (not halved into a droop)
+        blink = self._sample(rec, src, self.blink_[:, None].astype(np.float32))[:, 0]
+        face = _overlap_add(frame, self._sample(rec, src), w * (1.0 + 50.0 * blink), T)
+        return apply_motion(out, {"pose": pose, "shape": face[:, :self.n_shape_],
+                                  "app": face[:, self.n_shape_:]},
+                            (self.upper_shape_, self.upper_app_), gain=gain,
+                            n_shape=self.n_shape_)
 
     def _instance_values(self, inst, t, ps, pe):
         """The mean over the selected instances ``inst`` (n_pairs, k) of their parameters at
