@@ -133,9 +133,10 @@ def test_dense_model_follows_the_sparse_aam(grid, mesh):
     d2 = dense.vertices2d(p)
     # the dense mesh passes through the sparse shape (pixels of the reference frame)
     assert np.abs(d2[:, mesh.landmark_index] - sparse).max() < 0.05
-    # and matches the RBF fit of each shape to a fraction of a pixel (the linear shortcut
-    # holds the alignment at the mean shape's; the full fit re-aligns per shape)
+    # and matches the (untangled) RBF fit of each shape to a fraction of a pixel (the linear
+    # shortcut holds the alignment at the mean shape's; the full fit re-aligns per shape)
     f = RBFMeshFitter().fit(mesh)
+    f.untangle(np.asarray(aam.shape_mean, float).reshape(-1, 2))
     direct = f.transform(dense.mean2d[mesh.landmark_index] + (sparse[0] - aam.shape_instance(
         np.zeros(aam.n_shape))))[:, :2]
     assert np.abs(direct - d2[0]).max() < 0.25
@@ -233,3 +234,26 @@ def test_nrsfm_node_from_corpus_and_tracks():
         shapes_from_tracks({"a": {"landmarks": L, "converged": np.zeros(75, bool)}}, "all")
     with pytest.raises(InputError, match="no clips named"):
         shapes_from_tracks(tracks, ["zz"])
+
+
+def test_untangle_removes_the_folds_at_the_mouth_corners(grid, mesh):
+    """On GRID s1's mean shape the RBF folds triangles over in the cheek between the nose wing
+    and the mouth corner (their texture showed mirrored: a crease); untangling the operator
+    leaves at most a few, keeps the landmarks exact, and the dense model records both counts."""
+    from facegraph.nodes.aam.dense import _signed_area
+    aam, dense = grid
+    assert dense.info["folds_untangled"][1] <= 2
+    s0 = np.asarray(aam.shape_mean, float).reshape(-1, 2)
+    f = RBFMeshFitter().fit(mesh)
+    a0 = _signed_area(mesh.vertices, mesh.triangles)
+    reliable = np.abs(a0) > 0.1 * np.median(np.abs(a0))
+
+    def folds(fitter):
+        V = fitter.transform(s0)
+        return int((reliable & (np.sign(_signed_area(V, mesh.triangles)) != np.sign(a0))).sum())
+
+    n0 = folds(f)
+    before, after = f.untangle(s0)
+    assert before == n0 >= 5 and after == folds(f) <= 2
+    np.testing.assert_allclose(f.transform(s0)[mesh.landmark_index, :2], s0, atol=0.05)
+    assert f.untangle(s0)[0] == after          # idempotent on what is left

@@ -289,6 +289,46 @@ class RBFMeshFitter:
         xy = (self._V2c + self.interp_ @ resid) @ np.array([[ca, sa], [-sa, ca]]) + mu
         return np.column_stack([xy, self.mesh_.vertices[:, 2] * np.sqrt(s2)])
 
+    def untangle(self, shape):
+        """Remove the folds the interpolation makes for ``shape``; returns (folds before, after).
+
+        Where the landmark map and the sparse shape disagree on the order of nearby points
+        (the cheek between the nose wing and the mouth corner), the RBF folds triangles over:
+        their texture shows mirrored, a crease from the mouth corner into the cheek. The rows
+        of :attr:`interp_` of the free vertices of the folded triangles and their neighbours
+        are replaced by the harmonic interpolation of the rows around them (the displacement
+        of each vertex the mean of its neighbours'), which is fold-free away from the
+        constraints. The operator stays linear, so every shape it makes dense (modes, 3D)
+        gets the same fix. Triangles nearly edge-on in the mesh's frontal view (area under a
+        tenth of the median) have no reliable orientation and are not counted.
+        """
+        self._check_fitted()
+        tri = self.mesh_.triangles
+        a0 = _signed_area(self.mesh_.vertices, tri)
+        reliable = np.abs(a0) > 0.1 * np.median(np.abs(a0))
+
+        def folds():
+            return np.flatnonzero(reliable & (np.sign(_signed_area(
+                self.transform(shape), tri)) != np.sign(a0)))
+
+        before = folds()
+        if not len(before):
+            return 0, 0
+        n = self.mesh_.n_vertices   # a few hundred: dense matrices are fine
+        adj = np.zeros((n, n))
+        for i, j in ((0, 1), (1, 2), (2, 0)):
+            adj[tri[:, i], tri[:, j]] = adj[tri[:, j], tri[:, i]] = 1.0
+        zone = np.zeros(n, bool)
+        zone[tri[before].ravel()] = True
+        zone |= adj @ zone > 0
+        zone[self.mesh_.landmark_index] = False
+        lap = np.diag(adj.sum(1)) - adj
+        fi, bi = np.flatnonzero(zone), np.flatnonzero(~zone)
+        self.interp_ = self.interp_.copy()
+        self.interp_[fi] = np.linalg.solve(lap[np.ix_(fi, fi)],
+                                           -lap[np.ix_(fi, bi)] @ self.interp_[bi])
+        return len(before), len(folds())
+
     def displace(self, displacement):
         """The dense displacement field of sparse displacements in the mesh frame.
 
@@ -301,6 +341,12 @@ class RBFMeshFitter:
         np.ndarray [shape=(..., n_vertices, d)]
         """
         return np.einsum("vl,...ld->...vd", self.interp_, displacement)
+
+
+def _signed_area(vertices, triangles):
+    """Signed area of each triangle's x, y projection (positive: counter-clockwise)."""
+    a, b, c = (vertices[triangles[:, i], :2] for i in range(3))
+    return 0.5 * ((b - a)[:, 0] * (c - a)[:, 1] - (b - a)[:, 1] * (c - a)[:, 0])
 
 
 def _p_to_c_map(S, modes3, shape_params=None, coefs=None):
@@ -410,6 +456,7 @@ class DenseAAM(ModelFolder):
                              f"AAM {n}")
         fitter = RBFMeshFitter(width=width, reg=reg).fit(mesh)
         s0 = np.asarray(aam.shape_mean, float)
+        folds = fitter.untangle(s0)   # the crease from the mouth corner (see untangle)
         S = np.asarray(aam.shape_modes, float).reshape(-1, n, 2)
         h, w = (int(x) for x in aam.ref_size)
 
@@ -444,6 +491,7 @@ class DenseAAM(ModelFolder):
 
         p_to_c, how = _p_to_c_map(S, modes3, shape_params, coefs)
         info = {"rbf_width": width, "rbf_reg": reg, "rbf_condition": fitter.condition_,
+                "folds_untangled": list(folds),
                 "p_to_c": how, "n_points": n, "mesh": mesh.source,
                 "nrsfm": dict(getattr(basis, "info_", {}) or {})}
         return cls(mesh.triangles, mean2d, modes2d, dense3, modes3d, p_to_c, uv,

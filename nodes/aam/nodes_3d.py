@@ -161,7 +161,7 @@ class DenseModel(Node):
     in the AAM's reference frame. With ``path``, also written as a model folder."""
 
     type_name = "aam.dense_model"
-    version = "2"
+    version = "3"  # 3: the RBF untangled at the mouth corners (RBFMeshFitter.untangle)
     inputs = {
         "model": value("AAMModel", "the AAM"),
         "basis": value("Json", "aam.nrsfm's basis"),
