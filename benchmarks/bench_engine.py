@@ -24,8 +24,10 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 FIGURES = ["batch_peak_rss_mb_75_frames", "batch_peak_rss_mb_4800_frames",
-           "stream_peak_rss_mb_4800_frames", "stream_rss_growth_bytes_per_packet",
-           "cancel_latency_s", "dask_speedup_2_workers"]
+           "batch_peak_rss_mb_90000_frames", "stream_peak_rss_mb_4800_frames",
+           "batch_peak_rss_mb_voice_to_face_1h", "stream_rss_growth_bytes_per_packet",
+           "soak_drop_fraction", "soak_rss_growth_kb_per_s", "cancel_latency_s",
+           "dask_speedup_2_workers"]
 
 
 def _env(bench_only=False):
@@ -38,20 +40,42 @@ def _env(bench_only=False):
     return env
 
 
+def run_peak(cmd, cwd, env=None, timeout=3600, samples=None, stdout=None):
+    """Run ``cmd``; ``(exit code, peak RSS bytes, seconds, stderr tail)``. The peak is the
+    child's ``VmHWM`` (/proc/PID/status), polled: unlike ``ru_maxrss`` it starts afresh at
+    ``exec``, so the parent's size (copied by fork) is not counted. ``samples``: a list that
+    gets ``(seconds, VmRSS bytes)`` pairs; ``stdout``: a file for the child's output."""
+    t0 = time.perf_counter()
+    with tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=stdout or subprocess.DEVNULL,
+                                stderr=err, text=True)
+        peak = 0
+        try:
+            while proc.poll() is None:
+                try:
+                    status = Path(f"/proc/{proc.pid}/status").read_text()
+                    peak = max(peak, int(status.split("VmHWM:")[1].split()[0]) * 1024)
+                    if samples is not None:
+                        samples.append((time.perf_counter() - t0,
+                                        int(status.split("VmRSS:")[1].split()[0]) * 1024))
+                except (OSError, IndexError, ValueError):  # exiting
+                    pass
+                if time.perf_counter() - t0 > timeout:
+                    proc.kill()
+                time.sleep(0.05)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+                proc.wait()
+        err.seek(0)
+        tail = err.read()[-2000:]
+    return proc.returncode, peak, time.perf_counter() - t0, tail
+
+
 def _run(args, cwd, bench_only=False, timeout=3600):
     """``(exit code, peak RSS bytes, seconds, stderr)`` of one `facegraph` subprocess."""
-    t0 = time.perf_counter()
-    proc = subprocess.Popen([sys.executable, "-m", "facegraph", *map(str, args)], cwd=cwd,
-                            env=_env(bench_only), stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE, text=True)
-    try:
-        _, status, usage = os.wait4(proc.pid, 0)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    proc.returncode = os.waitstatus_to_exitcode(status)
-    return (proc.returncode, usage.ru_maxrss * 1024, time.perf_counter() - t0,
-            proc.stderr.read()[-2000:])
+    return run_peak([sys.executable, "-m", "facegraph", *map(str, args)], cwd, _env(bench_only),
+                    timeout)
 
 
 # --- long inputs ------------------------------------------------------------------------------
@@ -85,25 +109,90 @@ def track_peak_mb(folder, video, mode):
 
 
 def batch_memory(quick, folder):
-    long_n = 1500 if quick else 4800
-    out = {}
-    short = looped_video(folder / "v75.mp4", 75)
-    mb, secs = track_peak_mb(folder, short, "batch")
-    out["batch_peak_rss_mb_75_frames"] = {
-        "value": round(mb, 1), "unit": "MiB", "aim": "flat in the input length",
-        "note": f"track_video.json, batch, 75 frames of GRID s1 (3 s), {secs:.0f} s"}
-    longv = looped_video(folder / "vlong.mp4", long_n)
-    mb_long, secs = track_peak_mb(folder, longv, "batch")
-    out[f"batch_peak_rss_mb_{long_n}_frames" if quick else "batch_peak_rss_mb_4800_frames"] = {
-        "value": round(mb_long, 1), "unit": "MiB", "aim": "<= 1.5x the 75-frame run",
-        "note": f"the same on {long_n} frames ({long_n / 25:.0f} s, a looped GRID s1 clip): "
-                f"{mb_long / mb:.1f}x the 75-frame run, {secs:.0f} s; batch still holds whole "
-                "streams, so it grows with the input"}
-    mb_stream, secs = track_peak_mb(folder, longv, "stream")
-    out["stream_peak_rss_mb_4800_frames"] = {
-        "value": round(mb_stream, 1), "unit": "MiB", "aim": "flat",
-        "note": f"the same {long_n} frames with --mode stream, {secs:.0f} s"}
+    """track_video in batch mode on 75 frames, 4,800 (200 s) and 90,000 (1 hour; quick: 1,500
+    and no hour), and the 4,800 in streaming mode."""
+    lengths = (75, 1500) if quick else (75, 4800, 90000)
+    out, base = {}, None
+    for n in lengths:
+        video = looped_video(folder / f"v{n}.mp4", n)
+        mb, secs = track_peak_mb(folder, video, "batch")
+        base = base or mb
+        out[f"batch_peak_rss_mb_{n}_frames"] = {
+            "value": round(mb, 1), "unit": "MiB",
+            "aim": "flat in the input length" if n == 75 else "<= 1.5x the 75-frame run",
+            "note": f"track_video.json, batch (chunks of 25 frames), {n} frames "
+                    f"({n / 25:.0f} s) of a looped GRID s1 clip with its sound: "
+                    f"{mb / base:.2f}x the 75-frame run, {secs:.0f} s wall "
+                    f"({n / secs:.0f} frames/s)"}
+        if n == lengths[1]:
+            mb_stream, secs = track_peak_mb(folder, video, "stream")
+            out["stream_peak_rss_mb_4800_frames" if not quick else
+                f"stream_peak_rss_mb_{n}_frames"] = {
+                "value": round(mb_stream, 1), "unit": "MiB", "aim": "flat",
+                "note": f"the same {n} frames with --mode stream, {secs:.0f} s"}
+        if n > 75:
+            video.unlink()  # 90,000 frames are 500 MB of MP4
     return out
+
+
+def looped_wav(path, seconds, clip="bbaf2n"):
+    """A 16 kHz mono 16-bit WAV of ``seconds`` looping a GRID s1 clip's sound."""
+    import scipy.io.wavfile
+    from facegraph.nodes.io.media import read_audio
+    from facegraph.runtime.paths import data_root
+    w = read_audio(data_root() / "grid_s1" / "video" / f"{clip}.mpg", sr=16000, mono=True)
+    one = (np.asarray(w.samples)[:, 0] * 32767).astype(np.int16)
+    n = int(seconds * 16000)
+    scipy.io.wavfile.write(path, 16000, np.tile(one, -(-n // len(one)))[:n])
+    return path
+
+
+def voice_memory(quick, folder):
+    """voice_to_face.json (batch) on an hour of sound (quick: 5 minutes): completes, peak RSS."""
+    seconds = 300 if quick else 3600
+    wav = looped_wav(folder / "long.wav", seconds)
+    code, rss, secs, err = _run(["run", ROOT / "graphs" / "voice_to_face.json", "--set",
+                                 f"audio={wav}", "--set", f"out={folder}/voice.mp4", "--quiet"],
+                                folder, timeout=7200)
+    if code != 0:
+        raise RuntimeError(f"voice_to_face failed: {err}")
+    from facegraph.nodes.io.media import video_info
+    n = video_info(folder / "voice.mp4")["n_frames"]
+    (folder / "voice.mp4").unlink()
+    return {"batch_peak_rss_mb_voice_to_face_1h" if not quick else
+            "batch_peak_rss_mb_voice_to_face_5min": {
+                "value": round(rss / 2**20, 1), "unit": "MiB", "aim": "completes",
+                "note": f"voice_to_face.json in batch mode on {seconds / 60:.0f} min of looped "
+                        f"GRID s1 sound (16 kHz WAV): {n} frames written, {secs:.0f} s wall "
+                        "(trained maps from the cache)"}}
+
+
+def soak(quick, folder):
+    """A paced clone_live (real-time replay of a looped GRID s1 clip) for 10 minutes (quick:
+    1): the fraction of frames the flow limiter dropped, and RSS growth after the first
+    minute's warm-up."""
+    seconds = 60 if quick else 600
+    video = looped_video(folder / "soak.mp4", seconds * 25)
+    rss, report = [], folder / "soak.json"
+    with open(report, "w") as f:
+        code, peak, secs, err = run_peak(
+            [sys.executable, "-m", "facegraph", "run", ROOT / "graphs" / "clone_live.json",
+             "--set", f"video={video}", "--set", f"out={folder}/soak_out.mp4", "--json",
+             "--quiet"], folder, _env(), timeout=seconds * 3 + 600, samples=rss, stdout=f)
+    if code != 0:
+        raise RuntimeError(f"clone_live soak failed: {err}")
+    stats = json.loads(report.read_text())["stats"]["src"]
+    dropped = stats["drops"] / max(1, stats["drops"] + stats["packets"])
+    warm = [(t, r) for t, r in rss if t >= 60] or rss
+    slope = np.polyfit([t for t, _ in warm], [r for _, r in warm], 1)[0] if len(warm) > 2 else 0
+    note = (f"`clone_live.json` paced at 25 fps for {seconds} s ({stats['packets']} frames in, "
+            f"{stats['drops']} dropped), {secs:.0f} s wall")
+    return {"soak_drop_fraction": {"value": round(dropped, 4), "unit": "fraction",
+                                   "aim": "0 on a quiet machine", "note": note},
+            "soak_rss_growth_kb_per_s": {
+                "value": round(slope / 1024, 2), "unit": "KiB/s", "aim": "~0",
+                "note": f"slope of the same run's RSS after its first minute (peak "
+                        f"{peak / 2**20:.0f} MiB)"}}
 
 
 def stream_growth(quick, folder):
@@ -203,6 +292,7 @@ def run(quick):
     out = {}
     with tempfile.TemporaryDirectory(prefix="bench_engine_") as tmp:
         folder = Path(tmp)
-        for part in (cancel_latency, stream_growth, batch_memory, dask_speedup):
+        for part in (cancel_latency, stream_growth, batch_memory, voice_memory, soak,
+                     dask_speedup):
             out.update(part(quick, folder))
     return out

@@ -1,4 +1,4 @@
-"""The batch scheduler: whole streams as one chunk, value outputs cached on disk.
+"""The batch scheduler: streams in chunks of bounded size, value outputs cached on disk.
 
 ``BatchScheduler(env).run(graph)`` pulls from the graph's sinks (or the ``targets`` given):
 
@@ -8,10 +8,12 @@
    those files still exist), **run** when a running node or a target needs an output it cannot
    load, and **skipped** otherwise; so a fully cached graph executes nothing;
 3. the nodes to run execute in dependency order on a thread pool (independent branches in
-   parallel: numpy, OpenCV and PyAV release the GIL), each exactly as
-   :func:`facegraph.runtime.node.run_node` runs it (same context padding; a ``paced`` parameter
-   is switched off: batch mode never waits for the wall clock), and their value outputs are
-   stored in the cache.
+   parallel: numpy, OpenCV and PyAV release the GIL); nodes joined by stream connections (a
+   *segment*) run together, chunk by chunk (:mod:`facegraph.runtime.chunked`: same context
+   and state rules as one whole-stream call, so memory does not grow with the input), a node
+   without streams exactly as :func:`facegraph.runtime.node.run_node` runs it; a ``paced``
+   parameter is switched off (batch mode never waits for the wall clock), and value outputs
+   are stored in the cache.
 """
 
 from __future__ import annotations
@@ -24,6 +26,7 @@ from dataclasses import dataclass, field
 
 from .cache import Cache, signatures
 from .cancel import Cancellation
+from .chunked import DEFAULT_CHUNK, SegmentRun, internal_values, segments
 from .errors import Cancelled, FacegraphError, NodeError
 from .events import NullEvents, observed
 from .node import RunContext, run_node
@@ -136,8 +139,9 @@ def _wrap_error(spec, exc, t_us=None):
         return exc
     what = str(exc) if isinstance(exc, FacegraphError) else f"{type(exc).__name__}: {exc}"
     if isinstance(exc, MemoryError):
-        what += (" (batch mode holds each whole stream in memory; a long recording runs in "
-                 "flat memory with --mode stream)")
+        what += (" (batch mode runs streams in chunks of FACEGRAPH_CHUNK packets, but a node "
+                 "may hold what it collects, and a stream segment with a value connection "
+                 "inside it holds whole streams; --mode stream runs packet by packet)")
     at = f" at packet t={t_us} us" if t_us is not None else ""
     err = NodeError(f"node {spec.id!r} ({spec.type}){at}: {what}", spec.id, t_us)
     err.__cause__ = exc
@@ -158,14 +162,21 @@ class BatchScheduler:
         Default :func:`facegraph.runtime.paths.cache_root`.
     workers : int, optional
         Threads for independent branches (default: the CPU count, at most 4).
+    chunk : int, optional
+        Packets per chunk in stream segments (:mod:`facegraph.runtime.chunked`; default
+        ``$FACEGRAPH_CHUNK`` or 25). ``0`` holds each whole stream as one chunk (the first
+        design: memory grows with the input).
     """
 
-    def __init__(self, env, events=None, use_cache=True, cache_dir=None, workers=None):
+    def __init__(self, env, events=None, use_cache=True, cache_dir=None, workers=None,
+                 chunk=None):
         self.env = env
         self.events = observed(events if events is not None else NullEvents(), env, "batch")
         self.use_cache = use_cache
         self.cache = Cache(cache_root(cache_dir), env.types)
         self.workers = workers or max(1, min(4, os.cpu_count() or 1))
+        self.chunk = int(os.environ.get("FACEGRAPH_CHUNK", DEFAULT_CHUNK)) if chunk is None \
+            else int(chunk)
         self.cancellation = Cancellation()  # shared by every node context of a run
 
     def context(self, spec, graph, mode="batch"):
@@ -238,8 +249,20 @@ class _BatchRun:
         self.result = RunResult(graph, signatures=sigs)
         self.run_nodes = [n for n in graph.order() if self.state[n] == "run"]
         self.lock = threading.Lock()
-        self.stream_refs = {}  # (nid, port) -> number of running consumers still to read it
+        # the units the pool runs: a stream segment chunk by chunk, or one node
+        self.units, self.unit_of, self.chunked = [], {}, set()
+        whole = []  # nodes run the old way: each stream whole (see chunked.internal_values)
+        for seg in segments(graph, [n for n in self.run_nodes if n not in self.values_only]):
+            if sched.chunk and not internal_values(graph, seg):
+                self._add_unit(tuple(seg))
+                self.chunked.add(tuple(seg))
+            else:
+                whole.extend(seg)
         for n in self.run_nodes:
+            if n not in self.unit_of:
+                self._add_unit((n,))
+        self.stream_refs = {}  # (nid, port) -> number of running consumers still to read it
+        for n in whole:
             for port, (src, sport) in graph.nodes[n].inputs.items():
                 if graph.nodes[src].cls.outputs[sport].kind == "stream":
                     self.stream_refs[(src, sport)] = self.stream_refs.get((src, sport), 0) + 1
@@ -250,6 +273,11 @@ class _BatchRun:
                 sched.events.emit("node_done", node=nid, type=graph.nodes[nid].type,
                                   cached=True, seconds=0.0)
 
+    def _add_unit(self, unit):
+        self.units.append(unit)
+        for n in unit:
+            self.unit_of[n] = unit
+
     def value_of(self, src, sport):
         key = (src, sport)
         with self.lock:
@@ -258,14 +286,81 @@ class _BatchRun:
                     self.result.signatures[src], self.graph.nodes[src], sport)
             return self.result.values[key]
 
+    def execute_unit(self, unit):
+        """Run one unit (in a pool thread); returns ``{node id: seconds}``."""
+        if unit in self.chunked:
+            return self.execute_segment(unit)
+        return {unit[0]: self.execute(unit[0])}
+
+    def execute_segment(self, seg):
+        """Run a stream segment chunk by chunk (:mod:`facegraph.runtime.chunked`); returns
+        ``{node id: seconds}``."""
+        sched, graph = self.sched, self.graph
+        sched.cancellation.check()
+        members = set(seg)
+        # a member source's values that members take (a video's sound for its writer) come
+        # from its setup + finish before its stream (the node contract allows it), so the
+        # segment reads the file once
+        early = {n: None for n in seg if graph.nodes[n].cls.is_source() and any(
+            graph.nodes[c].cls.inputs[cp].kind == "value" and c in members
+            for c, cp, _ in graph.consumers(n))}
+        for n in seg:
+            sched.events.emit("node_start", node=n, type=graph.nodes[n].type)
+
+        def make_node(n):
+            spec = graph.nodes[n]
+            node = spec.cls(unpaced(spec), sched.context(spec, graph))
+            inputs = self._inputs(n)
+            try:
+                node.setup({k: inputs.get(k) for k, p in spec.cls.inputs.items()
+                            if p.kind == "value"})
+                if n in early:
+                    early[n] = node.finish() or {}
+            except Exception as exc:
+                node.close()
+                raise _wrap_error(spec, exc) from exc
+            if n in early:
+                with self.lock:
+                    self.result.values.update({(n, p): v for p, v in early[n].items()
+                                               if spec.cls.outputs.get(p, None) is not None
+                                               and spec.cls.outputs[p].kind == "value"})
+            return node
+        keep = {(n, p) for n in seg for p in graph.nodes[n].cls.stream_outputs()
+                if self.keep_streams or n in self.targets}
+        checked = set()
+
+        def check_stream(spec, out):  # an undeclared output is reported once per node
+            check_outputs(spec, out, stream_only=True,
+                          emit=None if spec.id in checked else sched.events.emit)
+            checked.add(spec.id)
+        run = SegmentRun(graph, list(seg), make_node, sched.chunk, keep,
+                         sched.cache.root / "spill", _wrap_error, check_stream,
+                         sched.cancellation.check, finished=early)
+        values, streams, seconds = run.run()
+        for n in seg:
+            spec = graph.nodes[n]
+            out = dict(values[n])
+            check_outputs(spec, out, connected={sp for _, _, sp in graph.consumers(n)},
+                          emit=sched.events.emit)
+            out.update({p: c for (m, p), c in streams.items() if m == n})
+            self.store(n, spec, out, seconds[n])
+            sched.events.emit("node_done", node=n, type=spec.type, cached=False,
+                              seconds=round(seconds[n], 6))
+        return seconds
+
+    def _inputs(self, nid):
+        """A node's value inputs (loaded from the cache when needed) and stream inputs held."""
+        spec = self.graph.nodes[nid]
+        used = spec.cls.inputs_used(spec.params)  # an input the node does not read stays unset
+        return {port: (self.value_of(src, sport) if spec.cls.inputs[port].kind == "value"
+                       else self.result.streams.get((src, sport)))
+                for port, (src, sport) in spec.inputs.items() if port in used}
+
     def execute(self, nid):
         """Run one node (in a pool thread); returns its seconds."""
         sched, graph, spec = self.sched, self.graph, self.graph.nodes[nid]
         sched.cancellation.check()
-        used = spec.cls.inputs_used(spec.params)  # an input the node does not read stays unset
-        inputs = {port: (self.value_of(src, sport) if spec.cls.inputs[port].kind == "value"
-                         else self.result.streams.get((src, sport)))
-                  for port, (src, sport) in spec.inputs.items() if port in used}
+        inputs = self._inputs(nid)
         sched.events.emit("node_start", node=nid, type=spec.type)
         t0 = time.perf_counter()
         ctx = sched.context(spec, graph)
@@ -308,20 +403,21 @@ class _BatchRun:
                         self.result.streams.pop(key, None)
 
     def drive(self, grace=3.0):
-        """Run the nodes in dependency order on the pool, independent branches in parallel.
-        On cancellation: start nothing more, give running nodes ``grace`` seconds to notice
-        ``ctx.cancelled``, then raise Cancelled (a node still busy is left to the process exit)."""
+        """Run the units (stream segments, single nodes) in dependency order on the pool,
+        independent branches in parallel. On cancellation: start nothing more, give running
+        nodes ``grace`` seconds to notice ``ctx.cancelled``, then raise Cancelled (a node still
+        busy is left to the process exit)."""
         cancel = self.sched.cancellation.cancel
-        deps = {n: {src for src, _ in self.graph.nodes[n].inputs.values()
-                    if self.state[src] == "run"} for n in self.run_nodes}
-        ready = [n for n in self.run_nodes if not deps[n]]
+        deps = {u: {self.unit_of[src] for n in u for src, _ in self.graph.nodes[n].inputs.values()
+                    if self.state[src] == "run"} - {u} for u in self.units}
+        ready = [u for u in self.units if not deps[u]]
         futures, error = {}, None
         pool = ThreadPoolExecutor(max_workers=self.sched.workers, thread_name_prefix="facegraph")
         try:
             while (ready and error is None and not cancel.is_set()) or futures:
                 while ready and error is None and not cancel.is_set():
-                    n = ready.pop(0)
-                    futures[pool.submit(self.execute, n)] = n
+                    u = ready.pop(0)
+                    futures[pool.submit(self.execute_unit, u)] = u
                 done, _ = wait(list(futures), timeout=0.1, return_when=FIRST_COMPLETED)
                 if cancel.is_set():
                     break
@@ -337,19 +433,21 @@ class _BatchRun:
         if error is not None:
             raise error
 
-    def _collect(self, n, f, error, deps, ready):
-        """A finished future: the first error, or the node's dependants made ready."""
+    def _collect(self, u, f, error, deps, ready):
+        """A finished future: the first error, or the unit's dependants made ready."""
         exc = f.exception()
         if exc is not None:
             if error is None:
-                self.sched.events.emit("error", node=n, message=str(exc))
+                self.sched.events.emit("error", node=getattr(exc, "node_id", None) or u[0],
+                                       message=str(exc))
                 return exc
             return error
-        self.result.executed.append(n)
-        self.result.seconds[n] = f.result()
-        for m in self.run_nodes:
-            if n in deps[m]:
-                deps[m].discard(n)
+        for n, secs in f.result().items():
+            self.result.executed.append(n)
+            self.result.seconds[n] = secs
+        for m in self.units:
+            if u in deps[m]:
+                deps[m].discard(u)
                 if not deps[m]:
                     ready.append(m)
         return error

@@ -30,8 +30,9 @@ The life of a node in one run (batch and streaming alike):
 4. ``finish()``: once after the last chunk (or straight after setup for a node without stream
    inputs); returns the node's value outputs as a dict. A *source*'s value outputs (a video
    file's sound track) must not depend on ``generate()`` having run: the streaming scheduler
-   may get them from ``setup`` + ``finish`` alone before the stream starts, so that nodes
-   taking them as values can be set up before the first packet.
+   may get them from ``setup`` + ``finish`` alone before the stream starts, and batch mode
+   calls a source's ``finish`` before its ``generate`` (once, on the same instance), so that
+   nodes taking them as values can be set up before the first packet.
 5. ``close()``: always, even after an error.
 
 Context: a node that needs ``b`` frames before and ``a`` frames after each output frame sets

@@ -24,6 +24,7 @@ FFmpeg's log stays off (PyAV's default): routing it into Python deadlocks with t
 
 from __future__ import annotations
 
+import os
 import re
 import warnings
 from pathlib import Path
@@ -272,7 +273,7 @@ def has_audio(path):
         container.close()
 
 
-def read_audio(path, sr=None, mono=False):
+def read_audio(path, sr=None, mono=False, spill_dir=None):
     """Decode the first audio stream of any file PyAV reads (WAV, FLAC, MP3, a video with sound).
 
     Parameters
@@ -282,6 +283,10 @@ def read_audio(path, sr=None, mono=False):
         Resample to this rate (FFmpeg's resampler); ``None`` keeps the file's own rate.
     mono : bool
         Mix down to one channel.
+    spill_dir : str or Path or None
+        Past :data:`SPILL_BYTES` of samples, decode into a file here and return them as a
+        read-only ``np.memmap`` (the file is unlinked at once), so an hour of sound (1.3 GB of
+        44.1 kHz stereo float32) does not sit in memory. ``None``: in memory.
 
     Returns
     -------
@@ -300,18 +305,65 @@ def read_audio(path, sr=None, mono=False):
         channels = 1 if mono else min(stream.codec_context.channels, 2)
         resampler = av.AudioResampler(format="flt", layout="stereo" if channels == 2 else "mono",
                                       rate=rate)
-        parts = []
+        parts = _SampleSink(channels, spill_dir)
         try:
             for frame in container.decode(stream):
                 for out in resampler.resample(frame):
-                    parts.append(out.to_ndarray().reshape(-1, channels))
+                    parts.add(out.to_ndarray().reshape(-1, channels))
             for out in resampler.resample(None):
-                parts.append(out.to_ndarray().reshape(-1, channels))
+                parts.add(out.to_ndarray().reshape(-1, channels))
+            samples = parts.samples()
         except Exception as exc:
+            parts.discard()
             raise InputError(f"{path}: audio decoding failed ({exc})") from None
-        if not parts:
+        if not len(samples):
             raise InputError(f"{path}: audio stream has no samples")
-        samples = np.concatenate(parts).astype(np.float32)
         return Waveform(samples, rate, str(path))
     finally:
         container.close()
+
+
+SPILL_BYTES = 64 * 2**20  # decoded sound beyond this goes to a file when a spill_dir is given
+
+
+class _SampleSink:
+    """Decoded float32 sample blocks: kept in memory, or appended to a file in ``folder``
+    once they pass SPILL_BYTES and read back as a memmap (see :func:`read_audio`)."""
+
+    def __init__(self, channels, folder):
+        self.channels, self.folder = channels, folder
+        self.parts, self.bytes, self.file, self.path = [], 0, None, None
+
+    def add(self, block):
+        block = np.asarray(block, np.float32)
+        if self.file is not None:
+            self.file.write(block.tobytes())
+            return
+        self.parts.append(block)
+        self.bytes += block.nbytes
+        if self.folder is not None and self.bytes > SPILL_BYTES:
+            import tempfile
+            Path(self.folder).mkdir(parents=True, exist_ok=True)
+            fd, self.path = tempfile.mkstemp(dir=self.folder, prefix=".audio.")
+            self.file = os.fdopen(fd, "wb")
+            for b in self.parts:
+                self.file.write(b.tobytes())
+            self.parts = []
+
+    def samples(self):
+        if self.file is None:
+            return (np.concatenate(self.parts) if self.parts
+                    else np.zeros((0, self.channels), np.float32))
+        self.file.close()
+        self.file = None
+        n = os.path.getsize(self.path) // (4 * self.channels)
+        try:
+            return np.memmap(self.path, np.float32, "r", shape=(n, self.channels))
+        finally:
+            os.unlink(self.path)
+
+    def discard(self):
+        if self.file is not None:
+            self.file.close()
+            self.file = None
+            os.unlink(self.path)

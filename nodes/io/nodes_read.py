@@ -62,7 +62,7 @@ class ReadVideo(Node):
                      "period_us": int(round(1e6 / self.fps)), "start_frame": start}
         self.audio = None
         if self.p["audio"] and info["has_audio"]:
-            w = media.read_audio(self.path)
+            w = media.read_audio(self.path, spill_dir=self.ctx.cache_dir or None)
             # sample 0 of the output is the first frame read (streams may start apart)
             lead = info["video_start_s"] - info["audio_start_s"]
             a = int(round((lead + start / self.fps) * w.sr))
@@ -102,7 +102,8 @@ class ReadAudio(Node):
 
     def finish(self):
         return {"audio": media.read_audio(in_path(self, "path"), sr=self.p["sr"],
-                                          mono=self.p["mono"])}
+                                          mono=self.p["mono"],
+                                          spill_dir=self.ctx.cache_dir or None)}
 
 
 class ReadCorpus(Node):

@@ -53,9 +53,15 @@ def _audio_samples(samples, where):
     if s.ndim != 2 or s.shape[1] < 1:
         raise InputError(f"{where}: audio samples must have shape (n,) or (n, channels), "
                          f"got {s.shape}")
-    if not np.all(np.isfinite(s)):
-        raise InputError(f"{where}: audio samples contain NaN or infinite values")
-    return np.clip(s, -1.0, 1.0)
+    # checked a block at a time and copied only when clipping is needed: an hour of sound
+    # (maybe a memmap, see media.read_audio) is not duplicated
+    step, clip = 1 << 20, False
+    for i in range(0, len(s), step):
+        b = s[i:i + step]
+        if not np.all(np.isfinite(b)):
+            raise InputError(f"{where}: audio samples contain NaN or infinite values")
+        clip = clip or bool(len(b) and np.abs(b).max() > 1.0)
+    return np.clip(s, -1.0, 1.0) if clip else s
 
 
 class Mp4Writer:

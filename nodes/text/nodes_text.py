@@ -318,6 +318,12 @@ class ExportTimeline(Node):
         "dat_fps": Param(float, 24.0, range=(1.0, 240.0), doc="frame rate of the Moho DAT file"),
     }
 
+    @classmethod
+    def inputs_used(cls, params):
+        # no path: nothing is written, so the phones (forced alignment of the whole
+        # recording: minutes for an hour of sound) are not computed either
+        return set(cls.inputs) if params.get("path") else set()
+
     def setup(self, values):
         self.phones, self.sim = values.get("phones"), values.get("similarity")
         self.audio = values.get("audio")

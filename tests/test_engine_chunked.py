@@ -1,0 +1,191 @@
+"""Batch mode in bounded memory (issue 12, item 1): stream segments run chunk by chunk with the
+same context and state rules as one whole-stream call, so the numbers do not depend on the chunk
+size (chunk=0 is the whole stream as one chunk), batch equals streaming, and peak memory does
+not grow with the input's length."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from facegraph.runtime import load_environment
+from facegraph.runtime.batch import BatchScheduler
+from facegraph.runtime.chunked import Spill, segments
+from facegraph.runtime.graphfile import load_graph_doc
+from facegraph.runtime.stream import StreamScheduler
+from facegraph.runtime.validate import build_graph
+
+TESTS = Path(__file__).resolve().parent
+ROOT = TESTS.parent
+
+
+@pytest.fixture(scope="module")
+def env():
+    import runtime_testnodes
+    return load_environment(extra_plugins=[("testnodes", runtime_testnodes)])
+
+
+def graph(env, nodes, **top):
+    return build_graph(load_graph_doc({"facegraph": 1, "nodes": nodes, **top}), env)
+
+
+# two sources, a value input, a join and two context nodes in a row
+from test_runtime_stream import JOIN  # noqa: E402
+
+
+@pytest.mark.parametrize("n", [1, 2, 5, 23])
+def test_numbers_do_not_depend_on_the_chunk_size(env, tmp_path, n):
+    nodes = {k: dict(v) for k, v in JOIN.items()}
+    for s in ("src", "src2"):
+        nodes[s] = {**nodes[s], "params": {**nodes[s]["params"], "n": n}}
+    g = graph(env, nodes)
+    assert [sorted(s) for s in segments(g, g.nodes)] == [
+        ["add", "col", "off", "sm", "sm2", "src", "src2"]]
+    whole = BatchScheduler(env, use_cache=False, cache_dir=tmp_path, chunk=0).run(g)
+    ref = whole.values[("col", "data")]
+    assert ref["x"].shape == (n, 1)
+    for chunk in (1, 2, 3, 7, 64):
+        got = BatchScheduler(env, use_cache=False, cache_dir=tmp_path, chunk=chunk).run(g)
+        np.testing.assert_array_equal(got.values[("col", "data")]["x"], ref["x"])
+        np.testing.assert_array_equal(got.values[("col", "data")]["t_us"], ref["t_us"])
+    s = StreamScheduler(env, use_cache=False, cache_dir=tmp_path).run(g)
+    np.testing.assert_array_equal(s.values[("col", "data")]["x"], ref["x"])
+
+
+def test_chunks_are_bounded_and_kept_streams_spill_to_disk(env, tmp_path):
+    g = graph(env, {"src": {"type": "test.counter", "params": {"n": 100}},
+                    "sm": {"type": "test.smooth", "in": {"x": "src.x"}}})
+    res = BatchScheduler(env, use_cache=False, cache_dir=tmp_path, chunk=8).run(
+        g, keep_streams=True)
+    y = res.streams[("sm", "y")]
+    assert isinstance(y.data, np.memmap) and len(y) == 100  # read back from the spill file
+    x = np.arange(100.0)
+    xp = np.concatenate([[0, 0], x, [99, 99]])
+    np.testing.assert_allclose(np.asarray(y.data)[:, 0],
+                               np.convolve(xp, np.ones(5) / 5, "valid"), rtol=1e-12)
+    assert not list((tmp_path / "spill").glob(".spill.*"))  # unlinked once mapped
+    # the counter source yields one packet per step: smooth never sees more than 8 + context
+    import runtime_testnodes
+    seen = []
+    orig = runtime_testnodes.Smooth.process
+
+    def spy(self, chunks):
+        seen.append(len(chunks["x"]))
+        return orig(self, chunks)
+    runtime_testnodes.Smooth.process = spy
+    try:
+        BatchScheduler(env, use_cache=False, cache_dir=tmp_path, chunk=8).run(g)
+    finally:
+        runtime_testnodes.Smooth.process = orig
+    assert max(seen) <= 8 + 4 and sum(n - 4 for n in seen) == 100
+
+
+def test_spill_of_objects_and_of_changing_shapes(tmp_path):
+    from facegraph.runtime import Chunk
+    s = Spill(tmp_path)
+    s.add(Chunk(np.ones((2, 3)), [0, 1]))
+    s.add(Chunk(np.ones((1, 4)), [2]))  # another shape: kept as a list from here on
+    c = s.chunk()
+    assert len(c) == 3 and [np.shape(r) for r in c.data] == [(3,), (3,), (4,)]
+    s = Spill(tmp_path)
+    s.add(Chunk([{"a": 1}], [0]))
+    assert s.chunk().data == [{"a": 1}]
+    assert Spill(tmp_path).chunk() is None
+
+
+def _real_env():
+    from facegraph.runtime import default_environment
+    return default_environment()
+
+
+def test_track_video_and_sparse_overlay_match_the_whole_stream_call(grid_s1, tmp_path):
+    """Real GRID s1: tracking (stateful: warm start across chunk boundaries) and an overlay of
+    the sparse hand labels (every 15th frame, matched by the overlay itself) give the same
+    frames and parameters in chunks of 7 as in one whole-stream call."""
+    env = _real_env()
+    video = str(grid_s1 / "video" / "bbaf2n.mpg")
+    doc = {"facegraph": 1, "nodes": {
+        "src": {"type": "io.read_video", "params": {"path": video}},
+        "lm": {"type": "io.read_landmarks",
+               "params": {"path": str(grid_s1 / "landmarks" / "bbaf2n")}},
+        "model": {"type": "face.load", "params": {"face": "grid_s1"}},
+        "fit": {"type": "aam.fit", "in": {"frames": "src.frames", "model": "model.aam"}},
+        "labels": {"type": "io.overlay", "in": {"frames": "src.frames",
+                                                "landmarks": "lm.landmarks"}},
+        "mesh": {"type": "io.overlay", "in": {"frames": "labels.frames",
+                                              "landmarks": "fit.landmarks",
+                                              "model": "model.aam"}}}}
+    g = build_graph(load_graph_doc(doc), env)
+    out = {}
+    for chunk in (0, 7):
+        res = BatchScheduler(env, use_cache=False, chunk=chunk).run(
+            g, targets=["mesh", "fit"], keep_streams=True)
+        out[chunk] = {k: np.asarray(res.streams[k].data) for k in
+                      [("mesh", "frames"), ("fit", "params"), ("labels", "frames")]}
+        assert len(res.streams[("mesh", "frames")]) == 75
+    for k in out[0]:
+        np.testing.assert_array_equal(out[7][k], out[0][k], err_msg=str(k))
+    src = np.asarray(BatchScheduler(env, use_cache=False).run(
+        build_graph(load_graph_doc({"facegraph": 1, "nodes": {"src": doc["nodes"]["src"]}}),
+                    env), keep_streams=True).streams[("src", "frames")].data)
+    drawn = np.flatnonzero((out[7][("labels", "frames")] != src).any(axis=(1, 2, 3)))
+    assert list(drawn) == [0, 15, 30, 45, 60]  # the labelled frames, and only those
+
+
+def _bench():
+    sys.path.insert(0, str(ROOT / "benchmarks"))
+    try:
+        import bench_engine
+    finally:
+        sys.path.pop(0)
+    return bench_engine
+
+
+def _peak_rss(tmp_path, video, name):
+    g = tmp_path / "copy.json"
+    g.write_text(json.dumps({"facegraph": 1, "nodes": {
+        "src": {"type": "io.read_video", "params": {"path": str(video)}},
+        "write": {"type": "io.write_video", "in": {"frames": "src.frames", "audio": "src.audio"},
+                  "params": {"path": f"out/{name}.mp4", "preset": "ultrafast"}}}}))
+    code, peak, _, err = _bench().run_peak(
+        [sys.executable, "-m", "facegraph", "run", str(g), "--no-cache", "--quiet"], tmp_path,
+        dict(os.environ), timeout=300)
+    assert code == 0, err
+    return peak
+
+
+@pytest.mark.slow
+def test_batch_peak_memory_does_not_grow_with_the_input(tmp_path):
+    """A real `facegraph run` in batch mode decoding and re-encoding 75 and 1,500 frames (a
+    GRID s1 clip looped in the test's folder): the long run's peak RSS is within 1.5x of the
+    short one's (whole streams: 1,500 x 311 KB = 450 MB more, 5.6x measured). The sound track
+    is a value, held whole: 21 MB of the difference (60 s of 44.1 kHz stereo float32)."""
+    from facegraph.nodes.io.media import video_info
+    looped = _bench().looped_video
+    short = _peak_rss(tmp_path, looped(tmp_path / "v75.mp4", 75), "short")
+    long_ = _peak_rss(tmp_path, looped(tmp_path / "v1500.mp4", 1500), "long")
+    assert video_info(tmp_path / "out" / "long.mp4")["n_frames"] == 1500
+    print(f"batch peak RSS: 75 frames {short / 2**20:.0f} MiB, 1500 frames "
+          f"{long_ / 2**20:.0f} MiB")
+    assert long_ < 1.5 * short, (short / 2**20, long_ / 2**20)
+
+
+def test_long_sound_is_decoded_to_a_memmap(grid_s1, tmp_path, monkeypatch):
+    """Past SPILL_BYTES, read_audio decodes into a file (unlinked at once) and returns a
+    memmap with the same samples as in memory; the MP4 writer takes it without a copy."""
+    from facegraph.nodes.io import media
+    from facegraph.nodes.io.writers import _audio_samples
+    clip = grid_s1 / "video" / "bbaf2n.mpg"
+    ref = media.read_audio(clip)
+    monkeypatch.setattr(media, "SPILL_BYTES", 100_000)
+    got = media.read_audio(clip, spill_dir=tmp_path / "spill")
+    assert isinstance(got.samples, np.memmap) and got.sr == ref.sr
+    np.testing.assert_array_equal(np.asarray(got.samples), ref.samples)
+    assert not list((tmp_path / "spill").iterdir())
+    assert np.shares_memory(_audio_samples(got.samples, "x"), got.samples)
