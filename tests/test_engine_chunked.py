@@ -189,3 +189,14 @@ def test_long_sound_is_decoded_to_a_memmap(grid_s1, tmp_path, monkeypatch):
     np.testing.assert_array_equal(np.asarray(got.samples), ref.samples)
     assert not list((tmp_path / "spill").iterdir())
     assert np.shares_memory(_audio_samples(got.samples, "x"), got.samples)
+
+
+def test_voice_to_face_without_a_timeline_aligns_no_phones(tmp_path):
+    """An hour of sound in voice_to_face: with timeline=null nothing is exported, so the
+    forced alignment of the whole recording (text.align) is not run at all."""
+    from facegraph.runtime.cache import signatures
+    env = _real_env()
+    g = build_graph(load_graph_doc(ROOT / "graphs" / "voice_to_face.json"), env)
+    sched = BatchScheduler(env, use_cache=False, cache_dir=tmp_path)
+    state, _ = sched.plan(g, signatures(g), g.sinks())
+    assert state["phones"] == "skip" and state["timeline"] == "run"

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import os
 import re
+import tempfile
 import warnings
 from pathlib import Path
 
@@ -342,7 +343,6 @@ class _SampleSink:
         self.parts.append(block)
         self.bytes += block.nbytes
         if self.folder is not None and self.bytes > SPILL_BYTES:
-            import tempfile
             Path(self.folder).mkdir(parents=True, exist_ok=True)
             fd, self.path = tempfile.mkstemp(dir=self.folder, prefix=".audio.")
             self.file = os.fdopen(fd, "wb")

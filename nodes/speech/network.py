@@ -253,8 +253,7 @@ class VoiceNetwork:
             clips held back for early stopping are whole groups, so no copy of a validation
             clip is fitted. Default: every clip its own group.
         progress : callable or None
-            ``progress(iteration, max_iter)`` after every L-BFGS iteration (a node passes
-            ``ctx.progress``, which raises Cancelled after Ctrl-C: training stops at once).
+            ``progress(iteration, max_iter)`` per L-BFGS iteration (``ctx.progress``: Ctrl-C).
 
         Returns
         -------
@@ -262,14 +261,12 @@ class VoiceNetwork:
         """
         validate_params(self)
         X_clips, Y_clips, masks = _check_clips(X_clips, Y_clips, masks)
-        C, H = int(self.context), int(self.hidden)
-        D, K = X_clips[0].shape[1], Y_clips[0].shape[1]
+        C, H, D, K = int(self.context), int(self.hidden), X_clips[0].shape[1], Y_clips[0].shape[1]
         rng = np.random.RandomState(self.random_state)
 
         # Whole clips (whole groups of copies) for validation, chosen by the seed.
         val, train = _split_groups(len(X_clips), groups, self.validation_fraction, rng)
-        n_val = len(val)
-        self._check_enough(train, n_val, masks, D, K)
+        self._check_enough(train, len(val), masks, D, K)
 
         # Silence floor and standardisation from the fitting clips only.
         self.silence_ = SilenceFloor(self.silence_column).fit(
@@ -306,8 +303,8 @@ class VoiceNetwork:
         self.Wl_ = parts[4] if self.skip else np.zeros((n_in, K))
         self.n_iter_ = len(self.loss_curve_)
         self.best_iter_ = state["it"]
-        self.train_clips_, self.val_clips_ = train, val
-        self.n_features_in_, self.n_outputs_ = D, K
+        self.train_clips_, self.val_clips_, self.n_features_in_, self.n_outputs_ = (
+            train, val, D, K)
 
         # Articulation gain from the clips the weights were not fitted to.
         self.gain_ = np.ones(K)
