@@ -80,22 +80,47 @@ def _run(args, cwd, bench_only=False, timeout=3600):
 
 # --- long inputs ------------------------------------------------------------------------------
 def looped_video(path, n_frames, clip="bbaf2n"):
-    """An MP4 of ``n_frames`` 360x288 frames at 25 fps (with sound) looping a GRID s1 clip."""
+    """An MP4 of ``n_frames`` 360x288 frames at 25 fps (with sound) looping a GRID s1 clip.
+
+    The clip is encoded once; longer files repeat its packets (video and sound) with shifted
+    timestamps, so an hour (90,000 frames) takes seconds to make, not an hour of encoding."""
+    import av
+    from facegraph.nodes.common import Waveform
     from facegraph.nodes.io.media import read_audio, read_video
     from facegraph.nodes.io.writers import Mp4Writer
     from facegraph.runtime.paths import data_root
+    path = Path(path)
     src = data_root() / "grid_s1" / "video" / f"{clip}.mpg"
     frames, _, fps = read_video(src)
     wave = read_audio(src)
+    one = path.with_name(f".one_{clip}.mp4")
+    if not one.exists():
+        w = Mp4Writer(one, fps, Waveform(np.asarray(wave.samples)[:int(round(
+            len(frames) / fps * wave.sr))], wave.sr, str(src)), preset="ultrafast")
+        w.write(frames)
+        w.close()
     reps = -(-n_frames // len(frames))
-    per = int(round(len(frames) / fps * wave.sr))
-    one = np.asarray(wave.samples)[:per]
-    samples = np.tile(one, (reps,) + (1,) * (one.ndim - 1))[:int(n_frames / fps * wave.sr)]
-    from facegraph.nodes.common import Waveform
-    w = Mp4Writer(path, fps, Waveform(samples, wave.sr, source=str(src)), preset="ultrafast")
-    for start in range(0, n_frames, len(frames)):
-        w.write(frames[:min(len(frames), n_frames - start)])
-    w.close()
+    with av.open(str(one)) as inp, av.open(str(path), "w", format="mp4") as out:
+        vin, ain = inp.streams.video[0], inp.streams.audio[0]
+        vout, aout = out.add_stream_from_template(vin), out.add_stream_from_template(ain)
+        packets = [p for p in inp.demux() if p.size]
+        # one loop's length in each stream's time base: frames / sound exactly one clip long
+        span = {vin.index: int(round(len(frames) / fps / vin.time_base)),
+                ain.index: int(round(len(frames) / fps / ain.time_base))}
+        n_video = 0
+        for k in range(reps):
+            for p in packets:
+                if p.stream.index == vin.index:
+                    if n_video >= n_frames:
+                        continue
+                    n_video += 1
+                shift = k * span[p.stream.index]
+                q = av.Packet(bytes(p))
+                q.pts, q.dts = p.pts + shift, p.dts + shift
+                q.duration, q.time_base = p.duration, p.time_base
+                q.is_keyframe = p.is_keyframe
+                q.stream = vout if p.stream.index == vin.index else aout
+                out.mux(q)
     return path
 
 

@@ -24,8 +24,9 @@ The life of a node in one run (batch and streaming alike):
 1. ``__init__(params, ctx)``: ``self.p`` holds validated parameters with defaults filled in.
 2. ``setup(values)``: once, with the node's value inputs (a dict, port name -> object).
 3. For a **source** (stream outputs, no stream inputs): ``generate()`` yields dicts of chunks.
-   For a node with **stream inputs**: ``process(chunks)`` once per chunk: the whole stream as one
-   chunk in batch mode, one packet at a time when streaming. It returns a dict of output chunks
+   For a node with **stream inputs**: ``process(chunks)`` once per chunk: chunks of bounded
+   size in batch mode (:mod:`facegraph.runtime.chunked`; :func:`run_node` passes the whole
+   stream as one chunk), one packet at a time when streaming. It returns a dict of output chunks
    (stream outputs only; it may omit an output for a chunk it drops).
 4. ``finish()``: once after the last chunk (or straight after setup for a node without stream
    inputs); returns the node's value outputs as a dict. A *source*'s value outputs (a video
