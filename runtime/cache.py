@@ -222,7 +222,8 @@ class Cache:
                         continue
                     if port not in values:
                         raise _Skip(f"output {port!r} was not produced")
-                    codec, save, _ = codec_for(self.types, p.type)
+                    codec, save, _ = codec_for(
+                        self.types, spec.cls.output_type(port, spec.params, self.types))
                     if values[port] is None:  # an optional output left empty: no codec needed
                         codec, save = "builtin", save_builtin
                     try:

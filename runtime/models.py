@@ -42,9 +42,13 @@ so concurrent writers never lose a write or fail, and a reader never sees the fo
 (it sees the old folder or the new one; :func:`read_model` retries when the folder was
 swapped while it read).
 
-Generic nodes: :class:`LoadModel` and :class:`SaveModel` are node bases a family subclasses with
-one class attribute (``model_class``) and its port; :func:`model_codec` gives a port type's
-cache codec (``types.add(..., **model_codec(cls, "aam"))``).
+Generic nodes: ``model.load`` (:class:`LoadAnyModel`) loads any model folder by its kind (its
+output port has the type registered for that kind: ``kind: "aam"`` feeds an ``AAMModel``
+input, ``kind: "voice_network"`` a ``VoiceNetwork`` one) and ``model.save``
+(:class:`SaveAnyModel`) writes any model. :class:`LoadModel` and :class:`SaveModel` are the
+node bases behind them, which a family may still subclass with one class attribute
+(``model_class``) and its port. :func:`model_codec` gives a port type's cache codec and
+records the class as its kind's (``types.add("AAMModel", "Model", ..., **model_codec(AAM))``).
 """
 
 from __future__ import annotations
@@ -64,8 +68,8 @@ from .node import Node, Param, value
 from .paths import resolve_input_path
 
 __all__ = ["ModelFolder", "EstimatorFolder", "StoredModel", "write_model", "read_model", "read_manifest",
-           "manifest_checksum", "LoadModel", "SaveModel", "model_codec",
-           "LAYOUT_VERSION", "MANIFEST", "ARRAYS"]
+           "manifest_checksum", "LoadModel", "SaveModel", "LoadAnyModel", "SaveAnyModel",
+           "model_codec", "model_kinds", "model_type", "LAYOUT_VERSION", "MANIFEST", "ARRAYS"]
 
 LAYOUT_VERSION = 1          # the manifest's own layout ("facegraph_model")
 MANIFEST = "manifest.json"
@@ -439,10 +443,32 @@ def _read_files(folder, m):
 
 # --- generic nodes and codecs ---------------------------------------------------------------
 
+_KINDS: dict = {}  # model kind -> class: every model port type's codec (model_codec) adds one
+
+
 def model_codec(model_class):
     """``{"save": ..., "load": ...}`` for ``types.add(name, parent, doc, **model_codec(cls))``:
-    the batch cache stores a value of this port type as its model folder."""
+    the batch cache stores a value of this port type as its model folder. Also records
+    ``cls`` as the class of its ``model_kind``, for ``model.load``."""
+    kind = getattr(model_class, "model_kind", "")
+    if kind:
+        _KINDS[kind] = model_class
     return {"save": lambda obj, folder: obj.save(folder), "load": model_class.load}
+
+
+def model_kinds():
+    """``{kind: class}`` of every model kind a loaded plugin registered a port type for."""
+    return dict(_KINDS)
+
+
+def model_type(types, kind):
+    """The port type name registered (with :func:`model_codec`) for model ``kind``, or None."""
+    cls = _KINDS.get(kind)
+    if cls is not None:
+        for name in types.names():
+            if types[name].load == cls.load:
+                return name
+    return None
 
 
 def _only(ports, what, cls):
@@ -485,3 +511,36 @@ class SaveModel(Node):
         path = Path(self.p["path"]).expanduser()
         model.save(path)
         return {"path": str(path)}
+
+
+class LoadAnyModel(LoadModel):
+    """Load any model folder by its kind (``aam``, ``voice_network``, ``unit_index``, ...): the
+    folder must hold that kind, and the output has the port type registered for it, so the
+    graph is type-checked as if the family's own load node were used."""
+
+    type_name = "model.load"
+    version = "1"
+    outputs = {"model": value("Model", "the model; its type is the one registered for 'kind' "
+                                       "(e.g. AAMModel for aam)")}
+    params = {"path": Param("path", doc="the model folder (manifest.json + its files)"),
+              "kind": Param(str, doc="the kind the folder must hold (its manifest's 'kind')")}
+
+    @classmethod
+    def output_type(cls, port, params, types):
+        return model_type(types, params.get("kind")) or super().output_type(port, params, types)
+
+    def finish(self):
+        kind = self.p["kind"]
+        self.model_class = _KINDS.get(kind)
+        if self.model_class is None:
+            raise InputError(f"{self.ctx.node_id}: unknown model kind {kind!r}; known: "
+                             f"{', '.join(sorted(_KINDS)) or 'none'}")
+        return super().finish()
+
+
+class SaveAnyModel(SaveModel):
+    """Write any model as its model folder (atomic; overwrites)."""
+
+    type_name = "model.save"
+    version = "1"
+    inputs = {"model": value("Model", "the model (any model type)")}

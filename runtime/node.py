@@ -389,6 +389,14 @@ class Node:
         return set(cls.inputs)
 
     @classmethod
+    def output_type(cls, port, params, types):
+        """The port type of output ``port`` with these (resolved) parameters; default: the
+        declared one. A node whose output type depends on a parameter (``model.load``'s
+        ``kind``) returns a subtype of its declared type; validation and the batch cache's
+        codec use it."""
+        return cls.outputs[port].type
+
+    @classmethod
     def stream_inputs(cls):
         return [n for n, p in cls.inputs.items() if p.kind == "stream"]
 

@@ -255,10 +255,11 @@ def _check_edge(nid, cls, port, ref, ins, nodes_doc, specs, env, add):
             _did_you_mean(sport, scls.outputs, "its outputs"))
         return None
     out_p, in_p = scls.outputs[sport], cls.inputs[port]
-    if not env.types.is_subtype(out_p.type, in_p.type):
+    out_t = scls.output_type(sport, specs[src].params, env.types)
+    if not env.types.is_subtype(out_t, in_p.type):
         add("type_mismatch", nid, port, ppath,
-            f"{src}.{sport} produces {out_p.type} but {nid}.{port} takes {in_p.type}",
-            f"{out_p.type} is below {' < '.join(env.types.ancestors(out_p.type)[1:]) or 'nothing'}"
+            f"{src}.{sport} produces {out_t} but {nid}.{port} takes {in_p.type}",
+            f"{out_t} is below {' < '.join(env.types.ancestors(out_t)[1:]) or 'nothing'}"
             f"; {in_p.type} takes {in_p.type} or its subtypes")
         return None
     if out_p.kind != in_p.kind:

@@ -15,6 +15,7 @@ import pytest
 from facegraph.runtime import (InputError, Node, Param, RunContext, hookimpl, load_environment,
                                run_node, value)
 from facegraph.runtime.batch import BatchScheduler
+from facegraph.runtime.errors import GraphError
 from facegraph.runtime.cache import memo
 from facegraph.runtime.graphfile import load_graph_doc
 from facegraph.runtime.models import (LoadModel, ModelFolder, SaveModel, manifest_checksum,
@@ -341,3 +342,48 @@ def test_scheduler_runs_memo_in_the_cache_it_was_given(tmp_path, monkeypatch):
     assert MemoNode.calls == [3]
     assert list((tmp_path / "flag_cache" / "memo").rglob("key.json"))
     assert not (tmp_path / "env_cache").exists()
+
+
+def _load_save_graph(folder, kind, out):
+    return {"facegraph": 1, "nodes": {
+        "load": {"type": "model.load", "params": {"path": str(folder), "kind": kind}},
+        "save": {"type": "aam.save", "in": {"aam": "load.model"}, "params": {"path": str(out)}}}}
+
+
+def test_model_load_reads_any_kind_typed_by_its_kind(grid_aam_folder, tmp_path):
+    """model.load on a real AAM folder: its output is an AAMModel (so aam.save takes it), the
+    batch cache keeps it with the AAM codec, and a folder of another kind is refused naming
+    the file and both kinds."""
+    from facegraph.nodes.aam import AAM
+    from facegraph.runtime import default_environment
+    env = default_environment()
+    g = build_graph(load_graph_doc(_load_save_graph(grid_aam_folder, "aam", tmp_path / "copy")),
+                    env)
+    first = BatchScheduler(env, cache_dir=tmp_path / "cache").run(g)
+    assert first.executed == ["load", "save"]
+    copy = AAM.load(tmp_path / "copy")
+    np.testing.assert_array_equal(copy.shape_modes, AAM.load(grid_aam_folder).shape_modes)
+    again = BatchScheduler(env, cache_dir=tmp_path / "cache").run(g)
+    assert "load" not in again.executed   # cached as an AAM model folder
+    entry = next((tmp_path / "cache").rglob("model/manifest.json"))
+    assert json.loads(entry.read_text())["kind"] == "aam"
+    # typed by kind: a voice network cannot feed aam.save
+    with pytest.raises(GraphError, match="load.model produces VoiceNetwork but save.aam takes "
+                                         "AAMModel"):
+        build_graph(load_graph_doc(_load_save_graph(grid_aam_folder, "voice_network",
+                                                    tmp_path / "x")), env)
+    # the folder must hold the kind
+    from facegraph.runtime.models import LoadAnyModel
+    with pytest.raises(InputError, match=r"manifest.json.*'aam'.*unit_index|unit_index.*'aam'"):
+        run_node(LoadAnyModel, {"path": str(grid_aam_folder), "kind": "unit_index"})
+    with pytest.raises(InputError, match="unknown model kind 'nope'; known: .*aam"):
+        run_node(LoadAnyModel, {"path": str(grid_aam_folder), "kind": "nope"})
+
+
+def test_model_save_writes_any_model(grid_aam_folder, tmp_path):
+    from facegraph.nodes.aam import AAM
+    from facegraph.runtime.models import LoadAnyModel, SaveAnyModel
+    aam = run_node(LoadAnyModel, {"path": str(grid_aam_folder), "kind": "aam"})["model"]
+    out = run_node(SaveAnyModel, {"path": str(tmp_path / "m")}, {"model": aam})
+    assert out["path"] == str(tmp_path / "m")
+    assert AAM.load(tmp_path / "m").n_params == aam.n_params

@@ -85,6 +85,8 @@ class LinearVoiceMap:
         "silence_column": [Interval(int, 0, None), None],
     }
 
+    model_kind = MODEL_KIND  # model.load's kind
+
     def __init__(self, n_components=None, *, context=0, reg=1e-3, feature="mfcc",
                  feature_options=None, silence_column=None):
         self.n_components = n_components

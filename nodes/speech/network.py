@@ -211,6 +211,7 @@ class VoiceNetwork:
         "random_state": [Interval(int, 0, 2**32 - 1)],  # what np.random.RandomState takes
     }
     _PARAMS = tuple(_parameter_constraints)  # the estimator parameters a folder keeps
+    model_kind = KIND                        # model.load's kind
 
     def __init__(self, hidden=10, context=6, *, activation="tanh", alpha=100.0, max_iter=400,
                  validation_fraction=0.15, patience=50, articulation="match", max_gain=3.0,
