@@ -3,13 +3,28 @@ share: context taken from their ``context`` parameter, and the params + landmark
 
 from __future__ import annotations
 
-from facegraph.runtime import Chunk, Node
+from facegraph.runtime import Chunk, Node, Port, value
+
+
+def map_ports(maps):
+    """``(inputs, outputs)`` of a map node: the features stream, the map(s) (``{port: value
+    port}``) and the optional AAM in; the parameters and landmarks out."""
+    inputs = {"features": Port("Features", doc="float32 (T, D) audio features, one row per "
+                                               "video frame"),
+              **maps,
+              "model": value("AAMModel", "the AAM, for the landmarks output", optional=True)}
+    outputs = {"params": Port("AAMParams", doc="(T, 4 + n_shape + n_app): the map's p and "
+                                               "lambda behind the training's default "
+                                               "similarity"),
+               "landmarks": Port("Landmarks", doc="(T, n_points, 2) 0-based frame pixels of "
+                                                  "the predicted shape (needs 'model')")}
+    return inputs, outputs
 
 
 class VoiceMapNode(Node):
-    """Base of the nodes mapping audio features to AAM parameters. Subclasses declare a
-    ``context`` parameter; the instance's ``context`` is ``(c, c)`` from it, so the schedulers
-    pad and delay each node by exactly its own context."""
+    """Base of the nodes mapping audio features to AAM parameters (ports: :func:`map_ports`).
+    Subclasses declare a ``context`` parameter; the instance's ``context`` is ``(c, c)`` from
+    it, so the schedulers pad and delay each node by exactly its own context."""
 
     def __init__(self, params=None, ctx=None):
         super().__init__(params, ctx)

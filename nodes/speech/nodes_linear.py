@@ -13,11 +13,11 @@ from pathlib import Path
 
 import numpy as np
 
-from facegraph.runtime import InputError, Node, Param, Port, value
+from facegraph.runtime import InputError, Node, Param, value
 from facegraph.runtime.models import LoadModel, model_codec
 
 from ..constraints import node_param, node_params
-from ._mapnode import VoiceMapNode
+from ._mapnode import map_ports, VoiceMapNode
 from .common import (corpus_features, full_params, select_training_clips,
                      stack_context_valid)
 from .linear import LinearVoiceMap, train_linear_map
@@ -110,15 +110,8 @@ class MapLinear(VoiceMapNode):
 
     type_name = "speech.map_linear"
     version = "1"
-    inputs = {
-        "features": Port("Features", doc="float32 (T, D) audio features, one row per video frame"),
-        "linear": value("LinearVoiceMap", "the fitted map (speech.train_linear)"),
-        "model": value("AAMModel", "the AAM, for the landmarks output", optional=True),
-    }
-    outputs = {"params": Port("AAMParams", doc="(T, 4 + n_shape + n_app): default similarity, "
-                                               "predicted p and lambda"),
-               "landmarks": Port("Landmarks", doc="(T, n_points, 2) 0-based frame pixels of "
-                                                  "the predicted shape (needs 'model')")}
+    inputs, outputs = map_ports(
+        {"linear": value("LinearVoiceMap", "the fitted map (speech.train_linear)")})
     params = {
         "context": node_param(LinearVoiceMap, "context", "frames of context on each side: at "
                               "least the model's", DEFAULT_CONTEXT),

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import numpy as np
 
-from facegraph.runtime import InputError, Node, Param, Port, value
+from facegraph.runtime import InputError, Node, Param, value
 from facegraph.runtime.models import LoadModel, SaveModel, model_codec
 
 from ..constraints import node_param, node_params
-from ._mapnode import VoiceMapNode
+from ._mapnode import map_ports, VoiceMapNode
 from .common import corpus_features, select_training_clips, warped_features
 from .network import VoiceNetwork, predict_params, train_voice_network
 from .nodes_linear import feature_options, MapLinear
@@ -124,15 +124,8 @@ class MapNetwork(VoiceMapNode):
 
     type_name = "speech.map_network"
     version = "1"
-    inputs = {
-        "features": Port("Features", doc="float32 (T, D) audio features, one row per video frame"),
-        "network": value("VoiceNetwork", "the trained network (speech.train_network)"),
-        "model": value("AAMModel", "the AAM, for the landmarks output", optional=True),
-    }
-    outputs = {"params": Port("AAMParams", doc="(T, 4 + n_shape + n_app), the network's face "
-                                               "behind the training similarity"),
-               "landmarks": Port("Landmarks", doc="(T, n_points, 2) 0-based frame pixels of "
-                                                  "the predicted shape (needs 'model')")}
+    inputs, outputs = map_ports(
+        {"network": value("VoiceNetwork", "the trained network (speech.train_network)")})
     params = {
         "context": node_param(VoiceNetwork, "context", "frames of context on each side: the "
                               "network's context (at least)", DEFAULT_CONTEXT),
@@ -200,13 +193,9 @@ class MapVoice(VoiceMapNode):
 
     type_name = "speech.map_voice"
     version = "1"
-    inputs = {
-        "features": Port("Features", doc="float32 (T, D) audio features, one row per video frame"),
-        "network": value("VoiceNetwork", "the voice network (map=network)", optional=True),
-        "linear": value("LinearVoiceMap", "the CCA-linear map (map=linear)", optional=True),
-        "model": value("AAMModel", "the AAM, for the landmarks output", optional=True),
-    }
-    outputs = dict(MapNetwork.outputs)
+    inputs, outputs = map_ports(
+        {"network": value("VoiceNetwork", "the voice network (map=network)", optional=True),
+         "linear": value("LinearVoiceMap", "the CCA-linear map (map=linear)", optional=True)})
     params = {
         "map": Param(str, "network", choices=("network", "linear"), doc="which map drives the face"),
         "context": node_param(VoiceNetwork, "context", "frames of context on each side: at "
