@@ -222,8 +222,8 @@ class Cache:
                         continue
                     if port not in values:
                         raise _Skip(f"output {port!r} was not produced")
-                    codec, save, _ = codec_for(
-                        self.types, spec.cls.output_type(port, spec.params, self.types))
+                    out_type = spec.cls.output_type(port, spec.params, self.types)
+                    codec, save, _ = codec_for(self.types, out_type)
                     if values[port] is None:  # an optional output left empty: no codec needed
                         codec, save = "builtin", save_builtin
                     try:
@@ -233,7 +233,7 @@ class Cache:
                     except Exception as exc:  # a broken codec must not fail the run
                         raise _Skip(f"output {port!r}: codec {codec!r} failed: "
                                     f"{type(exc).__name__}: {exc}") from None
-                    outputs[port] = {"codec": codec, "type": p.type}
+                    outputs[port] = {"codec": codec, "type": out_type}
                 manifest = {"format": CACHE_FORMAT, "node": spec.id, "type": spec.type,
                             "version": str(spec.cls.version), "outputs": outputs,
                             "output_paths": spec.output_paths, "seconds": seconds,
