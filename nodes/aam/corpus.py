@@ -20,7 +20,7 @@ from facegraph.nodes.common import Corpus, split_clips
 from facegraph.nodes.io.corpus import read_clip_landmarks, read_grid_corpus
 from facegraph.nodes.io.media import read_video
 from facegraph.runtime import InputError
-from facegraph.runtime.cache import memo
+from facegraph.runtime.cache import memo, memo_load
 from facegraph.runtime.models import read_model, write_model
 from facegraph.runtime.parallel import process_map
 from facegraph.runtime.paths import data_root as _data_root
@@ -261,7 +261,7 @@ def load_tracks(folder, clips=None):
 
 # --- the GRID s1 sample model ------------------------------------------------------------------
 def sample_model(data_root=None, cache=None, n_train=None, *, bootstrap_model=False,
-                 progress=None, **options):
+                 progress=None, with_tracks=True, **options):
     """GRID s1's default person-specific AAM and its tracks of all 300 clips, cached.
 
     Built from the sparse labels of the first ``n_train`` training clips of
@@ -274,9 +274,12 @@ def sample_model(data_root=None, cache=None, n_train=None, *, bootstrap_model=Fa
     :func:`facegraph.runtime.cache.memo`; a second call with the same recipe loads it, and
     concurrent callers wait for one build.
 
+    ``with_tracks=False`` returns only the AAM, and reads only the model from a cached entry
+    (its 300 tracks take most of the loading time).
+
     Returns
     -------
-    (AAM, dict {clip name: ClipTrack})
+    (AAM, dict {clip name: ClipTrack}), or the AAM alone with ``with_tracks=False``
     """
     root = _data_root(data_root) / "grid_s1"
     n_train = SAMPLE_TRAIN_CLIPS if n_train is None else int(n_train)
@@ -284,8 +287,13 @@ def sample_model(data_root=None, cache=None, n_train=None, *, bootstrap_model=Fa
            "n_train": n_train, "bootstrap": bool(bootstrap_model),
            "options": {k: (list(v) if isinstance(v, tuple) else v)
                        for k, v in sorted(options.items())}}
-    return memo(key, lambda: _build_sample(root, n_train, bootstrap_model, progress, options),
-                root=cache, save=_save_sample, load=_load_sample)
+    if not with_tracks:
+        aam = memo_load(key, root=cache, load=lambda folder: AAM.load(Path(folder) / "model"))
+        if aam is not None:
+            return aam
+    got = memo(key, lambda: _build_sample(root, n_train, bootstrap_model, progress, options),
+               root=cache, save=_save_sample, load=_load_sample)
+    return got if with_tracks else got[0]
 
 
 def _save_sample(value, folder):

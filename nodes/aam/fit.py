@@ -202,7 +202,7 @@ class Fitter:
         return apply_similarity(sim, self.aam.shape_mean)
 
     # --- fitting --------------------------------------------------------------------------
-    def fit(self, frame, init=None, iters=None, warm=True):
+    def fit(self, frame, init=None, iters=None, warm=True, appearance=None):
         """Fit one RGB frame (H, W, 3) uint8.
 
         Parameters
@@ -214,6 +214,9 @@ class Fitter:
         warm : bool
             ``init`` is close (tracking): fit only the ``warm_levels`` finest levels. A cold
             start (``warm=False``, or a detection) runs every level.
+        appearance : bool or None
+            Solve lambda (default: the fitter's ``appearance``); False leaves it 0 (for a
+            caller that solves many frames at once, as :func:`track` does).
 
         Returns
         -------
@@ -269,8 +272,8 @@ class Fitter:
         L = L + off
         sim = sim + np.r_[0.0, 0.0, off]
         ok = self._plausible(frame, L, sim) and rms <= self._threshold
-        lam = (self.aam.appearance_params(frame, L) if self.appearance
-               else np.zeros(self.aam.n_app))
+        solve = self.appearance if appearance is None else appearance
+        lam = self.aam.appearance_params(frame, L) if solve else np.zeros(self.aam.n_app)
         params = np.concatenate([sim, p, lam])
         return {"params": params, "landmarks": L, "converged": bool(ok), "residual": rms,
                 "iterations": total, "detected": detected, "settled": bool(settled)}
@@ -335,18 +338,30 @@ class Tracker:
         self.previous = None if landmarks is None else check_shapes(
             landmarks, "landmarks", self.fitter.aam.n_points)[0]
 
-    def step(self, frame, init=None):
+    def step(self, frame, init=None, appearance=None):
         """Fit the next frame: from ``init`` when given, else the previous frame's landmarks,
         else a detection. A lost frame re-initialises from a detection at once (and again at
-        the next frame when that fails too)."""
+        the next frame when that fails too). ``appearance``: as :meth:`Fitter.fit`."""
         start = init if init is not None else self.previous
-        res = self.fitter.fit(frame, start)
+        res = self.fitter.fit(frame, start, appearance=appearance)
         if not res["converged"] and not res["detected"]:
-            again = self.fitter.fit(frame, None, warm=False)
+            again = self.fitter.fit(frame, None, warm=False, appearance=appearance)
             if again["converged"] or again["residual"] < res["residual"]:
                 res = again
         self.previous = res["landmarks"] if res["converged"] else None
         return res
+
+
+_APP_BLOCK = 64   # frames whose appearance track() solves in one product (6 MB of samples)
+
+
+def _solve_appearance(aam, pending):
+    """Write lambda into each pending ``(params row, samples)`` and empty the list."""
+    if pending:
+        lam = aam.appearance_from_samples(np.stack([v for _, v in pending]))
+        for (row, _), l in zip(pending, lam):
+            row[4 + aam.n_shape:] = l
+        pending.clear()
 
 
 def track(aam, frames, init=None, init_at=None, fitter=None, progress=None):
@@ -374,13 +389,20 @@ def track(aam, frames, init=None, init_at=None, fitter=None, progress=None):
         tr.reset(init)
     init_at = init_at or {}
     out = {"params": [], "landmarks": [], "converged": [], "residual": []}
+    pending = []   # (params row, face samples) whose lambda is solved in one block
     for t, frame in enumerate(frames):
         start = init_at.get(t) if tr.previous is None else None
-        res = tr.step(frame, start)
+        res = tr.step(frame, start, appearance=False)
         for k in out:
             out[k].append(res[k])
+        # a frame without a face (no detection: infinite residual) keeps lambda = 0, as fit()
+        if fitter.appearance and np.isfinite(res["residual"]):
+            pending.append((res["params"], aam.reference.sample(frame, res["landmarks"])))
+        if len(pending) == _APP_BLOCK:
+            _solve_appearance(aam, pending)
         if progress is not None:
             progress(t + 1, None, "frames")
+    _solve_appearance(aam, pending)
     if not out["params"]:
         raise InputError("track: no frames")
     return {"params": np.array(out["params"]), "landmarks": np.array(out["landmarks"]),

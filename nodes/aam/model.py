@@ -215,14 +215,21 @@ class AAM(ModelFolder):
 
     def appearance_params(self, frame, shape):
         """lambda (n_app,) of an RGB frame (H, W, 3) whose face has ``shape`` (n, 2)."""
+        return self.appearance_from_samples(self.reference.sample(frame, shape)[None])[0]
+
+    def appearance_from_samples(self, samples):
+        """lambda (k, n_app) of ``k`` faces sampled in the reference frame (``k`` results of
+        ``reference.sample``, (k, n_pixels, 3) or (k, n_pixels * 3) float32): one product for
+        all of them (tracking solves a block of frames at once: a matrix product reads the
+        modes once, 64 matrix-vector products read them 64 times, 3x the time)."""
         if getattr(self, "_mean_proj", None) is None:  # modes @ mean, once
             # C order: the loaded modes are Fortran-ordered, and that product is 25-80x
             # slower (0.13 ms -> 3.5-10 ms per frame, threaded OpenBLAS on 2 busy cores), which
             # made it 80% of tracking time
             self._modes_c = np.ascontiguousarray(self.app_modes)
             self._mean_proj = self._modes_c @ self.app_mean.ravel()
-        v = self.reference.sample(frame, shape).reshape(-1)
-        return (self._modes_c @ v - self._mean_proj).astype(np.float64)
+        V = np.asarray(samples, dtype=np.float32).reshape(len(samples), -1)
+        return (V @ self._modes_c.T - self._mean_proj).astype(np.float64)
 
     # --- rendering --------------------------------------------------------------------
     def render(self, params, frame_size=None, background=None, alpha=1.0, feather=0,

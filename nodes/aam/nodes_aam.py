@@ -133,7 +133,7 @@ class Load(Node):
         path = _in_path(self, "path")
         if path is None:
             return {"aam": sample_model(self.ctx.data_root or None,
-                                        self.ctx.cache_root or None)[0]}
+                                        self.ctx.cache_root or None, with_tracks=False)}
         return {"aam": AAM.load(path)}
 
 

@@ -190,7 +190,7 @@ def resolve_face(spec, *, source=None, data_root=None, base_dir=None, cache=None
     root = Path(data_root) if data_root else default_root()
     name = "grid_s1" if spec is None else str(spec)
     if name == "grid_s1":
-        aam = sample_model(root, cache)[0]
+        aam = sample_model(root, cache, with_tracks=False)
         still = _first_frame(root / _GRID_S1_STILL)
         return Face(aam, still, _still_landmarks(aam, still), name=name, source=name)
     if name in BUILTIN_FACES:

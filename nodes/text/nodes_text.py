@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import threadpoolctl
 
 from facegraph.nodes.common import split_clips
 from facegraph.nodes.io.corpus import corpus_sound, read_grid_corpus
@@ -204,10 +205,14 @@ class BuildUnits(Node):
             names = [c for c in names if c not in set(held)]
         what = f"indexing the phones of {len(names)} clips, their visual similarity"
         self.ctx.progress(0, 1, what)   # one stage, so a first run says what it is doing
-        units = build_units(self.model, self.tracks, self.alignment, names,
-                            max_context=self.p["max_context"],
-                            n_app_features=self.p["n_app_features"],
-                            features=self.p["features"])
+        # One BLAS thread: the DTW products are small, and beside the run's other nodes on a
+        # shared machine OpenBLAS threads cost more than they save (measured at load ~10:
+        # 3.3 -> 2.4 CPU s, 9.2 -> 5.5 s wall)
+        with threadpoolctl.threadpool_limits(1, user_api="blas"):
+            units = build_units(self.model, self.tracks, self.alignment, names,
+                                max_context=self.p["max_context"],
+                                n_app_features=self.p["n_app_features"],
+                                features=self.p["features"])
         self.ctx.progress(1, 1, what)
         return {"units": units, "similarity": units.similarity_report(
             n_visemes=self.p["n_visemes"])}
