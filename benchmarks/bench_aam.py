@@ -165,6 +165,7 @@ def run(quick=False):
         ("scales 0.25,0.5", {"scales": (0.25, 0.5)}, {}),
         ("2 iters", None, {"warm_iters": 2}),
         ("6 iters", None, {"warm_iters": 6}),
+        ("tol 0.05", None, {"tol": 0.05}),
         ("2 warm levels", None, {"warm_levels": 2, "warm_iters": (3, 3)}),
         ("no shape prior", None, {"prior": 0.0}),
         ("no appearance solve", None, {"appearance": False}),

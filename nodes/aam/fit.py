@@ -129,7 +129,9 @@ class Fitter:
         Iterations per warm level (default 4 each).
     tol : float
         Convergence: the largest landmark move of an iteration, in pixels of the level's
-        reference frame (about ``scale`` times frame pixels).
+        reference frame (about ``scale`` times frame pixels). 0.1: on the 120 labelled frames
+        of the 30 held-out GRID s1 clips the same error as 0.05 (0.01036 IOD, median 0.00965,
+        from labels and from detections) in 20% less tracking time.
     lost_factor : float
         Lost when the final residual RMS exceeds this times the training frames' largest one.
     shape_limit : float
@@ -146,7 +148,7 @@ class Fitter:
         the model has).
     """
 
-    def __init__(self, aam, *, max_iters=None, warm_levels=1, warm_iters=None, tol=0.05,
+    def __init__(self, aam, *, max_iters=None, warm_levels=1, warm_iters=None, tol=0.1,
                  lost_factor=2.0, shape_limit=3.0, appearance=True, levels=None, n_app=None,
                  prior=10.0):
         self.aam = aam
