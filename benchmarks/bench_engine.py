@@ -277,7 +277,11 @@ def cancel_latency(quick, folder):
 
 def dask_speedup(quick, folder):
     """The same mapped graph (tracking GRID s1 clips with the sample model) on an embedded
-    cluster of 1 and of 2 worker processes; model loading is part of each item, as in real use."""
+    cluster of 1 and of 2 worker processes; model loading is part of each item, as in real use.
+    Also the cores each run used (CPU seconds of the whole process tree / wall seconds): with
+    Linux's autogroup scheduling every session gets an equal share of the machine, so on a
+    machine busy with other sessions 2 workers get no more CPU than 1."""
+    import resource
     from facegraph.runtime.paths import data_root
     clips = sorted(p.stem for p in (data_root() / "grid_s1" / "video").glob("*.mpg"))
     clips = clips[:6 if quick else 16]
@@ -287,30 +291,36 @@ def dask_speedup(quick, folder):
     doc["params"].update({"clip": clips[0], "video": "data:grid_s1/video/${clip}.mpg",
                           "out": str(folder / "map" / "${clip}")})
     g.write_text(json.dumps(doc))
-    secs = {}
+    secs, cores = {}, {}
     for workers in (1, 2):
-        code, _, secs[workers], err = _run(
-            ["run", g, "--map", "clip=@clips.txt", "--executor", "dask", "--no-cache",
-             "--quiet"], folder, timeout=3600) if workers == 2 else _run_one_worker(g, folder)
+        cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        code, secs[workers], err = _run_workers(g, folder, workers)
+        cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
         if code != 0:
             raise RuntimeError(err)
+        cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
+        cores[workers] = cpu / secs[workers]
+    load = os.getloadavg()[0]
     return {"dask_speedup_2_workers": {
         "value": round(secs[1] / secs[2], 2), "unit": "x", "aim": ">= 1.7",
         "note": f"--map over {len(clips)} GRID s1 clips (track_video), 2 workers "
-                f"{secs[2]:.1f} s vs 1 worker {secs[1]:.1f} s, wall time incl. cluster start"}}
+                f"{secs[2]:.1f} s vs 1 worker {secs[1]:.1f} s, wall time incl. cluster start; "
+                f"cores used {cores[2]:.2f} vs {cores[1]:.2f}; load average {load:.1f}"}}
 
 
-def _run_one_worker(g, folder):
-    """The 1-worker run: the same command with the embedded cluster limited to one worker."""
+def _run_workers(g, folder, n_workers):
+    """The mapped run on an embedded cluster of ``n_workers`` (the CLI's own cluster, its size
+    patched): ``(exit code, seconds, stderr tail)``."""
     script = ("import sys; from facegraph.runtime import mapping; "
               "orig = mapping.local_cluster; "
-              "mapping.local_cluster = lambda n_workers=2, dashboard=False: orig(1, dashboard); "
+              f"mapping.local_cluster = lambda n_workers=2, dashboard=False: "
+              f"orig({int(n_workers)}, dashboard); "
               "from facegraph.runtime.cli import main; sys.exit(main())")
     t0 = time.perf_counter()
     proc = subprocess.run([sys.executable, "-c", script, "run", str(g), "--map", "clip=@clips.txt",
                            "--executor", "dask", "--no-cache", "--quiet"], cwd=folder,
                           env=_env(), capture_output=True, text=True)
-    return proc.returncode, 0, time.perf_counter() - t0, proc.stderr[-2000:]
+    return proc.returncode, time.perf_counter() - t0, proc.stderr[-2000:]
 
 
 def run(quick):

@@ -109,12 +109,19 @@ def run_item(gdoc, env, events, use_cache=True, cache_dir=None, workers=None, mo
     return out
 
 
+_WORKER_ENVS = {}  # a worker process's plugin environments, by spec
+
+
 def _dask_task(doc, path, sets, data, env_spec, use_cache, cache_dir, cwd, mode):
     """One item on a Dask worker: rebuild the plugin environment, run, return the summary and
     the item's events (the client re-emits them)."""
+    import json
     from .events import NullEvents
     from .plugins import load_spec
-    env = load_spec(env_spec)
+    key = json.dumps(env_spec, sort_keys=True, default=str)
+    env = _WORKER_ENVS.get(key)
+    if env is None:  # loading the plugins once per worker process, not once per item
+        env = _WORKER_ENVS[key] = load_spec(env_spec)
     events = NullEvents()
     # command-line values and outpaths are relative to the submitting process's directory
     gdoc = GraphDoc(JsonObject(doc.items()), Path(path) if path else None, list(sets), data, cwd)
@@ -137,6 +144,13 @@ def _check_reachable(address):
         raise InputError(f"cannot reach the Dask scheduler at {address}: {exc}") from None
 
 
+# One core per worker process: the cluster has a worker per core, so a worker's own threads
+# (OpenBLAS, OpenCV's parallel loops, x264 and FFmpeg's decoder, process_map) would only fight
+# the other workers (measured: with them, 2 workers made each item 2.3x slower, not 1x).
+WORKER_ENV = {"FACEGRAPH_WORKERS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+              "MKL_NUM_THREADS": "1", "OPENCV_FOR_THREADS_NUM": "1"}
+
+
 def local_cluster(n_workers=2, dashboard=False):
     """An embedded Dask cluster on the loopback interface only. ``dashboard``: the scheduler's
     dashboard at http://127.0.0.1:8787 (or the next free port); otherwise no HTTP server
@@ -146,7 +160,7 @@ def local_cluster(n_workers=2, dashboard=False):
     cluster = LocalCluster(host="127.0.0.1", processes=True, n_workers=n_workers,
                            threads_per_worker=1, scheduler_port=0, silence_logs=40,
                            dashboard_address="127.0.0.1:8787" if dashboard else "127.0.0.1:0",
-                           worker_dashboard_address=None)
+                           worker_dashboard_address=None, env=dict(WORKER_ENV))
     if not dashboard:
         _stop_http(cluster.scheduler)
     return cluster

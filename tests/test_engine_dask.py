@@ -133,3 +133,31 @@ def test_ctrl_c_during_a_dask_map_leaves_no_temporary_file(tmp_path, procs):
     assert proc.returncode == 130, err
     assert "Traceback" not in err and seconds < 15, (seconds, err)
     assert list((tmp_path / "out").iterdir()) == []  # nothing partial, no temporary file
+
+
+def test_embedded_workers_use_one_core_each_and_load_plugins_once():
+    """The embedded cluster has a worker per core, so each worker's own thread pools (BLAS,
+    OpenCV, x264, FFmpeg, process_map) are set to one thread; a worker loads the plugin
+    environment once, not once per item."""
+    from distributed import Client
+    from facegraph.runtime import mapping
+    cluster = local_cluster(n_workers=1)
+    try:
+        with Client(cluster) as client:
+            env = client.run(lambda: {k: os.environ.get(k) for k in mapping.WORKER_ENV})
+            assert list(env.values()) == [mapping.WORKER_ENV]
+
+            def envs_after_two_loads():
+                from facegraph.runtime import mapping as m
+                spec = {"extra": [], "entry_points": False}
+                key = json.dumps(spec, sort_keys=True, default=str)
+                m._WORKER_ENVS.pop(key, None)
+                first = m._dask_task({"facegraph": 1, "nodes": {}}, None, [], None, spec, False,
+                                     None, os.getcwd(), "batch")
+                env1 = m._WORKER_ENVS[key]
+                m._dask_task({"facegraph": 1, "nodes": {}}, None, [], None, spec, False, None,
+                             os.getcwd(), "batch")
+                return first["ok"] is not None and m._WORKER_ENVS[key] is env1
+            assert list(client.run(envs_after_two_loads).values()) == [True]
+    finally:
+        cluster.close()

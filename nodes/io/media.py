@@ -127,6 +127,8 @@ def iter_video_frames(path, start=0, stop=None, fps=None, warn=None):
             raise InputError(f"{path}: has no video stream")
         stream = container.streams.video[0]
         stream.thread_type = "AUTO"
+        if os.environ.get("FACEGRAPH_WORKERS", "").isdigit():  # e.g. one per Dask worker
+            stream.codec_context.thread_count = int(os.environ["FACEGRAPH_WORKERS"])
         decoder = _VideoDecoder(path, float(stream.average_rate or stream.guessed_rate or 25),
                                 warn)
         try:

@@ -146,6 +146,8 @@ class Mp4Writer:
             vs.width, vs.height = w + (w % 2), h + (h % 2)
             vs.pix_fmt = "yuv420p"
             vs.options = {"crf": str(self.crf), "preset": self.preset}
+            if os.environ.get("FACEGRAPH_WORKERS", "").isdigit():  # e.g. one per Dask worker
+                vs.options["threads"] = os.environ["FACEGRAPH_WORKERS"]
             if self.tune:
                 vs.options["tune"] = str(self.tune)
             self._vs, self._as = vs, None
