@@ -20,6 +20,9 @@ face_track_error_iod_grid_others_labels   a model from the same 5 labels (its ow
 clone_other_performer_mouth_corr  FGNET (the build_face model of frames 0-2399) performing
                                 frames 2400-2999, cloned onto the woman target: Pearson r of
                                 the target's and the performer's mouth opening
+clone_other_performer_mouth_corr_grid_others  each grid_others speaker (the face build_face
+                                made of the clip) performing the clip, cloned onto the woman and
+                                the man (not onto themselves): mean r (the note: the worst)
 enrol_switch_drops              graphs/clone_live.json --set source_model=enrol on FGNET frames
                                 0-719 (30 s; quick: 0-479) replayed paced at 24 fps: frames the
                                 flow limiter dropped in the first second after the switch from
@@ -36,7 +39,8 @@ import numpy as np
 
 FIGURES = ["build_face_rtf", "face_track_error_iod_fgnet", "face_track_error_iod_fgnet_labels",
            "face_track_error_iod_grid_others", "face_track_error_iod_grid_others_labels",
-           "clone_other_performer_mouth_corr", "enrol_switch_drops", "enrol_fps"]
+           "clone_other_performer_mouth_corr", "clone_other_performer_mouth_corr_grid_others",
+           "enrol_switch_drops", "enrol_fps"]
 SPLIT = 2400  # FGNET: build from [0, SPLIT), measure on [SPLIT, 4800)
 
 
@@ -62,11 +66,26 @@ def _labels_model(video, labels, keep):
     return build_aam(np.stack([labels[i] for i in idx]), np.stack([frames[i] for i in idx]))
 
 
+def _clone_corr(performer, track, target, n=None):
+    """Pearson r of the target's and the performer's mouth opening over a track, cloned as
+    the clone graphs do (neutral faces, missing directions appended), and as before (means,
+    no appending): (r, r_before)."""
+    from facegraph.nodes.retarget.mapping import Retargeting
+    from facegraph.nodes.retarget.measures import mouth_opening, pearson
+    ok = track["converged"][:n]
+    params, mouth = track["params"][:n][ok], mouth_opening(track["landmarks"][:n][ok])
+    out = []
+    for r in (Retargeting(append_missing=True, source_neutral=performer.neutral,
+                          target_neutral=target.neutral), Retargeting()):
+        r.fit(performer.aam, target.aam)
+        model = r.augment_target(target.aam)
+        out.append(pearson(mouth_opening(model.landmarks(r.transform(params))), mouth))
+    return tuple(out)
+
+
 def run(quick=False):
     from facegraph.nodes.face import build_face, resolve_face
     from facegraph.nodes.io.corpus import read_clip_landmarks
-    from facegraph.nodes.retarget.mapping import Retargeting
-    from facegraph.nodes.retarget.measures import mouth_opening, pearson
     from facegraph.runtime.paths import data_root
 
     root = data_root()
@@ -102,12 +121,14 @@ def run(quick=False):
     speakers = sorted(p.name for p in (root / "grid_others/landmarks").iterdir())
     if quick:
         speakers = speakers[:3]
-    e_f, e_l = [], []
+    e_f, e_l, performers = [], [], {}
     for s in speakers:
         video = next((root / "grid_others/video").glob(f"{s}.*"))
         labels = read_clip_landmarks(root / "grid_others/landmarks" / s, image_size=None)
         f = build_face(video, exclude=tuple(labels))
-        e_f.append(_score(f.aam, video, labels)[0])
+        err, res = _score(f.aam, video, labels)
+        e_f.append(err)
+        performers[s] = (f, res)
         e_l.append(_score(_labels_model(video, labels, lambda i: True), video, labels)[0])
     out["face_track_error_iod_grid_others"] = {
         "value": round(float(np.mean(e_f)), 5), "unit": "IOD",
@@ -121,16 +142,26 @@ def run(quick=False):
 
     # any performer drives any target: FGNET performing (its own built face) onto the woman
     n = 600 if not quick else 300
-    target = resolve_face("woman", source=face.aam)
-    r = Retargeting().fit(face.aam, target.aam)
-    ok = perf["converged"][:n]
-    mapped = r.transform(perf["params"][:n][ok])
-    corr = pearson(mouth_opening(target.aam.landmarks(mapped)),
-                   mouth_opening(perf["landmarks"][:n][ok]))
+    corr, before = _clone_corr(face, perf, resolve_face("woman", source=face.aam), n)
     out["clone_other_performer_mouth_corr"] = {
         "value": round(corr, 4), "unit": "r", "aim": ">= 0.8",
         "note": f"FGNET frames {SPLIT}-{SPLIT + n - 1} tracked by its build_face model, cloned "
-                f"onto the woman: target vs performer mouth opening ({int(ok.sum())} frames)"}
+                f"onto the woman as clone_live/clone_batch do (neutral to neutral, the "
+                f"directions she lacks appended): target vs performer mouth opening; "
+                f"mean-to-mean without appending (before): {before:.4f}"}
+    targets = {t: resolve_face(t) for t in ("woman", "man")}
+    rows = {f"{s}->{t}": _clone_corr(f, res, targets[t])
+            for s, (f, res) in performers.items() for t in targets
+            if (s, t) not in (("brbk7n", "woman"), ("swiz3n", "man"))}  # not onto themselves
+    worst = min(rows, key=lambda k: rows[k][0])
+    out["clone_other_performer_mouth_corr_grid_others"] = {
+        "value": round(float(np.mean([v[0] for v in rows.values()])), 4), "unit": "r",
+        "aim": ">= 0.8",
+        "note": f"each grid_others speaker's build_face face performing his or her clip, "
+                f"cloned onto woman and man ({len(rows)} pairs), mean; worst {worst} "
+                f"{rows[worst][0]:.3f}; before (mean-to-mean, no appending): mean "
+                f"{np.mean([v[1] for v in rows.values()]):.3f}, worst "
+                f"{min(v[1] for v in rows.values()):.3f}"}
     out.update(enrol_figures(quick))
     return out
 

@@ -1,6 +1,8 @@
-"""Live enrolment (face.drive with no performer model, clone_live.json --set
-source_model=enrol): the detector drives the target while the performer's face is built in a
-child process, then AAM tracking takes over without losing a frame; the face is kept."""
+"""Any performer drives any face. Faces built by build_face as performer and as target
+(clone_live.json --set source_model=DIR --set target=DIR); live enrolment (face.drive with no
+performer model, --set source_model=enrol): the detector drives the target while the
+performer's face is built in a child process, then AAM tracking takes over without losing a
+frame; the face is kept."""
 
 from __future__ import annotations
 
@@ -21,6 +23,44 @@ from facegraph.runtime import Chunk, RunContext
 def target(data_root, tmp_path_factory):
     """The target: a face build_face made of GRID brbk7n (a woman) from her clip alone."""
     return build_face(data_root / "grid_others/video/brbk7n.mpg", name="woman")
+
+
+@pytest.mark.parametrize("performer, target_name", [("lbax4n", "man"), ("brbk7n", "lbax4n")])
+def test_faces_built_by_build_face_clone_onto_each_other(performer, target_name, target,
+                                                         data_root, tmp_path):
+    """clone_live.json (run in batch) with a face build_face made of a GRID speaker the
+    project has no model of as the performer, onto the built-in man and onto another built
+    face: the target's mouth opens and closes with the performer's (his own detector
+    landmarks), r >= 0.8. Before the neutral-to-neutral mapping and the appended directions,
+    lbax4n onto the man gave r = 0.10 (his half-open mean mouth on the man's closed one)."""
+    from facegraph.runtime import default_environment
+    from facegraph.runtime.batch import BatchScheduler
+    from facegraph.runtime.graphfile import load_graph_doc
+    from facegraph.runtime.paths import project_root
+    from facegraph.runtime.validate import build_graph
+    from facegraph.nodes.io.writers import read_track
+    video = data_root / f"grid_others/video/{performer}.mpg"
+    faces = {"woman": target}
+    if "lbax4n" in (performer, target_name):
+        faces["lbax4n"] = build_face(data_root / "grid_others/video/lbax4n.mpg")
+    if performer == "brbk7n":
+        faces["brbk7n"] = target
+    for name, face in faces.items():
+        face.save(tmp_path / name)
+    target_spec = target_name if target_name == "man" else str(tmp_path / target_name)
+    env = default_environment()
+    gdoc = load_graph_doc(project_root() / "graphs" / "clone_live.json", [
+        ("video", str(video)), ("paced", False), ("source_model", str(tmp_path / performer)),
+        ("target", target_spec), ("out", str(tmp_path / "clone.mp4")),
+        ("track", str(tmp_path / "clone.npz"))])
+    BatchScheduler(env, cache_dir=tmp_path / "cache").run(build_graph(gdoc, env))
+    tr = read_track(tmp_path / "clone.npz")
+    frames, _, _ = read_video(video)
+    det = detect_landmarks(frames)
+    ok = det["ok"]
+    assert len(tr["landmarks"]) == len(frames) and ok.mean() > 0.9
+    r = pearson(mouth_opening(tr["landmarks"][ok]), mouth_opening(det["landmarks"][ok]))
+    assert r >= 0.8, r
 
 
 def _feed(node, frames, t0):

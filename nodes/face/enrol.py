@@ -50,43 +50,44 @@ class LandmarkDrive:
     """Detector landmarks of a performer -> a target's AAM parameters, without a performer
     model.
 
-    The performer's neutral is the running mean of their detections (aligned to the first by a
-    similarity), the same neutral the switch to :class:`~facegraph.nodes.retarget.mapping.
-    Retargeting` uses (the performer model's mean). Each frame's shape is aligned onto it
-    (removing head pose), the deviation is rotated and scaled into the target's reference
-    frame (the similarity from the neutral onto the target's mean shape), added to that mean
-    and projected onto the target's shape modes, clamped to +-``clamp`` standard deviations;
-    appearance stays the target's mean, pose its default.
+    Neutral to neutral, as the retargeting after the switch (``source_neutral`` the enrolled
+    face's still, ``target_neutral`` the target's): the performer's neutral is, among the
+    detections so far, the one :func:`~facegraph.nodes.face.build._neutral_index` picks (near
+    the mean, mouth closed: the rule that picks the enrolled face's still). Each frame's shape
+    is aligned onto it (removing head pose), the deviation is rotated and scaled into the
+    target's reference frame (the similarity from the performer's neutral onto the target's),
+    added to the target's neutral and projected onto its shape modes, clamped to +-``clamp``
+    standard deviations; appearance stays the target's mean, pose its default.
 
     Parameters
     ----------
     target : AAM-like
+    target_neutral : np.ndarray [shape=(68, 2)] or None
+        The target's neutral landmarks in any frame (default: its mean shape).
     clamp, gain : float
+    max_keep : int
+        Detections kept to choose the neutral from (a spread of them).
     """
 
-    def __init__(self, target, clamp=3.0, gain=1.0):
+    def __init__(self, target, target_neutral=None, clamp=3.0, gain=1.0, max_keep=150):
         self.target = target
         self.clamp, self.gain = float(clamp), float(gain)
         self.s0 = np.asarray(target.shape_mean, float)
         self.sd = np.asarray(target.shape_sd, float)
+        self.base = self.s0 if target_neutral is None else apply_similarity(
+            fit_similarity(np.asarray(target_neutral, float), self.s0),
+            np.asarray(target_neutral, float))
         self.n_params = 4 + target.n_shape + target.n_app
-        self.ref = None       # the first detection: the frame the running mean lives in
-        self.total = None     # sum of aligned detections
-        self.count = 0
+        self.kept, self.max_keep = [], int(max_keep)
+        self.neutral = None
 
     def add(self, landmarks):
-        """Add a good detection (68, 2) to the running mean shape."""
-        L = np.asarray(landmarks, float)
-        if self.ref is None:
-            self.ref = L.copy()
-            self.total = np.zeros_like(L)
-        self.total += apply_similarity(fit_similarity(L, self.ref), L)
-        self.count += 1
-
-    @property
-    def neutral(self):
-        """The performer's running mean shape (68, 2), or None before any detection."""
-        return None if not self.count else self.total / self.count
+        """Add a good detection (68, 2); the neutral is chosen again among those kept."""
+        self.kept.append(np.asarray(landmarks, float))
+        if len(self.kept) > self.max_keep:
+            self.kept = self.kept[::2]
+        L = np.stack(self.kept)
+        self.neutral = L[_neutral_index(L)]
 
     def transform(self, landmarks):
         """(T, 68, 2) detector landmarks (NaN rows allowed: they give NaN) -> (T, n_params)."""
@@ -97,8 +98,8 @@ class LandmarkDrive:
             return out
         N = self.neutral
         aligned = apply_similarity(fit_similarity(L[good], N[None]), L[good])
-        a, rot, _ = umeyama(N, self.s0)
-        shape = self.s0 + self.gain * a * (aligned - N) @ rot.T
+        a, rot, _ = umeyama(N, self.base)
+        shape = self.base + self.gain * a * (aligned - N) @ rot.T
         _, p = project_shape(self.s0, self.target.shape_modes, shape)
         k = self.clamp * self.sd
         out[good, 4:4 + self.target.n_shape] = np.clip(p, -k, k)

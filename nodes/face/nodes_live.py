@@ -39,7 +39,10 @@ class Drive(Node):
               "source": value("AAMModel", "the performer's model; absent (face.load of "
                               "'enrol'): enrol the performer live", optional=True),
               "retargeting": value("Retargeting", "source -> target mapping (retarget.build); "
-                                   "fitted here when absent", optional=True)}
+                                   "fitted here when absent", optional=True),
+              "target_neutral": value("Array", "float64 (68, 2): the target's neutral face "
+                                      "(face.load's neutral): enrolment maps neutral to "
+                                      "neutral", optional=True)}
     outputs = {"params": Port("AAMParams", doc="float64 (T, n_params) of the target"),
                "landmarks": Port("Landmarks", doc="float64 (T, 68, 2) target landmarks"),
                "converged": Port("Flags", doc="bool (T,): the performer was found (tracked "
@@ -73,7 +76,9 @@ class Drive(Node):
         source, r = values.get("source"), values.get("retargeting")
         self.detector = self._detector(required=source is None and r is None)
         if source is None and r is None:  # enrol
-            self.drive = LandmarkDrive(self.target, clamp=self.p["clamp"], gain=self.p["gain"])
+            self.target_neutral = values.get("target_neutral")
+            self.drive = LandmarkDrive(self.target, self.target_neutral, clamp=self.p["clamp"],
+                                       gain=self.p["gain"])
             self.enrol = Enrolment(self.p["enrol_face"], self._prepare,
                                    seconds=self.p["enrol_seconds"])
             self.last_detection = None
@@ -99,11 +104,11 @@ class Drive(Node):
             return None
 
     # --- tracking --------------------------------------------------------------------------
-    def _prepare_model(self, source, r=None, frame=None, landmarks=None):
+    def _prepare_model(self, source, r=None, frame=None, landmarks=None, neutrals=None):
         """(Tracker, retarget.map node) for a performer model; warmed up on a frame."""
         fitter = Fitter(source, warm_iters=self.p["warm_iters"])
         if r is None:
-            r = Retargeting(clamp=self.p["clamp"], gain=self.p["gain"]).fit(
+            r = Retargeting(clamp=self.p["clamp"], gain=self.p["gain"], **(neutrals or {})).fit(
                 source, self.target, source_name="performer", target_name="target")
         mapper = RetargetMap({}, self.ctx)
         mapper.setup({"retargeting": r, "target": self.target})
@@ -113,7 +118,8 @@ class Drive(Node):
 
     def _prepare(self, face):
         """On the enrolment thread: the enrolled face ready to track."""
-        return self._prepare_model(face.aam, None, *self._warm)
+        return self._prepare_model(face.aam, None, *self._warm, neutrals={
+            "source_neutral": face.neutral, "target_neutral": self.target_neutral})
 
     def _track(self, frame, t):
         res = self.tracker.step(frame)

@@ -26,11 +26,16 @@ class RetargetBuild(Node):
     target captures."""
 
     type_name = "retarget.build"
-    version = "1"
+    version = "2"
     inputs = {"source": value("AAMModel", "the performer's model (e.g. GRID s1); absent for a "
                               "performer enrolled live (face.drive): no mapping, the target "
                               "as it is", optional=True),
-              "target": value("AAMModel", "the face to animate")}
+              "target": value("AAMModel", "the face to animate"),
+              "source_face_neutral": value("Array", "float64 (68, 2): the performer's neutral "
+                                           "face (face.load's neutral), when no "
+                                           "source_neutral .pts is given", optional=True),
+              "target_face_neutral": value("Array", "float64 (68, 2): the target's neutral "
+                                           "face, as source_face_neutral", optional=True)}
     outputs = {"retargeting": value("Retargeting", "the fitted mapping (None without a source)",
                                     optional=True),
                "target": value("AAMModel", "the target to render the mapped parameters with "
@@ -63,7 +68,11 @@ class RetargetBuild(Node):
         p = self.p
         if self.values.get("source") is None:  # enrolled live: face.drive maps it later
             return {"retargeting": None, "target": self.values["target"], "report": None}
-        neutrals = {k: (read_pts(p[k]) if p[k] else None)
+        # a .pts parameter, else the face's own neutral (its still's landmarks: mouth closed),
+        # else the model's mean. Neutral-to-neutral matters: mean-to-mean pairs a speaker's
+        # half-open mean mouth with a target's closed one, and the target's lips then cross
+        # when the performer closes his (lbax4n onto man: r 0.10 -> 0.96)
+        neutrals = {k: (read_pts(p[k]) if p[k] else self.values.get(k.replace("_", "_face_")))
                     for k in ("source_neutral", "target_neutral")}
         r = Retargeting(**{k: p[k] for k in Retargeting._parameter_constraints}, **neutrals)
         r.fit(self.values["source"], self.values["target"], source_name=p["source_name"],
