@@ -4,8 +4,11 @@
     python benchmarks/run.py voice [--quick]       # the figures below
     python benchmarks/bench_voice.py --study       # what was tried: table in benchmarks/results
 
-Both maps (the network and the CCA-linear map) are trained as their nodes train them by default
-(``speech.train_network``, ``speech.train_linear``) on the training clips of ``split_clips``.
+Both maps (the network and the CCA-linear map) are trained as their nodes train them in
+``graphs/voice_to_face.json`` (``speech.train_network`` with the phones recognised in the training
+clips, ``text.recognise_corpus``; ``speech.train_linear``) on the training clips of
+``split_clips``; the network reads the phones recognised in each clip it maps (pocketsphinx's
+phone loop, as ``text.align`` without a transcript), every recognition cached.
 The mouth opening is the inner-lip gap (iBUG points 62-66) of the predicted AAM shape, against
 the real one: the AAM track for GRID s1's 30 held-out clips; for the ten ``grid_others``
 speakers (six men, four women, one clip each), their own mouth, found on every frame by dlib's
@@ -69,9 +72,26 @@ def opening(landmarks):
     return np.linalg.norm(lm[:, LOWER_LIP] - lm[:, UPPER_LIP], axis=1)
 
 
+def recognised(paths):
+    """``{name: PhoneTrack}`` recognised from each recording alone (``paths``: name -> media
+    file), each kept in the cache's memo."""
+    from facegraph.nodes.io.media import read_audio
+    from facegraph.nodes.text.align import PhoneRecogniser
+    from facegraph.runtime.cache import memo, path_digest
+    rec = PhoneRecogniser()
+
+    def one(name, path):
+        w = read_audio(path)
+        return rec.recognise(w.mono(), w.sr, name)
+
+    return {n: memo({"what": "bench_voice.phones", "v": 1, "file": path_digest(p)},
+                    lambda n=n, p=p: one(n, p)) for n, p in paths.items()}
+
+
 def other_speakers():
-    """``{clip: (features (T, 13) MFCC, real mouth opening (T,))}`` for the ten grid_others
-    clips. Landmarks on every frame by dlib (HOG face detector + the 68-point predictor of
+    """``{clip: (features (T, 13) MFCC, real mouth opening (T,), recognised PhoneTrack)}`` for
+    the ten grid_others clips. Landmarks on every frame by dlib (HOG face detector + the
+    68-point predictor of
     ``face-recognition-models``), kept in the cache's memo (dlib takes ~1 s per clip)."""
     import dlib
     import face_recognition_models
@@ -98,24 +118,29 @@ def other_speakers():
 
     detector = predictor = None
     out = {}
-    for video in sorted((data_root() / "grid_others" / "video").glob("*.mpg")):
+    videos = sorted((data_root() / "grid_others" / "video").glob("*.mpg"))
+    phones = recognised({v.stem: v for v in videos})
+    for video in videos:
         key = {"what": "bench_voice.dlib68", "v": 1, "file": path_digest(video)}
         lm = np.asarray(memo(key, lambda: detect(video)))
         feats = clip_features(video, "mfcc", n_frames=len(lm))
-        out[video.stem] = (feats, opening(lm))
+        out[video.stem] = (feats, opening(lm), phones[video.stem])
     return out
 
 
 def load_sample():
-    """``(aam, tracks, corpus, train, held, feats)``: GRID s1's sample model, its tracks and
-    MFCCs of the training and held-out clips (all cached)."""
+    """``(aam, tracks, corpus, train, held, feats, phones)``: GRID s1's sample model, its
+    tracks, MFCCs and recognised phones of the training and held-out clips (all cached)."""
     from bench_speech import load_sample as speech_sample
     aam, tracks, feats, train, held, corpus = speech_sample()
-    return aam, tracks, corpus, train, held, feats
+    by_name = {c.name: c.video for c in corpus.clips}
+    phones = recognised({c: by_name[c] for c in train + held})
+    return aam, tracks, corpus, train, held, feats, phones
 
 
-def train_default_network(corpus, tracks, aam, clips, feats, **params):
-    """The network as ``speech.train_network`` trains it by default (warped copies included)."""
+def train_default_network(corpus, tracks, aam, clips, feats, phones=None, **params):
+    """The network as voice_to_face's ``speech.train_network`` trains it (warped copies
+    included; reading the recognised ``phones`` when given)."""
     from facegraph.nodes.speech.common import warped_features
     from facegraph.nodes.speech.network import train_voice_network
     from facegraph.nodes.speech.nodes_network import (DEFAULT_CONTEXT, DEFAULT_HIDDEN,
@@ -127,7 +152,7 @@ def train_default_network(corpus, tracks, aam, clips, feats, **params):
                           cache_dir=cache_root())
     params = dict({"hidden": DEFAULT_HIDDEN, "context": DEFAULT_CONTEXT}, **params)
     return train_voice_network(feats, tracks, clips, aam=aam, feature="mfcc",
-                               feature_options={}, augmented=aug, **params)
+                               feature_options={}, augmented=aug, phones=phones, **params)
 
 
 def train_default_linear(tracks, aam, clips, feats):
@@ -142,8 +167,13 @@ def _predict(model):
     return getattr(model, "predict_clip", None) or model.predict
 
 
-def predicted_opening(model, features, aam):
+def predicted_opening(model, features, aam, phones=None):
+    """The mouth opening ``model`` predicts from ``features`` (and, for a network trained with
+    them, the recording's recognised ``phones``)."""
     from facegraph.nodes.speech.common import full_params
+    from facegraph.nodes.speech.network import network_inputs, uses_phones
+    if uses_phones(model):
+        features = network_inputs(model, features, phones)
     return opening(aam.landmarks(full_params(_predict(model)(features), aam.default_similarity)))
 
 
@@ -152,11 +182,12 @@ def _r(a, b):
     return float(np.corrcoef(a[ok], b[ok])[0, 1])
 
 
-def heldout_mouth(model, aam, tracks, feats, clips):
+def heldout_mouth(model, aam, tracks, feats, clips, phones=None):
     """Mean per-clip r and std ratio of the mouth opening on held-out GRID s1 clips."""
     rs, arts = [], []
     for c in clips:
-        p, r = predicted_opening(model, feats[c], aam), opening(tracks[c]["landmarks"])
+        p = predicted_opening(model, feats[c], aam, (phones or {}).get(c))
+        r = opening(tracks[c]["landmarks"])
         rs.append(_r(p, r))
         arts.append(p.std() / max(r.std(), 1e-9))
     return float(np.mean(rs)), float(np.mean(arts))
@@ -164,7 +195,8 @@ def heldout_mouth(model, aam, tracks, feats, clips):
 
 def others_mouth(model, aam, others):
     """``{clip: r}`` against each grid_others speaker's own mouth."""
-    return {c: _r(predicted_opening(model, f, aam), real) for c, (f, real) in others.items()}
+    return {c: _r(predicted_opening(model, f, aam, ph), real)
+            for c, (f, real, ph) in others.items()}
 
 
 def silence_rest(model, aam, tracks, corpus, clips, seconds=1.0):
@@ -173,6 +205,8 @@ def silence_rest(model, aam, tracks, corpus, clips, seconds=1.0):
     standard deviations of the clip's real opening."""
     from facegraph.nodes.audio.features import frame_audio, frame_features, to_mono
     from facegraph.nodes.io.media import read_audio
+    from facegraph.nodes.speech.network import uses_phones
+    from facegraph.nodes.text.align import PhoneRecogniser
     by_name = {c.name: c for c in corpus.clips}
     out = []
     for c in clips:
@@ -181,7 +215,8 @@ def silence_rest(model, aam, tracks, corpus, clips, seconds=1.0):
         n_sil = int(seconds * FPS)
         y = np.concatenate([y, np.zeros(int(seconds * SR) + SR // 10, np.float32)])
         f = frame_features(frame_audio(y, SR, fps=FPS, n_frames=T + n_sil), "mfcc", sr=SR)
-        p = predicted_opening(model, f, aam)
+        ph = PhoneRecogniser().recognise(y, SR, c) if uses_phones(model) else None
+        p = predicted_opening(model, f, aam, ph)
         real = opening(tracks[c]["landmarks"])
         out.append((p[T + 6:].mean() - real[-5:].mean()) / max(real.std(), 1e-9))
     return float(np.mean(out))
@@ -190,7 +225,7 @@ def silence_rest(model, aam, tracks, corpus, clips, seconds=1.0):
 BILABIAL_WORDS = ("bin", "blue", "by", "place", "please", "b", "p")
 
 
-def closure_open(model, aam, tracks, feats, corpus, clips):
+def closure_open(model, aam, tracks, feats, corpus, clips, phones=None):
     """Mean over bilabial word onsets of (least predicted opening within +-2 frames of the
     onset) minus (least real opening there), in the clip's real opening standard deviations."""
     from facegraph.nodes.io.corpus import read_align
@@ -199,7 +234,8 @@ def closure_open(model, aam, tracks, feats, corpus, clips):
     for c in clips:
         if not by_name[c].align:
             continue
-        p, r = predicted_opening(model, feats[c], aam), opening(tracks[c]["landmarks"])
+        p = predicted_opening(model, feats[c], aam, (phones or {}).get(c))
+        r = opening(tracks[c]["landmarks"])
         for w in read_align(by_name[c].align):
             if w.word in BILABIAL_WORDS:
                 t = int(round(w.start_s * FPS))
@@ -213,17 +249,17 @@ def closure_open(model, aam, tracks, feats, corpus, clips):
 # ------------------------------------------------------------------------------------------
 def run(quick=False):
     from facegraph.nodes.speech.nodes_network import DEFAULT_HIDDEN, DEFAULT_WARPS
-    aam, tracks, corpus, train, held, feats = load_sample()
+    aam, tracks, corpus, train, held, feats, phones = load_sample()
     clips = train[:90] if quick else train
     others = other_speakers()
     t0, c0 = time.perf_counter(), time.process_time()
-    net = train_default_network(corpus, tracks, aam, clips, feats)
+    net = train_default_network(corpus, tracks, aam, clips, feats, phones)
     train_s, train_cpu = time.perf_counter() - t0, time.process_time() - c0
     lin = train_default_linear(tracks, aam, clips, feats)
     where = f"{len(held)} held-out GRID s1 clips, trained on {len(clips)}"
     out = {}
     for tag, model in (("", net), ("_linear", lin)):
-        r, art = heldout_mouth(model, aam, tracks, feats, held)
+        r, art = heldout_mouth(model, aam, tracks, feats, held, phones)
         o = others_mouth(model, aam, others)
         worst = min(o, key=o.get)
         sil = silence_rest(model, aam, tracks, corpus, held[:10])
@@ -241,7 +277,7 @@ def run(quick=False):
         if not tag:
             out["voice_other_speakers_mouth_corr_min"] = {
                 "value": o[worst], "unit": "r", "aim": ">= 0.6", "note": f"worst: {worst}"}
-        closure, n_onsets = closure_open(model, aam, tracks, feats, corpus, held)
+        closure, n_onsets = closure_open(model, aam, tracks, feats, corpus, held, phones)
         out[f"voice{tag}_closure_open"] = {
             "value": closure, "unit": "sd", "aim": "<= 0.3",
             "note": f"{n_onsets} /p b/ word onsets in the held-out clips"}
@@ -251,7 +287,8 @@ def run(quick=False):
                     "silence opening, 10 held-out clips"}
     out["voice_train_s"] = {
         "value": train_s, "unit": "s",
-        "note": f"wall; {train_cpu:.0f} CPU s (one BLAS thread); H={DEFAULT_HIDDEN}, warps "
+        "note": f"wall; {train_cpu:.0f} CPU s (one BLAS thread); MFCC + recognised phone classes, "
+                f"H={DEFAULT_HIDDEN}, warps "
                 f"{list(DEFAULT_WARPS)}, {net.n_iter_} L-BFGS iterations, {len(clips)} clips x "
                 f"{len(DEFAULT_WARPS)} copies"}
     return out
@@ -260,27 +297,32 @@ def run(quick=False):
 # ------------------------------------------------------------------------------------------
 # the study: which speaker-independent inputs, measured
 # ------------------------------------------------------------------------------------------
-STUDY = [  # (label, network parameters, warps)
-    ("recordings only, H=10 (the issue-7 network)", {"hidden": 10}, (1.0,)),
-    ("recordings only, H=20", {"hidden": 20}, (1.0,)),
-    ("warps 0.9..1.2, H=10", {"hidden": 10}, (0.9, 1.0, 1.1, 1.2)),
-    ("warps 0.85..1.2, H=20 (default)", {"hidden": 20}, (0.85, 0.9, 1.0, 1.1, 1.2)),
-    ("warps 0.85..1.2, H=30", {"hidden": 30}, (0.85, 0.9, 1.0, 1.1, 1.2)),
+WARPS = (0.85, 0.9, 1.0, 1.1, 1.2)
+STUDY = [  # (label, network parameters, warps, with recognised phone classes)
+    ("MFCC, recordings only, H=10 (the issue-7 network)", {"hidden": 10}, (1.0,), False),
+    ("MFCC, recordings only, H=20", {"hidden": 20}, (1.0,), False),
+    ("MFCC, warps 0.9..1.2, H=10", {"hidden": 10}, (0.9, 1.0, 1.1, 1.2), False),
+    ("MFCC, warps 0.85..1.2, H=20 (the MFCC-only default)", {"hidden": 20}, WARPS, False),
+    ("MFCC, warps 0.85..1.2, H=30", {"hidden": 30}, WARPS, False),
+    ("MFCC + phone classes, recordings only, H=20", {"hidden": 20}, (1.0,), True),
+    ("MFCC + phone classes, warps 0.85..1.2, H=20 (voice_to_face)", {"hidden": 20}, WARPS, True),
+    ("MFCC + phone classes, warps 0.85..1.2, H=30", {"hidden": 30}, WARPS, True),
 ]
 
 
 def study():
-    aam, tracks, corpus, train, held, feats = load_sample()
+    aam, tracks, corpus, train, held, feats, phones = load_sample()
     others = other_speakers()
     rows = []
-    for label, params, warps in STUDY:
+    for label, params, warps, with_phones in STUDY:
         t0 = time.perf_counter()
-        net = train_default_network(corpus, tracks, aam, train, feats, warps=warps, **params)
+        net = train_default_network(corpus, tracks, aam, train, feats,
+                                    phones if with_phones else None, warps=warps, **params)
         s = time.perf_counter() - t0
-        r, art = heldout_mouth(net, aam, tracks, feats, held)
+        r, art = heldout_mouth(net, aam, tracks, feats, held, phones)
         gain = net.gain_.copy()
         net.gain_[:] = 1
-        _, raw = heldout_mouth(net, aam, tracks, feats, held)
+        _, raw = heldout_mouth(net, aam, tracks, feats, held, phones)
         net.gain_ = gain
         o = others_mouth(net, aam, others)
         rows.append({"variant": label, "heldout_r": r, "articulation": art,

@@ -31,6 +31,23 @@ import numpy as np
 
 from facegraph.runtime import InputError
 
+# Rhubarb Lip Sync's mouth shapes: A closed (M B P), B slightly open with clenched teeth (most
+# consonants, EE), C open (EH, AE), D wide open (AA), E slightly rounded (AO, ER), F puckered
+# (UW, OW, W), G upper teeth on the lower lip (F V), H tongue up (long L), X rest (silence).
+RHUBARB = {  # ARPAbet without stress, pauses SIL SP
+    "P": "A", "B": "A", "M": "A",
+    "K": "B", "G": "B", "S": "B", "Z": "B", "T": "B", "D": "B", "N": "B", "NG": "B", "CH": "B",
+    "JH": "B", "SH": "B", "ZH": "B", "TH": "B", "DH": "B", "Y": "B", "HH": "B", "IY": "B",
+    "IH": "B", "R": "B",
+    "EH": "C", "AE": "C", "EY": "C", "AH": "C",
+    "AA": "D", "AW": "D", "AY": "D",
+    "AO": "E", "ER": "E", "OY": "E",
+    "UW": "F", "OW": "F", "W": "F", "UH": "F",
+    "F": "G", "V": "G",
+    "L": "H",
+    "SIL": "X", "SP": "X",
+}
+
 STREAM_TYPES = {
     "Frames": "RGB images, uint8 (T, H, W, 3)",
     "Landmarks": "points in 0-based pixels, float64 (T, n_points, 2)",

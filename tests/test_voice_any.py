@@ -136,3 +136,102 @@ def test_train_node_warps(grid_aam, grid_tracks, grid_corpus, tmp_path):
     silent = F.clip_features((np.zeros(SR, np.float32), SR), "mfcc")
     np.testing.assert_array_equal(back.predict(silent), net.predict(silent))
     assert back.silence_.floor_ == net.silence_.floor_
+
+
+# ------------------------------------------------------------------------------------------
+# recognised phones as speaker-independent inputs
+# ------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def heard(grid_tracks, grid_corpus):
+    """The phones recognised in the tracked training clips (text.recognise_corpus), and in one
+    held-out clip through text.align without a transcript, as voice_to_face wires them."""
+    from facegraph.nodes.text.nodes_text import Align, RecogniseCorpus
+    train, held = split_clips(sorted(set(grid_tracks) & set(grid_corpus.names())))
+    out = run_node(RecogniseCorpus, {"clips": train, "split": "all"},
+                   {"corpus": grid_corpus})["alignment"]
+    clip = next(c for c in grid_corpus.clips if c.name == held[0])
+    track = run_node(Align, {"transcript": None}, {"audio": read_audio(clip.video)})["phones"]
+    return {"alignment": out, "train": train, "clip": clip, "track": track}
+
+
+def test_phone_features_of_recognised_phones(heard):
+    from facegraph.nodes.speech.common import PHONE_CLASSES, phone_features, with_phones
+    al = heard["alignment"]
+    assert sorted(al["clips"]) == sorted(heard["train"]) and al["failed"] == []
+    track = heard["track"]
+    assert track["recognised"] and len(track["phone"]) > 5
+    t = np.arange(75) / 25.0
+    f = phone_features(track, t)
+    assert f.shape == (75, len(PHONE_CLASSES)) and f.dtype == np.float32
+    np.testing.assert_allclose(f.sum(1), 1.0, atol=1e-6)   # the track covers the whole clip
+    # the rest class in the clip's leading silence, some speech class in its middle
+    rest = PHONE_CLASSES.index("X")
+    assert f[0, rest] == 1.0 and f[30:45, rest].mean() < 0.5
+    # a frame's window straddling two phones splits between their classes
+    assert ((f > 0).sum(1) > 1).any()
+    # instants past the ends read the first and last phones (a stream's edge padding)
+    np.testing.assert_array_equal(phone_features(track, [-0.2, 99.0]), f[[0, -1]])
+    feats = F.clip_features(heard["clip"].video, "mfcc", n_frames=75)
+    both = with_phones(feats, track)
+    assert both.shape == (75, 13 + len(PHONE_CLASSES))
+    np.testing.assert_array_equal(both[:, :13], feats)
+
+
+def test_network_with_phones_through_its_nodes(heard, grid_aam, grid_tracks, grid_corpus,
+                                               tmp_path):
+    """speech.train_network with recognised phones; speech.map_network needs the recording's
+    phones, gives what the library gives, and the same in a stream as in batch."""
+    from facegraph.nodes.speech.network import VoiceNetwork, predict_params
+    from facegraph.nodes.speech.nodes_network import MapNetwork
+    from facegraph.runtime import Chunk, default_environment
+    from facegraph.runtime.batch import BatchScheduler
+    from facegraph.runtime.graphfile import load_graph_doc
+    from facegraph.runtime.stream import StreamScheduler
+    from facegraph.runtime.validate import build_graph
+
+    folder = tmp_path / "net"
+    net = run_node(TrainNetwork, {"hidden": 3, "context": 2, "max_iter": 30, "warps": [],
+                                  "out": str(folder)},
+                   {"corpus": grid_corpus, "tracks": grid_tracks, "model": grid_aam,
+                    "phones": heard["alignment"]})["network"]
+    assert net.meta["phone_classes"] == list("ABCDEFGHX")
+    assert net.n_features_in_ == 13 + 9
+    assert VoiceNetwork.load(folder).meta["phone_classes"] == net.meta["phone_classes"]
+    clip, track = heard["clip"], heard["track"]
+    feats = F.clip_features(clip.video, "mfcc", n_frames=75)
+    chunk = Chunk(feats, np.arange(75) * 40000, {"kind": "mfcc"})
+    with pytest.raises(InputError, match="speech.map_network: .*recognised phones"):
+        run_node(MapNetwork, {"context": 2}, {"features": chunk, "network": net})
+    with pytest.raises(InputError, match="recognised phones"):
+        predict_params(net, feats)
+    out = run_node(MapNetwork, {"context": 2},
+                   {"features": chunk, "network": net, "phones": track})["params"].data
+    np.testing.assert_allclose(out, predict_params(net, feats, phones=track), atol=1e-9)
+    # the phones matter: another clip's phones move the face differently
+    other = heard["alignment"]["clips"][heard["train"][0]]
+    assert not np.allclose(predict_params(net, feats, phones=other), out)
+    # a stream in small chunks (phones at each row's instant, edge padding) = batch
+    def doc(out):
+        return {"facegraph": 1, "name": "voice_phones", "nodes": {
+        "audio": {"type": "io.read_audio", "params": {"path": str(clip.video)}},
+        "net": {"type": "speech.load_network", "params": {"path": str(folder)}},
+        "phones": {"type": "text.align", "in": {"audio": "audio.audio"},
+                   "params": {"transcript": None}},
+        "frames": {"type": "audio.frames", "in": {"audio": "audio.audio"}},
+        "mfcc": {"type": "audio.mfcc", "in": {"blocks": "frames.blocks"}},
+        "map": {"type": "speech.map_network", "params": {"context": 2},
+                "in": {"features": "mfcc.features", "network": "net.network",
+                       "phones": "phones.phones"}},
+        "track": {"type": "io.write_track", "in": {"params": "map.params"},
+                  "params": {"path": str(out)}}}}
+    env = default_environment()
+    got = {}
+    for mode, sched in (("batch", BatchScheduler(env, use_cache=False)),
+                        ("stream", StreamScheduler(env, use_cache=False, max_in_flight=2))):
+        path = tmp_path / f"{mode}.npz"
+        sched.run(build_graph(load_graph_doc(doc(path)), env))
+        with np.load(path, allow_pickle=False) as z:
+            got[mode] = z["params"]
+    np.testing.assert_allclose(got["stream"], got["batch"], atol=1e-9)
+    np.testing.assert_allclose(got["batch"], predict_params(net, feats, phones=track),
+                               atol=1e-9)

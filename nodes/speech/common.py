@@ -10,6 +10,8 @@ AAMParams layout :func:`visual_params`, :func:`full_params` (``facegraph.nodes.c
 - :class:`Standardizer`: per-column mean and scale (sklearn's ``StandardScaler`` contract, plus
   array round-trips for model files).
 - :class:`SilenceFloor`: input frames quieter than the training corpus's silence read as it.
+- :func:`phone_features`, :func:`with_phones`: per-frame mouth-shape classes of recognised
+  phones, the speaker-independent inputs the network reads beside MFCCs.
 - :func:`select_training_clips`: the tracked training clips of a corpus.
 - :func:`pearson`, :func:`articulation_ratio`, :func:`evaluate_clips`: the quality figures.
 
@@ -23,7 +25,8 @@ import numpy as np
 
 from facegraph.nodes.audio.corpus import (corpus_features, corpus_features_many, stack_context,
                                           stack_context_valid, training_pairs, warped_features)
-from facegraph.nodes.common import N_SIMILARITY, full_params, split_clips, visual_params
+from facegraph.nodes.common import (N_SIMILARITY, RHUBARB, full_params, split_clips,
+                                    visual_params)
 from facegraph.runtime import InputError
 
 from ..constraints import Interval, validate_params
@@ -132,6 +135,53 @@ class SilenceFloor:
                 out = X.copy() if out is None else out
                 out[quiet, j:j + D] = self.row_
         return X if out is None else out
+
+
+# --------------------------------------------------------------------------------------------
+# phone classes from the recogniser
+# --------------------------------------------------------------------------------------------
+# The classes are Rhubarb's mouth shapes (A closed ... X rest): few enough that every class has
+# thousands of training frames, and what the recogniser confuses within a class (T/D/N, EH/AE)
+# looks alike on the lips anyway. Measured against the 40 ARPAbet phones in bench_voice --study.
+PHONE_CLASSES = tuple(sorted(set(RHUBARB.values())))
+
+
+def phone_features(track, t_s, *, window_s=0.040):
+    """Per-frame phone-class inputs ``(T, len(PHONE_CLASSES))`` float32: the fraction of the
+    ``window_s`` window centred on each instant ``t_s`` (seconds) that each class covers in a
+    PhoneTrack (phones outside the Rhubarb table count as rest). Instants are clipped into the
+    track, so frames past its ends (a stream's edge padding) read its first or last phone.
+
+    The phones come from pocketsphinx's phone loop (``text.align`` without a transcript), whose
+    acoustic model is trained on many speakers and which normalises each recording's cepstra
+    (batch CMN): unlike MFCCs they carry little of the speaker's voice, so a map that reads
+    them beside MFCCs follows voices it never heard better (``benchmarks/bench_voice.py``).
+    """
+    ph = track["phone"]
+    a = np.asarray(track["start_s"], np.float64)
+    b = np.asarray(track["end_s"], np.float64)
+    t = np.asarray(t_s, np.float64).reshape(-1)
+    out = np.zeros((len(t), len(PHONE_CLASSES)), np.float32)
+    if not len(ph):
+        out[:, PHONE_CLASSES.index("X")] = 1
+        return out
+    half = 0.5 * float(window_s)
+    t = np.clip(t, a[0] + half, max(b[-1] - half, a[0] + half))
+    cls = np.array([PHONE_CLASSES.index(RHUBARB.get(p, "X")) for p in ph])
+    # overlap (T, n_phones) of each frame's window with each phone, summed into its class
+    ov = np.clip(np.minimum(b[None], (t + half)[:, None]) - np.maximum(a[None], (t - half)[:, None]),
+                 0, None) / (2 * half)
+    np.add.at(out.T, cls, ov.T.astype(np.float32))
+    return out
+
+
+def with_phones(features, track, t_s=None, *, fps=25.0):
+    """``features (T, D)`` with :func:`phone_features` of ``track`` appended ``(T, D + 9)``;
+    ``t_s`` the rows' instants (default ``t / fps``, row t at video frame t)."""
+    f = np.asarray(features, dtype=np.float32)
+    if t_s is None:
+        t_s = np.arange(len(f)) / float(fps)
+    return np.concatenate([f, phone_features(track, t_s)], axis=1)
 
 
 # --------------------------------------------------------------------------------------------

@@ -33,8 +33,8 @@ from facegraph.runtime.models import read_model, write_model
 
 from ..constraints import Interval, Options, validate_params
 
-from .common import (N_SIMILARITY, SilenceFloor, full_params, stack_context,
-                     stack_context_valid, visual_params)
+from .common import (N_SIMILARITY, PHONE_CLASSES, SilenceFloor, full_params, stack_context,
+                     stack_context_valid, visual_params, with_phones)
 
 KIND = "voice_network"   # the model folder's kind (runtime model layer)
 FORMAT_VERSION = 2       # 2: the runtime's model layer (runtime/models.py)
@@ -307,16 +307,20 @@ class VoiceNetwork:
         self.train_clips_, self.val_clips_, self.n_features_in_, self.n_outputs_ = (
             train, val, D, K)
 
-        # Articulation gain from the clips the weights were not fitted to.
-        self.gain_ = np.ones(K)
-        if self.articulation == "match":
-            Xg, Yg, cg = (Xva, Yva, cva) if Xva is not None else (Xtr, Ytr, ctr)
-            Pg = net.forward(theta, Xg)[1].astype(np.float64)
-            # Per clip, as the articulation figure is measured (movement within an utterance).
-            sd_pred = np.mean([Pg[cg == j].std(0) for j in np.unique(cg)], axis=0)
-            sd_real = np.mean([Yg[cg == j].astype(np.float64).std(0) for j in np.unique(cg)], 0)
-            self.gain_ = np.clip(sd_real / np.maximum(sd_pred, 1e-9), 1.0, self.max_gain)
+        self.gain_ = self._articulation_gain(net, theta, *(
+            (Xva, Yva, cva) if Xva is not None else (Xtr, Ytr, ctr)))
         return self
+
+    def _articulation_gain(self, net, theta, Xg, Yg, cg):
+        """Per-output gain from clips ``cg`` the weights were not fitted to (ones unless
+        ``articulation="match"``): real over predicted movement, per clip as the articulation
+        figure is measured (movement within an utterance), limited to [1, max_gain]."""
+        if self.articulation != "match":
+            return np.ones(Yg.shape[1])
+        Pg = net.forward(theta, Xg)[1].astype(np.float64)
+        sd_pred = np.mean([Pg[cg == j].std(0) for j in np.unique(cg)], axis=0)
+        sd_real = np.mean([Yg[cg == j].astype(np.float64).std(0) for j in np.unique(cg)], 0)
+        return np.clip(sd_real / np.maximum(sd_pred, 1e-9), 1.0, self.max_gain)
 
     def _check_enough(self, train, n_val, masks, D, K):
         """:class:`InputError` unless the training clips hold at least one usable frame per
@@ -541,9 +545,39 @@ def _check_clips(X_clips, Y_clips, masks):
     return X_clips, Y_clips, masks
 
 
+def _training_clips(features, tracks, clips, augmented, phones, fps):
+    """``(X, Y, M, G)`` lists for :meth:`VoiceNetwork.fit`: each clip's features (each feature
+    set: the original, then the augmented copies; recognised phone classes appended when
+    ``phones`` is given), its visual parameters, converged mask and group (the clip)."""
+    missing = [c for c in clips if c not in features or c not in tracks]
+    if missing:
+        raise InputError(f"train_voice_network: clips without features or a track: "
+                         f"{missing[:5]}")
+    missing = [c for c in clips if phones is not None and c not in phones]
+    if missing:
+        raise InputError(f"train_voice_network: clips without recognised phones: {missing[:5]}")
+    sets = {"original": features, **(augmented or {})}
+    X, Y, M, G = [], [], [], []
+    for c in clips:
+        v = visual_params(tracks[c]["params"])
+        conv = tracks[c].get("converged")
+        for label, feats in sets.items():
+            if c not in feats:
+                raise InputError(f"train_voice_network: clip {c!r} has no {label} features")
+            f = np.asarray(feats[c])
+            if len(f) != len(v):
+                raise InputError(f"train_voice_network: clip {c!r} has {len(f)} audio frames "
+                                 f"({label}) but {len(v)} tracked frames")
+            X.append(f if phones is None else with_phones(f, phones[c], fps=fps))
+            Y.append(v)
+            M.append(np.ones(len(v), bool) if conv is None else np.asarray(conv, bool))
+            G.append(c)
+    return X, Y, M, G
+
+
 def train_voice_network(features, tracks, clips, *, feature="mfcc", feature_options=None,
                         aam=None, sr=16000, fps=25.0, window_s=0.040, augmented=None,
-                        progress=None, **params):
+                        phones=None, progress=None, **params):
     """Fit a :class:`VoiceNetwork` on the given clips of a tracked corpus.
 
     Parameters
@@ -566,6 +600,11 @@ def train_voice_network(features, tracks, clips, *, feature="mfcc", feature_opti
         vocal-tract-length warps of :func:`augment_warps`), each trained on with the clip's own
         visual targets; a clip and its copies are held back for early stopping together.
         Recorded in ``meta["augmented"]``.
+    phones : dict clip -> PhoneTrack or None
+        Phones recognised in each clip's audio (``text.align_corpus`` with ``recognise``): their
+        classes (:func:`~.common.phone_features`) are appended to every feature set of the clip,
+        and the network then needs the same from any recording it maps
+        (``meta["phone_classes"]``).
     progress : callable or None
         Passed to :meth:`VoiceNetwork.fit` (per L-BFGS iteration; may raise to stop).
     **params
@@ -576,26 +615,7 @@ def train_voice_network(features, tracks, clips, *, feature="mfcc", feature_opti
     VoiceNetwork
     """
     clips = list(clips)
-    missing = [c for c in clips if c not in features or c not in tracks]
-    if missing:
-        raise InputError(f"train_voice_network: clips without features or a track: "
-                         f"{missing[:5]}")
-    sets = {"original": features, **(augmented or {})}
-    X, Y, M, G = [], [], [], []
-    for c in clips:
-        v = visual_params(tracks[c]["params"])
-        conv = tracks[c].get("converged")
-        for label, feats in sets.items():
-            if c not in feats:
-                raise InputError(f"train_voice_network: clip {c!r} has no {label} features")
-            f = np.asarray(feats[c])
-            if len(f) != len(v):
-                raise InputError(f"train_voice_network: clip {c!r} has {len(f)} audio frames "
-                                 f"({label}) but {len(v)} tracked frames")
-            X.append(f)
-            Y.append(v)
-            M.append(np.ones(len(v), bool) if conv is None else np.asarray(conv, bool))
-            G.append(c)
+    X, Y, M, G = _training_clips(features, tracks, clips, augmented, phones, fps)
     if aam is not None:
         params.setdefault("n_shape", int(aam.n_shape))
     # MFCC 0 and log energy are the frame's energy: floor inputs to the corpus's silence.
@@ -608,6 +628,8 @@ def train_voice_network(features, tracks, clips, *, feature="mfcc", feature_opti
             "n_train_frames": int(sum(m.sum() for m in M)),
             "augmented": [str(k) for k in (augmented or {})],
             "train_clip_names": clips, "default_similarity": np.median(sims, 0).tolist()}
+    if phones is not None:
+        meta["phone_classes"] = list(PHONE_CLASSES)
     if aam is not None:
         meta.update(n_shape=int(aam.n_shape), n_app=int(aam.n_app),
                     frame_size=[int(v) for v in aam.frame_size],
@@ -616,9 +638,40 @@ def train_voice_network(features, tracks, clips, *, feature="mfcc", feature_opti
     return net
 
 
-def predict_params(net, features, *, padded=False, similarity=None):
+def uses_phones(net):
+    """Whether ``net`` reads recognised phone classes beside its audio features."""
+    return bool(getattr(net, "meta", {}).get("phone_classes"))
+
+
+def check_phones(net, phones, what="speech.map_network"):
+    """Whether ``net`` reads phones; :class:`InputError` naming ``what`` when it does and
+    ``phones`` is None, or its phone classes are not this version's."""
+    if not uses_phones(net):
+        return False
+    if phones is None:
+        raise InputError(f"{what}: the network was trained with recognised phones; connect "
+                         f"the recording's phones (text.align without a transcript)")
+    if list(net.meta["phone_classes"]) != list(PHONE_CLASSES):
+        raise InputError(f"{what}: the network's phone classes {net.meta['phone_classes']} "
+                         f"are not this version's {list(PHONE_CLASSES)}; retrain it")
+    return True
+
+
+def network_inputs(net, features, phones=None, t_s=None, *, what="speech.map_network"):
+    """The rows ``net`` reads: ``features``, with the classes of ``phones`` (a PhoneTrack of
+    the same recording) appended when the network was trained with them (``t_s``: the rows'
+    instants, default row t at ``t / fps``)."""
+    if not check_phones(net, phones, what):
+        return features
+    return with_phones(features, phones, t_s, fps=float(net.meta.get("fps", 25.0)))
+
+
+def predict_params(net, features, *, padded=False, similarity=None, phones=None, t_s=None):
     """AAMParams rows ``(T, 4 + n_shape + n_app)``: the network's p and lambda behind
-    ``similarity`` (default: the one recorded at training, ``meta["default_similarity"]``)."""
+    ``similarity`` (default: the one recorded at training, ``meta["default_similarity"]``);
+    ``phones``: the recording's PhoneTrack, for a network trained with phones (``t_s``: the
+    feature rows' instants, default row t at ``t / fps``)."""
+    features = network_inputs(net, features, phones, t_s, what="VoiceNetwork")
     sim = net.meta.get("default_similarity") if similarity is None else similarity
     if sim is None:
         raise InputError("VoiceNetwork: no similarity given and the model records none")

@@ -19,8 +19,9 @@ from facegraph.runtime.models import LoadModel, SaveModel, model_codec
 
 from ..constraints import node_param, node_params
 from ._mapnode import map_ports, VoiceMapNode
-from .common import corpus_features, select_training_clips, warped_features
-from .network import VoiceNetwork, predict_params, train_voice_network
+from .common import PHONE_CLASSES, corpus_features, select_training_clips, warped_features
+from .network import (VoiceNetwork, check_phones, predict_params, train_voice_network,
+                      uses_phones)
 from .nodes_linear import feature_options, MapLinear
 
 DEFAULT_CONTEXT = 6   # frames each side, chosen from the study (docs/speech_network.md)
@@ -30,6 +31,8 @@ DEFAULT_ALPHA = 100.0
 # they are): the copies teach the network that formants moved up or down by 10-20% are the
 # same mouth, so voices other than GRID s1's drive it (benchmarks/bench_voice.py).
 DEFAULT_WARPS = (0.85, 0.9, 1.0, 1.1, 1.2)
+PHONES_IN = value("PhoneTrack", "the recording's phones (text.align without a transcript), for "
+                                "a network trained with them", optional=True)
 
 
 def register_types(types):
@@ -48,6 +51,10 @@ class TrainNetwork(Node):
         "corpus": value("Corpus", "the clips with their audio (io.read_corpus)"),
         "tracks": value("CorpusTracks", "AAM tracks of the clips: clip -> {params, converged}"),
         "model": value("AAMModel", "the AAM the tracks are in (layout, similarity for rendering)"),
+        "phones": value("Json", "phones recognised in the clips' audio (text.align_corpus with "
+                                "recognise=true): the network also reads their mouth-shape "
+                                "classes, and then needs the phones of what it maps",
+                        optional=True),
     }
     outputs = {"network": value("VoiceNetwork", "the trained network (a model folder)")}
     params = {
@@ -97,10 +104,12 @@ class TrainNetwork(Node):
             n_frames={c: len(tracks[c]["params"]) for c in clips},
             cache_dir=self.ctx.cache_root or None,
             progress=lambda d, t: self.ctx.progress(d, t, "warped audio features"))
+        heard = values.get("phones")
+        phones = None if heard is None else dict(heard.get("clips", {}))
         try:
             self.net = train_voice_network(
                 feats, tracks, clips, feature=p["feature"], feature_options=options, aam=aam,
-                augmented=augmented,
+                augmented=augmented, phones=phones,
                 hidden=p["hidden"], context=p["context"], activation=p["activation"],
                 alpha=p["alpha"], max_iter=p["max_iter"],
                 validation_fraction=p["validation_fraction"], patience=p["patience"],
@@ -125,7 +134,8 @@ class MapNetwork(VoiceMapNode):
     type_name = "speech.map_network"
     version = "1"
     inputs, outputs = map_ports(
-        {"network": value("VoiceNetwork", "the trained network (speech.train_network)")})
+        {"network": value("VoiceNetwork", "the trained network (speech.train_network)"),
+         "phones": PHONES_IN})
     params = {
         "context": node_param(VoiceNetwork, "context", "frames of context on each side: the "
                               "network's context (at least)", DEFAULT_CONTEXT),
@@ -144,6 +154,8 @@ class MapNetwork(VoiceMapNode):
                              f"context on each side but the node declares {self.context[0]}; "
                              f"set its parameter context={net.context}")
         self.net = net
+        self.phones = values.get("phones")
+        check_phones(net, self.phones, self.ctx.node_id)   # a clear error before streaming
         self.trim = self.context[0] - int(net.context)   # extra padding beyond the network's
         self.aam = values.get("model")
         if self.aam is not None and self.aam.n_params != 4 + net.n_outputs_:
@@ -157,10 +169,12 @@ class MapNetwork(VoiceMapNode):
         c = chunks["features"]
         b, a = c.pad
         X = np.asarray(c.data)
-        if X.ndim != 2 or X.shape[1] != self.net.n_features_in_:
+        # a network trained with phones reads their classes too, appended here per row
+        width = self.net.n_features_in_ - (len(PHONE_CLASSES) if uses_phones(self.net) else 0)
+        if X.ndim != 2 or X.shape[1] != width:
             kind = self.net.meta.get("feature", "?")
             raise InputError(f"{self.ctx.node_id}: features of shape {X.shape}, the network "
-                             f"expects (frames, {self.net.n_features_in_}) {kind} features "
+                             f"expects (frames, {width}) {kind} features "
                              f"with options {self.net.meta.get('feature_options', {})}")
         kind = c.meta.get("kind")
         if kind and self.net.meta.get("feature") and kind != self.net.meta["feature"]:
@@ -170,8 +184,9 @@ class MapNetwork(VoiceMapNode):
             raise InputError(f"{self.ctx.node_id}: chunk padded {c.pad}, expected "
                              f"{self.context} (run it through a facegraph scheduler or "
                              f"run_node)")
-        t = self.trim
-        params = predict_params(self.net, X[t:len(X) - t], padded=True)
+        rows = slice(self.trim, len(X) - self.trim)
+        params = predict_params(self.net, X[rows], padded=True, phones=self.phones,
+                                t_s=c.t_us[rows] / 1e6)
         core = c.core
         meta = dict(self.meta, period_us=c.meta.get("period_us"))
         return self._outputs(params, core.t_us, meta)
@@ -195,7 +210,8 @@ class MapVoice(VoiceMapNode):
     version = "1"
     inputs, outputs = map_ports(
         {"network": value("VoiceNetwork", "the voice network (map=network)", optional=True),
-         "linear": value("LinearVoiceMap", "the CCA-linear map (map=linear)", optional=True)})
+         "linear": value("LinearVoiceMap", "the CCA-linear map (map=linear)", optional=True),
+         "phones": PHONES_IN})
     params = {
         "map": Param(str, "network", choices=("network", "linear"), doc="which map drives the face"),
         "context": node_param(VoiceNetwork, "context", "frames of context on each side: at "
@@ -206,8 +222,9 @@ class MapVoice(VoiceMapNode):
     @classmethod
     def inputs_used(cls, params):
         """Only the chosen map's input: the other map is not trained for nothing."""
-        other = "linear" if params.get("map", "network") == "network" else "network"
-        return set(cls.inputs) - {other}
+        if params.get("map", "network") == "network":
+            return set(cls.inputs) - {"linear"}
+        return set(cls.inputs) - {"network", "phones"}
 
     def __init__(self, params=None, ctx=None):
         super().__init__(params, ctx)
@@ -220,7 +237,8 @@ class MapVoice(VoiceMapNode):
         if values.get(key) is None:
             raise InputError(f"{self.ctx.node_id}: map={key!r} but input {key!r} is not "
                              f"connected")
-        self.inner.setup({key: values[key], "model": values.get("model")})
+        self.inner.setup({key: values[key], "model": values.get("model"),
+                          "phones": values.get("phones")})
 
     def process(self, chunks):
         return self.inner.process(chunks)

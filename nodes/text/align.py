@@ -310,8 +310,9 @@ def recognised_track(segments, n_frames):
 
 
 def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progress=None,
-                 min_score=0.05, workers=None, sound=None, cache=None):
-    """Forced-align GRID clips to their ``.align`` transcripts.
+                 min_score=0.05, workers=None, sound=None, cache=None, recognise=False):
+    """Forced-align GRID clips to their ``.align`` transcripts (or, with ``recognise``,
+    recognise their phones from the audio alone).
 
     Parameters
     ----------
@@ -335,6 +336,10 @@ def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progre
         ``{clip: mono float32 samples at 16 kHz}`` of the clips (default:
         :func:`facegraph.nodes.io.corpus.corpus_sound`, decoded once and cached, ``cache``
         its cache root).
+    recognise : bool
+        Phones from the audio alone (:class:`PhoneRecogniser`, no transcript needed; every clip
+        succeeds, score 1, no word timings): what a recording without its words gets, so a map
+        trained on these phones meets the recogniser's errors in training as it will in use.
 
     Returns
     -------
@@ -356,14 +361,14 @@ def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progre
     per_task = 10
     parts = [items[i:i + per_task] for i in range(0, len(items), per_task)]
     if workers <= 1 or len(parts) <= 1:
-        return _align_items(items, sound, confidence, min_score, progress)
+        return _align_items(items, sound, confidence, min_score, progress, recognise)
     with tempfile.TemporaryDirectory(prefix="facegraph-align-") as tmp:
         tasks = []
         for i, part in enumerate(parts):   # each worker reads its clips' sound from a file
             samples = Path(tmp) / f"part{i:03d}.npz"
             np.savez(samples, **{name: sound[name] for name, _ in part})
             tasks.append((part, str(samples), confidence, min_score,
-                          str(Path(tmp) / f"part{i:03d}.json")))
+                          str(Path(tmp) / f"part{i:03d}.json"), recognise))
         tell = None if progress is None else (
             lambda done, total: progress(sum(len(p) for p in parts[:done]), len(items)))
         paths, _ = process_map(_align_part, tasks, workers=workers, progress=tell)
@@ -377,33 +382,38 @@ def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progre
     return out
 
 
-def _align_part(items, samples, confidence, min_score, out_path):
+def _align_part(items, samples, confidence, min_score, out_path, recognise=False):
     """Worker task of :func:`align_corpus`: align ``items`` (their sound in the ``.npz`` file
     ``samples``), write the result as JSON."""
     with np.load(samples, allow_pickle=False) as z:
         sound = {name: z[name] for name, _ in items}
-    Path(out_path).write_text(json.dumps(_align_items(items, sound, confidence, min_score)))
+    Path(out_path).write_text(json.dumps(_align_items(items, sound, confidence, min_score,
+                                                      recognise=recognise)))
     return out_path
 
 
-def _align_items(items, sound, confidence, min_score, progress=None):
+def _align_items(items, sound, confidence, min_score, progress=None, recognise=False):
     """Align ``(name, align path or None)`` items one after another (``sound``: their 16 kHz
-    samples)."""
-    aligner = Aligner(confidence=confidence)
+    samples), or recognise their phones."""
+    aligner = PhoneRecogniser() if recognise else Aligner(confidence=confidence)
     out = {"clips": {}, "grid_words": {}, "scores": {}, "failed": [],
            "phone_set": "arpabet-nostress"}
     for i, (name, align_path) in enumerate(items):
-        if align_path is None or not Path(align_path).exists():
+        if recognise:
+            out["clips"][name] = aligner.recognise(sound[name], SOUND_SR, source=name)
+            out["scores"][name] = 1.0
+        elif align_path is None or not Path(align_path).exists():
             out["failed"].append(name)
             continue
-        rows = read_grid_align(align_path)
-        track = aligner.align(sound[name], SOUND_SR, grid_transcript(rows), source=name)
-        out["grid_words"][name] = [[a, b, w] for a, b, w in rows if w not in ("sil", "sp")]
-        out["scores"][name] = track["score"]
-        if track["ok"] and track["score"] >= min_score:
-            out["clips"][name] = track
         else:
-            out["failed"].append(name)
+            rows = read_grid_align(align_path)
+            track = aligner.align(sound[name], SOUND_SR, grid_transcript(rows), source=name)
+            out["grid_words"][name] = [[a, b, w] for a, b, w in rows if w not in ("sil", "sp")]
+            out["scores"][name] = track["score"]
+            if track["ok"] and track["score"] >= min_score:
+                out["clips"][name] = track
+            else:
+                out["failed"].append(name)
         if progress is not None:
             progress(i + 1, len(items))
     return out

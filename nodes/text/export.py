@@ -17,27 +17,13 @@ import math
 from pathlib import Path
 from xml.sax.saxutils import escape, quoteattr
 
+from facegraph.nodes.common import RHUBARB
 from facegraph.nodes.io.pts import atomic_write_text
 from facegraph.runtime import InputError
 
 from .phones import PHONES, check_track
 
-# Rhubarb Lip Sync's mouth shapes: A closed (M B P), B slightly open with clenched teeth (most
-# consonants, EE), C open (EH, AE), D wide open (AA), E slightly rounded (AO, ER), F puckered
-# (UW, OW, W), G upper teeth on the lower lip (F V), H tongue up (long L), X rest (silence).
-RHUBARB = {
-    "P": "A", "B": "A", "M": "A",
-    "K": "B", "G": "B", "S": "B", "Z": "B", "T": "B", "D": "B", "N": "B", "NG": "B", "CH": "B",
-    "JH": "B", "SH": "B", "ZH": "B", "TH": "B", "DH": "B", "Y": "B", "HH": "B", "IY": "B",
-    "IH": "B", "R": "B",
-    "EH": "C", "AE": "C", "EY": "C", "AH": "C",
-    "AA": "D", "AW": "D", "AY": "D",
-    "AO": "E", "ER": "E", "OY": "E",
-    "UW": "F", "OW": "F", "W": "F", "UH": "F",
-    "F": "G", "V": "G",
-    "L": "H",
-    "SIL": "X", "SP": "X",
-}
+# RHUBARB (phone -> Rhubarb mouth shape) lives in nodes/common.py: the speech maps read it too.
 assert set(RHUBARB) == set(PHONES)
 
 

@@ -135,7 +135,9 @@ class AlignCorpus(Node):
     def setup(self, values):
         self.corpus = values.get("corpus")
 
-    def finish(self):
+    def _corpus_sound(self):
+        """``(corpus, clip names, their 16 kHz sound)`` for the clips asked for (``clips``,
+        ``split``, ``count``), the sound decoded once and cached (io.corpus_sound)."""
         if self.corpus is not None:
             names = self.corpus.names()
         else:
@@ -154,11 +156,35 @@ class AlignCorpus(Node):
         cache = self.ctx.cache_root or None
         sound = corpus_sound(corpus, names, cache=cache,   # shared with speech.build_motion
                              progress=_progress(self, "decoding the corpus sound"))
+        return corpus, names, sound
+
+    def finish(self):
+        corpus, names, sound = self._corpus_sound()
         out = A.align_corpus(corpus=corpus, clips=names, confidence=self.p["confidence"],
                              progress=_progress(self, "align"), sound=sound)
         if out["failed"]:
             self.ctx.warn(f"{len(out['failed'])} clips did not align: {out['failed'][:5]}")
         return {"alignment": out}
+
+
+class RecogniseCorpus(AlignCorpus):
+    """Phones of each clip recognised from its audio alone (pocketsphinx's phone loop, as
+    text.align without a transcript): training input for maps that read recognised phones, so
+    they learn with the recogniser's errors they will meet in use. Same output layout as
+    text.align_corpus (every clip succeeds, score 1, no word timings)."""
+
+    type_name = "text.recognise_corpus"
+    version = "1"
+    inputs = {"corpus": value("Corpus", "clips with their audio (default: root)",
+                              optional=True)}
+    outputs = {"alignment": value("Json", "{clips: {clip: PhoneTrack}, scores, failed: []}")}
+    params = {k: v for k, v in AlignCorpus.params.items() if k != "confidence"}
+
+    def finish(self):
+        corpus, names, sound = self._corpus_sound()
+        return {"alignment": A.align_corpus(corpus=corpus, clips=names, sound=sound,
+                                            recognise=True,
+                                            progress=_progress(self, "recognise"))}
 
 
 class BuildUnits(Node):
