@@ -4,7 +4,9 @@ length, streaming memory growth per packet, Ctrl-C latency, Dask speed-up over 2
 Every figure runs real `facegraph run` subprocesses (peak RSS from ``os.wait4``, so it is that
 process's own peak). Long inputs are made in a temporary folder by looping a real GRID s1 clip
 with PyAV; nothing is written into the repository. ``FACEGRAPH_CACHE`` is passed on, so the GRID s1
-sample model comes from the cache when it is there.
+sample model comes from the cache when it is there. The whole module takes hours on a busy
+machine (an hour of video, an hour of sound, a 10-minute soak); one part runs alone with
+``python benchmarks/bench_engine.py PART [--quick]`` (PART: a function named in ``PARTS``).
 """
 
 from __future__ import annotations
@@ -44,7 +46,7 @@ def run_peak(cmd, cwd, env=None, timeout=3600, samples=None, stdout=None):
     """Run ``cmd``; ``(exit code, peak RSS bytes, seconds, stderr tail)``. The peak is the
     child's ``VmHWM`` (/proc/PID/status), polled: unlike ``ru_maxrss`` it starts afresh at
     ``exec``, so the parent's size (copied by fork) is not counted. ``samples``: a list that
-    gets ``(seconds, VmRSS bytes)`` pairs; ``stdout``: a file for the child's output."""
+    gets ``(seconds, VmRSS bytes, RssAnon bytes)``; ``stdout``: a file for the child's output."""
     t0 = time.perf_counter()
     with tempfile.TemporaryFile("w+") as err:
         proc = subprocess.Popen(cmd, cwd=cwd, env=env, stdout=stdout or subprocess.DEVNULL,
@@ -55,9 +57,10 @@ def run_peak(cmd, cwd, env=None, timeout=3600, samples=None, stdout=None):
                 try:
                     status = Path(f"/proc/{proc.pid}/status").read_text()
                     peak = max(peak, int(status.split("VmHWM:")[1].split()[0]) * 1024)
-                    if samples is not None:
+                    if samples is not None:  # (seconds, VmRSS, RssAnon: not file pages)
                         samples.append((time.perf_counter() - t0,
-                                        int(status.split("VmRSS:")[1].split()[0]) * 1024))
+                                        int(status.split("VmRSS:")[1].split()[0]) * 1024,
+                                        int(status.split("RssAnon:")[1].split()[0]) * 1024))
                 except (OSError, IndexError, ValueError):  # exiting
                     pass
                 if time.perf_counter() - t0 > timeout:
@@ -208,7 +211,7 @@ def soak(quick, folder):
         raise RuntimeError(f"clone_live soak failed: {err}")
     stats = json.loads(report.read_text())["stats"]["src"]
     dropped = stats["drops"] / max(1, stats["drops"] + stats["packets"])
-    warm = [(t, r) for t, r in rss if t >= 60] or rss
+    warm = [(t, r) for t, r, _ in rss if t >= 60] or [(t, r) for t, r, _ in rss]
     slope = np.polyfit([t for t, _ in warm], [r for _, r in warm], 1)[0] if len(warm) > 2 else 0
     note = (f"`clone_live.json` paced at 25 fps for {seconds} s ({stats['packets']} frames in, "
             f"{stats['drops']} dropped), {secs:.0f} s wall")
@@ -323,11 +326,21 @@ def _run_workers(g, folder, n_workers):
     return proc.returncode, time.perf_counter() - t0, proc.stderr[-2000:]
 
 
+PARTS = (cancel_latency, stream_growth, batch_memory, voice_memory, soak, dask_speedup)
+
+
 def run(quick):
     out = {}
     with tempfile.TemporaryDirectory(prefix="bench_engine_") as tmp:
         folder = Path(tmp)
-        for part in (cancel_latency, stream_growth, batch_memory, voice_memory, soak,
-                     dask_speedup):
+        for part in PARTS:
             out.update(part(quick, folder))
     return out
+
+
+if __name__ == "__main__":  # one part alone: python benchmarks/bench_engine.py soak [--quick]
+    names = [a for a in sys.argv[1:] if not a.startswith("--")]
+    with tempfile.TemporaryDirectory(prefix="bench_engine_") as tmp:
+        for part in PARTS:
+            if part.__name__ in names:
+                print(json.dumps(part("--quick" in sys.argv, Path(tmp)), indent=1), flush=True)

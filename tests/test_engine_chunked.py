@@ -200,3 +200,36 @@ def test_voice_to_face_without_a_timeline_aligns_no_phones(tmp_path):
     sched = BatchScheduler(env, use_cache=False, cache_dir=tmp_path)
     state, _ = sched.plan(g, signatures(g), g.sinks())
     assert state["phones"] == "skip" and state["timeline"] == "run"
+
+
+def _rss_file():
+    status = Path("/proc/self/status").read_text()
+    return int(status.split("RssFile:")[1].split()[0]) * 1024
+
+
+def test_a_memmapped_sound_track_leaves_no_pages_behind(grid_s1, tmp_path, monkeypatch):
+    """The MP4 writer drops the pages of a memmapped sound track it has checked and encoded,
+    so an hour of sound (1.3 GB) does not end up resident; the file still gets all of it."""
+    from facegraph.nodes.common import Waveform
+    from facegraph.nodes.io import media
+    from facegraph.nodes.io.writers import Mp4Writer, _release_pages
+    big = np.memmap(tmp_path / "big.f32", np.float32, "w+", shape=(10_000_000, 1))
+    big[:] = 0.25
+    big.flush()
+    del big
+    ro = np.memmap(tmp_path / "big.f32", np.float32, "r", shape=(10_000_000, 1))
+    before = _rss_file()
+    assert float(ro[::1024].sum()) > 0 and float(np.asarray(ro).sum()) > 0  # touch 40 MB
+    touched = _rss_file()
+    _release_pages(ro, ro.ctypes.data + ro.nbytes)
+    assert touched - before > 30e6 and touched - _rss_file() > 30e6
+    monkeypatch.setattr(media, "SPILL_BYTES", 100_000)
+    clip = grid_s1 / "video" / "bbaf2n.mpg"
+    wave = media.read_audio(clip, spill_dir=tmp_path / "spill")
+    frames, _, fps = media.read_video(clip)
+    w = Mp4Writer(tmp_path / "out.mp4", fps, Waveform(wave.samples, wave.sr, str(clip)),
+                  preset="ultrafast")
+    w.write(frames)
+    w.close()
+    back = media.read_audio(tmp_path / "out.mp4")
+    assert abs(back.duration_s - len(frames) / fps) < 0.1

@@ -8,6 +8,7 @@ failed run leaves the previous output untouched.
 from __future__ import annotations
 
 import io
+import mmap
 import os
 from fractions import Fraction
 from pathlib import Path
@@ -46,6 +47,20 @@ def _check_frames(frames, where):
     return frames
 
 
+def _release_pages(mapped, upto):
+    """Drop this process's pages of a read-only memmap (``mapped._mmap``, a sound track that
+    ``media.read_audio`` decoded to a file) below the address ``upto``: reading an hour of sound
+    through it would otherwise leave 1.3 GB resident (file pages, in RSS); the data stays in
+    the file and the page cache."""
+    mm = getattr(mapped, "_mmap", None)
+    if mm is None:
+        return
+    base = np.frombuffer(mm, np.uint8).ctypes.data
+    length = (upto - base) // mmap.PAGESIZE * mmap.PAGESIZE
+    if 0 < length <= len(mm):
+        mm.madvise(mmap.MADV_DONTNEED, 0, length)
+
+
 def _audio_samples(samples, where):
     s = np.asarray(samples, dtype=np.float32)
     if s.ndim == 1:
@@ -61,6 +76,7 @@ def _audio_samples(samples, where):
         if not np.all(np.isfinite(b)):
             raise InputError(f"{where}: audio samples contain NaN or infinite values")
         clip = clip or bool(len(b) and np.abs(b).max() > 1.0)
+        _release_pages(samples, b.ctypes.data + b.nbytes)
     return np.clip(s, -1.0, 1.0) if clip else s
 
 
@@ -121,6 +137,7 @@ class Mp4Writer:
             if not isinstance(audio, Waveform):
                 raise InputError(f"{path}: audio must be a Waveform, got {type(audio).__name__}")
             self._pending = _audio_samples(audio.samples, f"{path} (audio from {audio.source})")
+            self._mapped = audio.samples  # a memmap's pages are released as they are encoded
             self.audio_sr, self.audio_channels = int(audio.sr), min(self._pending.shape[1], 2)
             self._pending = self._pending[:, :self.audio_channels]
         elif audio_sr is not None:
@@ -224,6 +241,8 @@ class Mp4Writer:
         af.time_base = Fraction(1, self.audio_sr)
         self._audio_pts += n
         self._mux(self._as.encode(af))
+        if len(self._pending):
+            _release_pages(getattr(self, "_mapped", None), self._pending.ctypes.data)
 
     def _mux(self, packets):
         for p in packets:
