@@ -191,15 +191,23 @@ def test_long_sound_is_decoded_to_a_memmap(grid_s1, tmp_path, monkeypatch):
     assert np.shares_memory(_audio_samples(got.samples, "x"), got.samples)
 
 
-def test_voice_to_face_without_a_timeline_aligns_no_phones(tmp_path):
-    """An hour of sound in voice_to_face: with timeline=null nothing is exported, so the
-    forced alignment of the whole recording (text.align) is not run at all."""
+def test_a_timeline_that_writes_nothing_aligns_no_phones(grid_s1, tmp_path):
+    """text.export_timeline with no path writes nothing, so the forced alignment feeding it
+    (minutes for an hour of sound) is not run at all."""
     from facegraph.runtime.cache import signatures
     env = _real_env()
-    g = build_graph(load_graph_doc(ROOT / "graphs" / "voice_to_face.json"), env)
+    clip = str(grid_s1 / "video" / "bbaf2n.mpg")
+    doc = {"facegraph": 1, "nodes": {
+        "sound": {"type": "io.read_audio", "params": {"path": clip}},
+        "phones": {"type": "text.align", "in": {"audio": "sound.audio"},
+                   "params": {"transcript": None}},
+        "timeline": {"type": "text.export_timeline",
+                     "in": {"phones": "phones.phones", "audio": "sound.audio"},
+                     "params": {"path": None}}}}
+    g = build_graph(load_graph_doc(doc), env)
     sched = BatchScheduler(env, use_cache=False, cache_dir=tmp_path)
     state, _ = sched.plan(g, signatures(g), g.sinks())
-    assert state["phones"] == "skip" and state["timeline"] == "run"
+    assert state == {"sound": "skip", "phones": "skip", "timeline": "run"}
 
 
 def _rss_file():
