@@ -110,7 +110,7 @@ def _render(quick):
     n = 60 if quick else len(params)
     params = params[:n]
     verts = dense_vertices(dense, aam, params)
-    texture = AppearanceTexture(aam)
+    texture = AppearanceTexture(aam, pad=dense.uv_pad)
     tex = appearance_textures(aam, params, texture)
     with MeshRenderer(dense.triangles, dense.uv, size=(480, 640)) as r:
         for i in range(min(10, n)):  # warm up (shader compilation, texture upload paths)

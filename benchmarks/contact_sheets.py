@@ -53,8 +53,9 @@ def sheet(frames, *, n=8, title=""):
 
 def seams_3d(path, yaws=(0, 40, -40, 150)):
     """Before/after of the 3D seams on the sample model's mean face (dense model from
-    ``aam.dense_model``'s defaults): top row the old texture fill (2 px erosion, nearest pixel)
-    with the back drawn, bottom row the current defaults (6 px, smoothed fill, back culled)."""
+    ``aam.dense_model``'s defaults): top row the first texture (2 px erosion, nearest-pixel fill,
+    texture coordinates clamped to the reference frame) with the back drawn, bottom row the
+    current defaults (6 px, smoothed fill fading to skin, the padded atlas, back culled)."""
     sys.path.insert(0, str(ROOT / "tests"))
     from test_3d_support import dense_for, mean_params
 
@@ -64,12 +65,17 @@ def seams_3d(path, yaws=(0, 40, -40, 150)):
     dense = dense_for(aam)
     P = mean_params(aam)
     verts = dense_vertices(dense, aam, P)[0]
+    h, w = aam.ref_size   # the old texture coordinates: clamped to the reference frame
+    clamped = np.column_stack([np.clip(dense.mean2d[:, 0], 0, w - 1) / (w - 1),
+                               1 - np.clip(dense.mean2d[:, 1], 0, h - 1) / (h - 1)])
     rows = []
-    for label, fill, cull in (("before", dict(erode=2, smooth=0), False), ("after", {}, True)):
-        tex = AppearanceTexture(aam, **fill)(P[0, 4 + aam.n_shape:])
+    for label, fill, cull, uv, pad in (
+            ("before", dict(erode=2, smooth=0), False, clamped, (0, 0, 0, 0)),
+            ("after", {}, True, dense.uv, dense.uv_pad)):
+        tex = AppearanceTexture(aam, pad=pad, **fill)(P[0, 4 + aam.n_shape:])
         tiles = []
         for yaw in yaws:
-            with MeshRenderer(dense.triangles, dense.uv, size=(240, 320), yaw=yaw,
+            with MeshRenderer(dense.triangles, uv, size=(240, 320), yaw=yaw,
                               cull_back=cull) as r:
                 img = r.render(verts, tex)
             cv2.putText(img, f"{label}, yaw {yaw}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45,

@@ -140,14 +140,17 @@ def test_dense_model_follows_the_sparse_aam(grid, mesh):
     direct = f.transform(dense.mean2d[mesh.landmark_index] + (sparse[0] - aam.shape_instance(
         np.zeros(aam.n_shape))))[:, :2]
     assert np.abs(direct - d2[0]).max() < 0.25
-    # texture coordinates inside the frame; the landmarks' ones at their reference pixels
-    assert (dense.uv >= 0).all() and (dense.uv <= 1).all()
+    # texture coordinates inside the atlas (the frame padded by uv_pad), none on its edge;
+    # every vertex at its own reference pixel, the forehead's above the frame (not clamped)
+    assert (dense.uv > 0).all() and (dense.uv < 1).all()
     h, w = aam.ref_size
-    col = dense.uv[mesh.landmark_index, 0] * (w - 1)
-    row = (1 - dense.uv[mesh.landmark_index, 1]) * (h - 1)
-    s0 = np.asarray(aam.shape_mean)
-    inside = (s0[:, 0] <= w - 1) & (s0[:, 1] <= h - 1) & (s0 >= 0).all(1)
-    assert np.abs(np.column_stack([col, row])[inside] - s0[inside]).max() < 0.05
+    top, bottom, left, right = dense.uv_pad
+    col = dense.uv[:, 0] * (w + left + right - 1) - left
+    row = (1 - dense.uv[:, 1]) * (h + top + bottom - 1) - top
+    assert np.abs(np.column_stack([col, row]) - dense.mean2d).max() < 1e-6
+    s0 = np.asarray(aam.shape_mean).reshape(-1, 2)
+    assert np.abs(np.column_stack([col, row])[mesh.landmark_index] - s0).max() < 0.05
+    assert row.min() < -5 and top >= -row.min()     # the forehead reaches past the frame
 
 
 def test_dense_3d_shapes_project_onto_the_2d_ones(grid, mesh):

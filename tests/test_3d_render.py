@@ -36,7 +36,7 @@ def test_textured_render_is_the_face(grid):
     aam, dense = grid
     P = mean_params(aam)
     verts = dense_vertices(dense, aam, P)[0]
-    tex = appearance_textures(aam, P)[0]
+    tex = appearance_textures(aam, P, pad=dense.uv_pad)[0]
     with MeshRenderer(dense.triangles, dense.uv, size=(480, 640), background=BG) as r:
         img = r.render(verts, tex)
         xy = r.project(verts)
@@ -69,7 +69,7 @@ def test_styles_and_in_place_updates(grid):
     aam, dense = grid
     P = mean_params(aam)
     verts = dense_vertices(dense, aam, P)[0]
-    tex = appearance_textures(aam, P)[0]
+    tex = appearance_textures(aam, P, pad=dense.uv_pad)[0]
     images = {}
     for style in ("flat", "toon"):
         with MeshRenderer(dense.triangles, dense.uv, size=(240, 320), style=style,

@@ -28,7 +28,7 @@ def test_back_of_the_head_is_culled(grid):
     aam, dense = grid
     P = mean_params(aam)
     verts = dense_vertices(dense, aam, P)[0]
-    tex = AppearanceTexture(aam)(P[0, 4 + aam.n_shape:])
+    tex = AppearanceTexture(aam, pad=dense.uv_pad)(P[0, 4 + aam.n_shape:])
     seen = {}
     for cull in (True, False):
         for yaw in (0.0, 180.0):
@@ -67,3 +67,84 @@ def test_filled_texels_are_smooth():
     np.testing.assert_array_equal(smooth[mask], img[mask])
     assert np.abs(np.diff(smooth, axis=1))[~mask[:, 1:]].mean() < \
         0.5 * np.abs(np.diff(streaky, axis=1))[~mask[:, 1:]].mean()
+
+
+def _texels(tex, uv):
+    h, w = tex.shape[:2]
+    return tex[np.round((1 - uv[:, 1]) * (h - 1)).astype(int),
+               np.round(uv[:, 0] * (w - 1)).astype(int)].astype(float)
+
+
+def test_forehead_is_filled_not_stretched(grid):
+    """The forehead reaches past the AAM's reference frame. Its texture coordinates used to be
+    clamped onto the frame's top row (one row of texels stretched over the forehead, which the
+    texture's wrap-around mixed with the bottom row: a mottled band); now they lie in a padded
+    atlas whose fill fades to the skin colour."""
+    from test_3d_support import mean_params
+    aam, dense = grid
+    P = mean_params(aam)
+    lam = P[0, 4 + aam.n_shape:]
+    h, w = aam.ref_size
+    above = dense.mean2d[:, 1] < -3                     # forehead vertices above the frame
+    assert above.sum() >= 10
+    top, bottom, left, right = dense.uv_pad
+    rows = np.round((1 - dense.uv[above, 1]) * (h + top + bottom - 1)).astype(int)
+    assert len(np.unique(rows)) >= 6                    # spread over the atlas, not one row
+    new = _texels(AppearanceTexture(aam, pad=dense.uv_pad)(lam), dense.uv[above])
+    clamped = np.column_stack([np.clip(dense.mean2d[:, 0], 0, w - 1) / (w - 1),
+                               1 - np.clip(dense.mean2d[:, 1], 0, h - 1) / (h - 1)])
+    inside = AppearanceTexture(aam)(lam)
+    old = _texels(AppearanceTexture(aam, erode=2, smooth=0)(lam), clamped[above])
+    skin = np.median(inside[np.asarray(aam.ref_mask)].reshape(-1, 3), axis=0)
+    print("forehead texel spread old/new:", old.std(0).mean(), new.std(0).mean(),
+          "distance to skin old/new:", np.abs(old.mean(0) - skin).mean(),
+          np.abs(new.mean(0) - skin).mean())
+    assert new.std(0).mean() < old.std(0).mean()
+    assert np.abs(new.mean(0) - skin).mean() < 15
+    assert np.abs(new.mean(0) - skin).mean() < np.abs(old.mean(0) - skin).mean()
+
+
+def _corner_roughness(aam, dense, centre, rings=3):
+    """Mean angle (degrees) between the normals of neighbouring triangles within ``rings``
+    of a vertex of the mean face: a crease raises it."""
+    from test_3d_support import mean_params
+    V = dense_vertices(dense, aam, mean_params(aam))[0]
+    T = dense.triangles
+    n = np.cross(V[T[:, 1]] - V[T[:, 0]], V[T[:, 2]] - V[T[:, 0]])
+    n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
+    zone = {centre}
+    for _ in range(rings):
+        zone |= set(T[np.isin(T, list(zone)).any(1)].ravel().tolist())
+    sel = np.flatnonzero(np.isin(T, list(zone)).all(1))
+    edges = {}
+    for i in sel:
+        for a, b in ((0, 1), (1, 2), (2, 0)):
+            edges.setdefault(tuple(sorted((T[i, a], T[i, b]))), []).append(i)
+    pairs = np.array([v for v in edges.values() if len(v) == 2])
+    return float(np.degrees(np.arccos(np.clip((n[pairs[:, 0]] * n[pairs[:, 1]]).sum(1),
+                                              -1, 1))).mean())
+
+
+def test_no_crease_from_the_right_mouth_corner(grid):
+    """The shipped landmark map put iBUG 64 (inner right mouth corner) on the upper lip, so
+    the fitted mesh creased from the right corner into the cheek (the left one, mapped onto
+    the inner corner, did not). With 64 on the mirror of 60's vertex the two corners are about
+    as smooth as each other; with the shipped entry the right one is far rougher."""
+    import dataclasses
+
+    from test_3d_support import small_basis
+
+    from facegraph.nodes.aam.dense import DenseAAM, load_face_mesh
+    aam, dense = grid
+    mesh = load_face_mesh()
+    assert mesh.landmark_index[64] == 308 and mesh.landmark_index[60] == 78
+    left, right = (_corner_roughness(aam, dense, mesh.landmark_index[i]) for i in (48, 54))
+    shipped = mesh.landmark_index.copy()
+    shipped[64] = 407
+    basis = small_basis()
+    old = DenseAAM.build(aam, basis, mesh=dataclasses.replace(mesh, landmark_index=shipped),
+                         shape_params=aam.params_from_landmarks(basis.x2d_)[:, 4:4 + aam.n_shape],
+                         coefs=basis.coefs_)
+    old_right = _corner_roughness(aam, old, mesh.landmark_index[54])
+    print(f"mouth-corner roughness: left {left:.1f}, right {right:.1f}, shipped map {old_right:.1f}")
+    assert right < 1.45 * left < old_right

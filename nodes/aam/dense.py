@@ -41,7 +41,7 @@ from ..geometry import apply_similarity, umeyama
 
 MESH_OBJ = "mesh/canonical_face_model.obj"
 MESH_MAP = "mesh/ibug68_to_mediapipe468.json"
-FORMAT_VERSION = 2  # 2: the runtime's model layer (runtime/models.py)
+FORMAT_VERSION = 3  # 3: uv_pad (the texture atlas reaches past the frame); 2: the model layer
 
 
 # --------------------------------------------------------------------------------------------
@@ -155,9 +155,28 @@ def load_face_mesh(data_root=None, *, n_landmarks=68):
         index = np.asarray(json.loads(mp.read_text())["ibug68_to_mesh468"], int)
     except (OSError, ValueError, KeyError) as exc:
         raise InputError(f"cannot read the landmark map {mp}: {exc}") from exc
-    mesh = FaceMesh(vertices * [1.0, -1.0, 1.0], uv, triangles, index, str(obj))
+    vertices = vertices * [1.0, -1.0, 1.0]
+    if n_landmarks == 68 and len(index) == 68:
+        index = _mirror_inner_mouth_corner(vertices, index)
+    mesh = FaceMesh(vertices, uv, triangles, index, str(obj))
     check_landmark_map(mesh, n_landmarks, where=str(mp))
     return mesh
+
+
+def _mirror_inner_mouth_corner(vertices, index):
+    """The map with iBUG 64 (inner right mouth corner) on the mirror image of iBUG 60's vertex.
+
+    The shipped map is matched from detections and approximate; it puts 64 on the upper lip
+    (vertex 407) while 60 sits on the inner corner (78), so the fitted mesh's mouth line ran on
+    past the right corner into the cheek: the crease of the textured 3D face. The canonical
+    mesh is left-right symmetric, so the mirror of 60's vertex is the inner corner (308).
+    """
+    index = np.array(index, int)
+    target = vertices[index[60]] * [-1.0, 1.0, 1.0]
+    mirror = int(np.argmin(((vertices - target) ** 2).sum(1)))
+    if mirror not in set(index.tolist()):
+        index[64] = mirror
+    return index
 
 
 def check_landmark_map(mesh, n_landmarks, where="landmark map"):
@@ -386,8 +405,12 @@ class DenseAAM(ModelFolder):
     modes3d : (n_modes, n_vertices, 3) dense 3D modes (from NRSfM)
     p_to_c : (n_shape + 1, n_modes) least-squares map ``c = [p, 1] @ p_to_c`` from the AAM
         shape parameters to the 3D coefficients (fitted on the tracked training frames)
-    uv : (n_vertices, 2) texture coordinates in the reference frame, 0..1 (u = col / (w-1),
-        v = 1 - row / (h-1)), clamped
+    uv : (n_vertices, 2) texture coordinates, 0..1, in the reference frame padded by
+        ``uv_pad`` (u = (col + left) / (W - 1), v = 1 - (row + top) / (H - 1) with
+        H = h + top + bottom, W = w + left + right): the forehead and temples, which reach past
+        the frame, get texels of their own instead of the frame's clamped edge
+    uv_pad : (4,) int, texels (top, bottom, left, right) the atlas adds around the frame
+        (:class:`~facegraph.nodes.render.mesh3d.AppearanceTexture` ``pad``)
     landmark_index : (n_points,) int, the mesh vertex of each sparse landmark
     ref_size : (h, w)
     info : dict, JSON-able facts (what built it, errors, fallbacks)
@@ -396,10 +419,10 @@ class DenseAAM(ModelFolder):
     model_kind = "dense_aam"
     format_version = FORMAT_VERSION
     ARRAYS = ("triangles", "mean2d", "modes2d", "mean3d", "modes3d", "p_to_c", "uv",
-              "landmark_index")
+              "landmark_index", "uv_pad")
 
     def __init__(self, triangles, mean2d, modes2d, mean3d, modes3d, p_to_c, uv, ref_size,
-                 info=None, landmark_index=None):
+                 info=None, landmark_index=None, uv_pad=(0, 0, 0, 0)):
         self.triangles = np.asarray(triangles, np.int64)
         self.landmark_index = np.asarray(
             landmark_index if landmark_index is not None else load_face_mesh().landmark_index,
@@ -410,6 +433,7 @@ class DenseAAM(ModelFolder):
         self.modes3d = np.asarray(modes3d, float)
         self.p_to_c = np.asarray(p_to_c, float)
         self.uv = np.asarray(uv, float)
+        self.uv_pad = np.asarray(uv_pad, np.int64).reshape(4)
         self.ref_size = tuple(int(x) for x in ref_size)
         self.info = dict(info or {})
 
@@ -469,11 +493,16 @@ class DenseAAM(ModelFolder):
             np.zeros((0, mesh.n_vertices, 2))
         mean2d = dense0[:, :2]
 
-        # Texture coordinates in the reference frame: the dense mean's pixel positions
-        # (extrapolated outside the sparse hull by the RBF), clamped to the frame.
-        col = np.clip(mean2d[:, 0], 0, w - 1)
-        row = np.clip(mean2d[:, 1], 0, h - 1)
-        uv = np.stack([col / max(w - 1, 1), 1.0 - row / max(h - 1, 1)], axis=1)
+        # Texture coordinates: the dense mean's pixel positions (extrapolated outside the
+        # sparse hull by the RBF) in the reference frame padded to hold them all (2 texels
+        # spare, so no vertex sits on the atlas edge). Clamped to the frame instead, the
+        # forehead's vertices all shared its top row: a stretched, streaked band.
+        top, left = (int(np.ceil(max(0.0, -mean2d[:, i].min()))) + 2 for i in (1, 0))
+        bottom = int(np.ceil(max(0.0, mean2d[:, 1].max() - (h - 1)))) + 2
+        right = int(np.ceil(max(0.0, mean2d[:, 0].max() - (w - 1)))) + 2
+        H, W = h + top + bottom, w + left + right
+        uv = np.stack([(mean2d[:, 0] + left) / (W - 1), 1.0 - (mean2d[:, 1] + top) / (H - 1)],
+                      axis=1)
 
         # Dense 3D: the NRSfM mean aligned to the AAM mean (x, y), fitted; modes mapped alike.
         m3 = basis.mean_
@@ -495,7 +524,8 @@ class DenseAAM(ModelFolder):
                 "p_to_c": how, "n_points": n, "mesh": mesh.source,
                 "nrsfm": dict(getattr(basis, "info_", {}) or {})}
         return cls(mesh.triangles, mean2d, modes2d, dense3, modes3d, p_to_c, uv,
-                   (h, w), info, landmark_index=mesh.landmark_index)
+                   (h, w), info, landmark_index=mesh.landmark_index,
+                   uv_pad=(top, bottom, left, right))
 
     # -- instances -----------------------------------------------------------------------
     def coefs3d(self, p):

@@ -164,6 +164,7 @@ class MeshRenderer:
                                                         self._nop)
             mesh.point_data.active_normals_name = "Normals"
             self._texture = pv.Texture(np.ascontiguousarray(texture, np.uint8))
+            self._texture.repeat = False   # wrapping mixed the atlas's top and bottom rows
             self._tex_shape = np.asarray(texture).shape
             self._tex_array = self._texture_array()
             self.actor = pl.add_mesh(mesh, texture=self._texture, smooth_shading=True,
@@ -374,10 +375,15 @@ class TextureFill:
         Pixels to shave off the mask's edge first: the warp's edge pixels carry background
         colour (on GRID s1, a blue band along the jaw at 2 px; gone at 6).
     smooth : float
-        Standard deviation in pixels of the smoothing of the filled texels (0: none).
+        Standard deviation in pixels of the smoothing of the filled texels (0: none, and no
+        fade either: the raw nearest-pixel fill).
+    fade : (float, float)
+        Texels farther than ``fade[0]`` pixels from the (eroded) mask fade over ``fade[1]``
+        more to the median colour of the masked pixels, the skin: the forehead above the
+        brows is skin, not the brows' colour drawn upwards.
     """
 
-    def __init__(self, mask, erode=6, smooth=4.0):
+    def __init__(self, mask, erode=6, smooth=4.0, fade=(3.0, 8.0)):
 
         mask = np.asarray(mask, bool)
         if not mask.any():
@@ -386,11 +392,15 @@ class TextureFill:
         inner = scipy.ndimage.binary_erosion(mask, iterations=erode) if erode else mask
         if not inner.any():
             inner = mask
-        _, (self._rows, self._cols) = scipy.ndimage.distance_transform_edt(
+        dist, (self._rows, self._cols) = scipy.ndimage.distance_transform_edt(
             ~inner, return_indices=True)
         self._outside = ~inner
         self._outside_idx = np.flatnonzero(self._outside)
+        self._inside_idx = np.flatnonzero(inner)
         self.smooth = float(smooth)
+        d0, d1 = (float(x) for x in fade)
+        self._fade = np.clip((dist.reshape(-1)[self._outside_idx] - d0) / max(d1, 1e-6), 0,
+                             1)[:, None].astype(np.float32)
 
     def smoothed(self, filled):
         """The nearest-pixel fill ``filled`` (h, w, 3) with its filled texels smoothed."""
@@ -402,7 +412,9 @@ class TextureFill:
         filled = np.ascontiguousarray(filled)
         blurred = cv2.blur(cv2.blur(filled, (k, k)), (k, k))
         out = filled.reshape(-1, filled.shape[-1]).copy()
-        out[self._outside_idx] = blurred.reshape(out.shape)[self._outside_idx]
+        skin = np.median(out[self._inside_idx], axis=0).astype(np.float32)
+        far = blurred.reshape(out.shape)[self._outside_idx].astype(np.float32)
+        out[self._outside_idx] = (far + self._fade * (skin - far) + 0.5).astype(out.dtype)
         return out.reshape(filled.shape)
 
     def __call__(self, image):
@@ -421,14 +433,21 @@ class AppearanceTexture:
         Uses ``app_mean``, ``app_modes``, ``ref_pixels``, ``ref_mask``, ``ref_size``.
     erode, smooth : int, float
         As :class:`TextureFill`.
+    pad : (top, bottom, left, right)
+        Texels added around the reference frame (a dense model's ``uv_pad``: its forehead
+        and temples reach past the frame), filled like the rest of the outside.
     """
 
-    def __init__(self, aam, erode=6, smooth=4.0):
-        h, w = (int(x) for x in aam.ref_size)
-        rp = np.asarray(aam.ref_pixels, int)
+    def __init__(self, aam, erode=6, smooth=4.0, pad=(0, 0, 0, 0)):
+        top, bottom, left, right = (int(x) for x in pad)
+        h0, w0 = (int(x) for x in aam.ref_size)
+        h, w = h0 + top + bottom, w0 + left + right
+        rp = np.asarray(aam.ref_pixels, int) + [top, left]
         index = np.full((h, w), -1, np.int64)
         index[rp[:, 0], rp[:, 1]] = np.arange(len(rp))
-        fill = self._fill = TextureFill(aam.ref_mask, erode=erode, smooth=smooth)
+        mask = np.zeros((h, w), bool)
+        mask[top:top + h0, left:left + w0] = aam.ref_mask
+        fill = self._fill = TextureFill(mask, erode=erode, smooth=smooth)
         self._gather = index[fill._rows, fill._cols].reshape(-1)
         self._mean = np.asarray(aam.app_mean, np.float32).reshape(-1)
         self._modes = np.asarray(aam.app_modes, np.float32)
@@ -443,12 +462,13 @@ class AppearanceTexture:
         return self._fill.smoothed(v[self._gather].reshape(self.shape))
 
 
-def appearance_textures(aam, params, texture=None):
+def appearance_textures(aam, params, texture=None, *, pad=(0, 0, 0, 0)):
     """Reference-frame appearance images (T, h, w, 3) uint8 for AAM parameters (T, n_params),
-    filled outside the AAM's mask (:class:`AppearanceTexture`)."""
+    filled outside the AAM's mask (:class:`AppearanceTexture`; ``pad``: a dense model's
+    ``uv_pad``)."""
     params = np.atleast_2d(np.asarray(params, float))
     lam = params[:, 4 + int(aam.n_shape):]
-    texture = texture or AppearanceTexture(aam)
+    texture = texture or AppearanceTexture(aam, pad=pad)
     return np.stack([texture(l) for l in lam])
 
 
@@ -456,5 +476,5 @@ def render_dense(dense, aam, params, *, size=(480, 640), style="textured", **opt
     """Render AAM parameters (T, n_params) through a dense model: (T, H, W, 3) uint8."""
     with MeshRenderer(dense.triangles, dense.uv, size=size, style=style, **options) as r:
         verts = dense_vertices(dense, aam, params)
-        tex = appearance_textures(aam, params)
+        tex = appearance_textures(aam, params, pad=dense.uv_pad)
         return r.render_many(verts, tex)

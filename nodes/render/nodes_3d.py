@@ -64,7 +64,7 @@ class _Mesh3DBase(Node):
 
     def _start(self, values):
         self.aam, self.dense = _inputs(self, values)
-        self.texture = AppearanceTexture(self.aam)
+        self.texture = AppearanceTexture(self.aam, pad=self.dense.uv_pad)
         self.renderer = None
         self._t0 = None
 

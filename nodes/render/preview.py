@@ -82,7 +82,7 @@ class PreviewWindow:
         self._closed = threading.Event()
         self._opened = threading.Event()
         self._error = None
-        self._texture = AppearanceTexture(aam)
+        self._texture = AppearanceTexture(aam, pad=dense.uv_pad)
         self._last_tick = None
         self._shown = None
 
