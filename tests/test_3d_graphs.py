@@ -25,6 +25,36 @@ def test_build_3d_graph(cli, tmp_path, grid_aam_folder, grid_aam, capsys):
     assert dense.info["p_to_c"] == "least squares over 120 training frames"
 
 
+def test_build_3d_from_the_fgnet_conversation(cli, tmp_path):
+    """The FGNET talking face turns his head while he talks: NRSfM on his 199 labelled frames
+    recovers depth from those rotations (rigid factorisation, no generic-face start and no
+    rigid fallback), and the dense model of his own face has a 3D shape of its own, not the
+    generic mesh's: nose in front of the eyes, cheeks behind."""
+    from facegraph.nodes.aam.dense import load_face_mesh
+    from facegraph.nodes.render.mesh3d import AppearanceTexture, MeshRenderer, dense_vertices
+    assert cli("run", GRAPHS / "build_3d.json", "--set", "model=fgnet",
+               "--set", "corpus=data:talking_face", "--set", "out=out/fgnet_dense") == 0
+    dense = DenseAAM.load(tmp_path / "out" / "fgnet_dense")
+    nr = dense.info["nrsfm"]
+    assert nr["fallback"] is None and nr["init"] == "rigid factorisation", nr
+    assert nr["n_frames"] == 199 and nr["rotation_spread_deg_p90"] > 5
+    mesh = load_face_mesh()
+    z = dense.mean3d[mesh.landmark_index, 2]
+    assert z[30] > z[[36, 45]].max() and z[30] > z[[0, 16]].max()      # nose tip in front
+    generic = mesh.landmarks[:, 2]
+    zc, gc = z - z.mean(), generic - generic.mean()
+    scale = (zc @ gc) / (gc @ gc)
+    assert np.sqrt(np.mean((zc - scale * gc) ** 2)) > 0.05 * zc.std()   # his own depth
+    from facegraph.nodes.face import resolve_face
+    aam = resolve_face("fgnet").aam
+    P = np.zeros((1, aam.n_params))
+    P[0, :4] = aam.default_similarity
+    tex = AppearanceTexture(aam, pad=dense.uv_pad)(P[0, 4 + aam.n_shape:])
+    with MeshRenderer(dense.triangles, dense.uv, size=(120, 120), yaw=40) as r:
+        img = r.render(dense_vertices(dense, aam, P)[0], tex)
+    assert (np.abs(img.astype(int) - (30, 30, 36)).sum(2) > 12).mean() > 0.2   # a face, turned
+
+
 def test_preview_graph_offscreen_streaming(cli, tmp_path, grid_aam_folder, grid_s1):
     video = grid_s1 / "video" / "bgah2p.mpg"  # a held-out clip
     assert cli("run", GRAPHS / "preview.json", "--mode", "stream", "--set", f"video={video}",
