@@ -18,8 +18,9 @@ GRAPHS = Path(__file__).resolve().parents[1] / "graphs"
 def test_clone_batch_onto_the_same_face_keeps_the_labelled_shapes(cli, tmp_path, grid_aam_folder,
                                                                   grid_s1):
     """Cloning GRID s1 onto its own model maps every shape parameter onto itself, so the
-    written track has the shapes of the clip's hand labels (up to pose, which the target holds
-    fixed) and the rendered half moves with the source."""
+    written track has the shapes of the clip's hand labels and, as the target follows the
+    performer's head (pose=follow, the default), their place in the frame too; the rendered
+    half moves with the source."""
     clip, n = "bbie8n", 16
     assert cli("run", GRAPHS / "clone_batch.json", "--map", f"clip={clip}",
                "--set", f"source_model={grid_aam_folder}", "--set", f"target.face={grid_aam_folder}",
@@ -41,3 +42,6 @@ def test_clone_batch_onto_the_same_face_keeps_the_labelled_shapes(cli, tmp_path,
     err = procrustes_error(track["landmarks"][keys], np.stack([labels[k] for k in keys]))
     # 0.015 measured; the mean shape of 30 clips scores 0.031 on these frames
     assert err < 0.022, f"mapped shapes differ from the labels by {err:.3f} (relative)"
+    place = np.abs(track["landmarks"][keys].mean(1) - np.stack([labels[k] for k in keys]).mean(1))
+    print("head centre, track vs labels (px):", place.max())
+    assert place.max() < 4.0

@@ -65,6 +65,29 @@ def test_cross_person_mapping_keeps_mouth_opening_correlated(source, woman, held
     assert frames.shape == (2,) + tuple(woman.frame_size) + (3,) and frames.mean() > 10
 
 
+def test_follow_carries_the_head_motion_normalised_by_face_size(source, woman, grid_s1):
+    """pose="follow" (the clone graphs' default): GRID s1's head motion over a held-out clip
+    moves the woman's head the same way, by the same amount in units of each one's face size
+    (inter-ocular distance); "fixed" keeps her still."""
+    clip = read_grid_corpus(grid_s1, split="heldout").clips[0]
+    labels = stack_landmarks(read_clip_landmarks(clip, image_size=None))[1]
+    src = source.params_from_landmarks(labels)
+    L_src = source.landmarks(src)
+    moved = {}
+    for pose in ("follow", "fixed"):
+        out = Retargeting(pose=pose).fit(source, woman).transform(src)
+        L = woman.landmarks(out)
+        moved[pose] = L.mean(1) / inter_ocular(L).mean()
+    centre = L_src.mean(1) / inter_ocular(L_src).mean()
+    d_src, d_tgt = centre - centre.mean(0), moved["follow"] - moved["follow"].mean(0)
+    for k in (0, 1):
+        assert pearson(d_src[:, k], d_tgt[:, k]) > 0.9
+    ratio = np.linalg.norm(d_tgt.std(0)) / np.linalg.norm(d_src.std(0))
+    print("head motion, target / source (IOD units):", ratio)
+    assert 0.7 < ratio < 1.4
+    assert np.linalg.norm(moved["fixed"].std(0)) < 0.3 * np.linalg.norm(d_src.std(0))
+
+
 def test_same_person_models_from_disjoint_clips(source, grid_train, heldout_labels, grid_s1):
     other = model_from_clips(grid_train[7::15][:18])
     r = Retargeting().fit(source, other)
