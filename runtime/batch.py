@@ -175,8 +175,9 @@ class BatchScheduler:
         self.use_cache = use_cache
         self.cache = Cache(cache_root(cache_dir), env.types)
         self.workers = workers or max(1, min(4, os.cpu_count() or 1))
-        self.chunk = int(os.environ.get("FACEGRAPH_CHUNK", DEFAULT_CHUNK)) if chunk is None \
-            else int(chunk)
+        env_chunk = os.environ.get("FACEGRAPH_CHUNK", "")
+        self.chunk = int(chunk) if chunk is not None else (
+            int(env_chunk) if env_chunk.isdigit() else DEFAULT_CHUNK)
         self.cancellation = Cancellation()  # shared by every node context of a run
 
     def context(self, spec, graph, mode="batch"):
