@@ -221,7 +221,9 @@ def enrol_figures(quick=False):
             "note": f"the same graph free-running: {free['tracked_frames']} frames after the "
                     f"switch (frame {fs['frame'] if fs else '-'}) in "
                     f"{free['tracked_seconds']:.1f} s, whole graph (track, map, render, side "
-                    f"by side, H.264); load average {load:.1f}"},
+                    f"by side, H.264); face.drive's own thread {free['tracked_cpu_ms']:.1f} CPU "
+                    f"ms a frame, {free['tracked_converged']:.0%} of the tracked frames "
+                    f"converged; load average {load:.1f}"},
     }
 
 

@@ -155,7 +155,9 @@ class Drive(Node):
         self.tracker, self.mapper = self.enrol.state
         self.tracker.reset(self.last_detection)
         self.mapper.last = self.last  # hold the enrolment's last target frame if lost at once
-        self.switch = {"frame": self.frames_seen, "t_us": int(t), "wall": time.perf_counter()}
+        self.switch = {"frame": self.frames_seen, "t_us": int(t), "wall": time.perf_counter(),
+                       "cpu": time.thread_time()}
+        self.tracked_ok = 0
         self.ctx.progress(1, 1, f"performer enrolled after {self.frames_seen} frames "
                                 f"(face folder {self.enrol.out}); tracking")
 
@@ -168,6 +170,8 @@ class Drive(Node):
                 self._maybe_switch(t)
             if self.tracker is not None:
                 q, ok = self._track(frame, t)
+                if self.switch is not None:
+                    self.tracked_ok += ok
             else:
                 q, ok = self._detect(frame, t)
             if q is None:  # no face yet or lost: hold the last target frame
@@ -176,7 +180,7 @@ class Drive(Node):
             Q.append(q)
             C.append(ok)
             self.frames_seen += 1
-        self.t_last = time.perf_counter()
+        self.t_last, self.cpu_last = time.perf_counter(), time.thread_time()
         Q = np.array(Q)
         meta = {**fr.meta, "n_shape": self.target.n_shape, "n_app": self.target.n_app,
                 "frame_size": tuple(self.target.frame_size)}
@@ -221,6 +225,10 @@ class Drive(Node):
             info["switch"] = {k: self.switch[k] for k in ("frame", "t_us")}
             info["tracked_frames"] = self.frames_seen - self.switch["frame"]
             info["tracked_seconds"] = self.t_last - self.switch["wall"]
+            n = max(info["tracked_frames"], 1)
+            info["tracked_converged"] = self.tracked_ok / n
+            # this node's own CPU per tracked frame (its thread): what it costs, whatever the load
+            info["tracked_cpu_ms"] = 1e3 * (self.cpu_last - self.switch["cpu"]) / n
         return info
 
     def close(self):
