@@ -18,6 +18,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -38,37 +39,56 @@ def _load():
         return "load unknown"
 
 
+def _children_cpu():
+    """CPU seconds (user + system) of the finished child processes (and theirs) so far."""
+    ru = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return ru.ru_utime + ru.ru_stime
+
+
+def _user_env(**extra):
+    """The environment a user runs facegraph in: bytecode caches written (a session that sets
+    PYTHONDONTWRITEBYTECODE would otherwise compile every module at every start)."""
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONDONTWRITEBYTECODE"}
+    env.update(extra)
+    return env
+
+
 def quickstart_cold():
-    """Seconds of the main job from an empty cache (a fresh FACEGRAPH_CACHE)."""
+    """``(wall s, CPU s of the whole process tree, load note)`` of the main job from an empty
+    cache (a fresh FACEGRAPH_CACHE). The CPU seconds say more than the wall time on a shared
+    machine: on 2 idle cores the wall time is about half of them plus the serial tail."""
     with tempfile.TemporaryDirectory(prefix="facegraph-cold-") as tmp:
-        env = dict(os.environ, FACEGRAPH_CACHE=str(Path(tmp) / "cache"))
+        env = _user_env(FACEGRAPH_CACHE=str(Path(tmp) / "cache"))
         before = _load()
-        t0 = time.perf_counter()
+        cpu0, t0 = _children_cpu(), time.perf_counter()
         r = subprocess.run([sys.executable, "-m", "facegraph", "run",
                             str(ROOT / "graphs" / "text_to_face.json"), "--quiet",
                             "--set", f"out={Path(tmp) / 'out.mp4'}"],
                            cwd=ROOT, env=env, capture_output=True, text=True, timeout=3600)
-        secs = time.perf_counter() - t0
+        secs, cpu = time.perf_counter() - t0, _children_cpu() - cpu0
         if r.returncode != 0:
             raise RuntimeError(f"text_to_face failed:\n{r.stderr[-2000:]}")
-    return secs, f"{before} before, {_load()} after"
+    return secs, cpu, f"{before} before, {_load()} after"
 
 
 def cli_startup(repeats=5):
-    """``{command: median seconds}`` of the quick commands, each in a fresh process."""
+    """``{command: (median wall s, median CPU s)}`` of the quick commands, each in a fresh
+    process (after one untimed run, so the bytecode caches exist as they do for a user)."""
     graph = str(ROOT / "graphs" / "text_to_face.json")
     cmds = {"validate": ["validate", graph], "nodes": ["nodes"], "--help": ["--help"]}
     out = {}
     for name, args in cmds.items():
-        times = []
-        for _ in range(repeats):
-            t0 = time.perf_counter()
+        times, cpus = [], []
+        for i in range(repeats + 1):
+            cpu0, t0 = _children_cpu(), time.perf_counter()
             r = subprocess.run([sys.executable, "-m", "facegraph", *args], cwd=ROOT,
-                               capture_output=True, text=True, timeout=120)
-            times.append(time.perf_counter() - t0)
+                               env=_user_env(), capture_output=True, text=True, timeout=120)
+            if i:
+                times.append(time.perf_counter() - t0)
+                cpus.append(_children_cpu() - cpu0)
             if r.returncode != 0:
                 raise RuntimeError(f"facegraph {' '.join(args)} failed:\n{r.stderr[-1000:]}")
-        out[name] = float(np.median(times))
+        out[name] = (float(np.median(times)), float(np.median(cpus)))
     return out
 
 
@@ -136,15 +156,16 @@ def lipsync_quality(heldout_count=None):
 def run(quick=False):
     figs = {}
     if not quick:
-        secs, load = quickstart_cold()
+        secs, cpu, load = quickstart_cold()
         figs["quickstart_cold_s"] = {"value": round(secs, 1), "unit": "s", "aim": "<= 40",
-                                     "note": f"text_to_face.json from an empty cache; {load}"}
+                                     "note": f"text_to_face.json from an empty cache, "
+                                             f"{cpu:.0f} CPU s in all its processes; {load}"}
     start = cli_startup(3 if quick else 5)
-    worst = max(start, key=start.get)
-    figs["cli_startup_s"] = {"value": round(start[worst], 3), "unit": "s", "aim": "< 1",
-                             "note": "slowest of " + ", ".join(f"{k} {v:.2f} s"
-                                                               for k, v in start.items())
-                                     + f" (median of runs); {_load()}"}
+    worst = max(start, key=lambda k: start[k][0])
+    figs["cli_startup_s"] = {"value": round(start[worst][0], 3), "unit": "s", "aim": "< 1",
+                             "note": "slowest of " + ", ".join(
+                                 f"{k} {w:.2f} s ({c:.2f} CPU s)" for k, (w, c) in start.items())
+                             + f" (median of runs); {_load()}"}
     res = lipsync_quality(10 if quick else None)
     n = len(res["audio"])
     figs["audio_only_lipsync_mouth_corr"] = {
