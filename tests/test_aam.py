@@ -297,6 +297,27 @@ def test_frame_with_no_face_is_flagged_and_the_track_recovers(grid_aam, heldout)
     assert all(flags[:5]) and all(flags[8:]), flags
 
 
+def test_tracking_solves_appearance_in_blocks_as_frame_by_frame(grid_aam, heldout):
+    """track() solves lambda for blocks of frames in one product: the same numbers (up to
+    float32 rounding) as one frame at a time, the same landmarks, and a blank frame (no face
+    found) keeps lambda = 0 as a single fit gives it."""
+    from facegraph.nodes.aam import track
+    from facegraph.nodes.aam.fit import _APP_BLOCK
+    frames, labels = next(iter(heldout.values()))
+    seq = np.concatenate([frames, frames[:_APP_BLOCK - 5]])   # more than one block
+    seq[3:5] = 0   # 3: lost from a warm start; 4: no previous face and nothing to detect
+    tr = track(grid_aam, seq, init=labels[0])
+    n = grid_aam.n_shape
+    one = np.stack([grid_aam.appearance_params(f, L) for f, L in zip(seq, tr["landmarks"])])
+    lam = tr["params"][:, 4 + n:]
+    ok = np.isfinite(tr["residual"])
+    assert ok[3] and not ok[4] and np.all(lam[4] == 0) and not tr["converged"][3:5].any()
+    np.testing.assert_allclose(lam[ok], one[ok], rtol=1e-4, atol=1e-3 * np.abs(one).max())
+    single = Fitter(grid_aam).fit(seq[10], tr["landmarks"][9])
+    np.testing.assert_allclose(single["params"][4 + n:], lam[10], rtol=1e-4,
+                               atol=1e-3 * np.abs(one).max())
+
+
 def test_corpus_tracks_codec(grid_tracks, tmp_path):
     two = dict(list(grid_tracks.items())[:2])
     save_tracks(two, tmp_path / "t")
