@@ -25,8 +25,14 @@ def target(data_root, tmp_path_factory):
     return build_face(data_root / "grid_others/video/brbk7n.mpg", name="woman")
 
 
+@pytest.fixture(scope="module")
+def lbax4n(data_root):
+    """A face build_face made of GRID lbax4n (a man) from his clip alone."""
+    return build_face(data_root / "grid_others/video/lbax4n.mpg")
+
+
 @pytest.mark.parametrize("performer, target_name", [("lbax4n", "man"), ("brbk7n", "lbax4n")])
-def test_faces_built_by_build_face_clone_onto_each_other(performer, target_name, target,
+def test_faces_built_by_build_face_clone_onto_each_other(performer, target_name, target, lbax4n,
                                                          data_root, tmp_path):
     """clone_live.json (run in batch) with a face build_face made of a GRID speaker the
     project has no model of as the performer, onto the built-in man and onto another built
@@ -40,11 +46,7 @@ def test_faces_built_by_build_face_clone_onto_each_other(performer, target_name,
     from facegraph.runtime.validate import build_graph
     from facegraph.nodes.io.writers import read_track
     video = data_root / f"grid_others/video/{performer}.mpg"
-    faces = {"woman": target}
-    if "lbax4n" in (performer, target_name):
-        faces["lbax4n"] = build_face(data_root / "grid_others/video/lbax4n.mpg")
-    if performer == "brbk7n":
-        faces["brbk7n"] = target
+    faces = {"woman": target, "brbk7n": target, "lbax4n": lbax4n}
     for name, face in faces.items():
         face.save(tmp_path / name)
     target_spec = target_name if target_name == "man" else str(tmp_path / target_name)
@@ -119,7 +121,7 @@ def test_enrolment_switches_to_tracking_without_losing_a_frame(target, data_root
 
 @pytest.mark.slow
 def test_clone_live_enrols_a_paced_fgnet_replay(target, tmp_path):
-    """graphs/clone_live.json --set source_model=enrol on a 30 s cut of the FGNET recording
+    """graphs/clone_live.json --set source_model=enrol on a 40 s cut of the FGNET recording
     replayed in real time (standing in for a camera): the switch to tracking happens, every
     frame is written or counted as a drop (none lost silently, before or after the switch), and
     the enrolled face is kept where the graph says. Whether the switch drops frames is measured
@@ -132,11 +134,11 @@ def test_clone_live_enrols_a_paced_fgnet_replay(target, tmp_path):
     from facegraph.runtime.stream import StreamScheduler
     from facegraph.runtime.validate import build_graph
     target.save(tmp_path / "woman")
-    n = 720  # 30 s: the face is built in a few seconds on a quiet machine, 20 s at load 11
+    n = 960  # 40 s: 5 s enrolled, the face built in a few seconds quiet, 15-27 s at load 20
     env = default_environment()
     gdoc = load_graph_doc(project_root() / "graphs" / "clone_live.json", [
         ("video", "data:talking_face/franck.mp4"), ("source_model", "enrol"),
-        ("target", str(tmp_path / "woman")), ("src.stop", n), ("enrol_seconds", 1.5),
+        ("target", str(tmp_path / "woman")), ("src.stop", n), ("enrol_seconds", 5.0),
         ("enrol_face", str(tmp_path / "me")), ("out", str(tmp_path / "live.mp4"))])
     events = Events(stream=io.StringIO(), tty=False, keep=True)
     res = StreamScheduler(env, events=events, max_in_flight=2,
@@ -147,6 +149,7 @@ def test_clone_live_enrols_a_paced_fgnet_replay(target, tmp_path):
     written = res.stats["write"]["packets"]
     assert written + len(drops) == n and res.stats["src"]["drops"] == len(drops)
     assert res.stats["drive"]["packets"] == written and info["tracked_frames"] >= 1
+    assert info["tracked_converged"] > 0.9, info  # the enrolled face tracks him
     assert info["switch"]["t_us"] not in drops  # the switch frame itself was processed
     frames, _, _ = read_video(tmp_path / "live.mp4")
     assert len(frames) == written

@@ -53,6 +53,15 @@ class Drive(Node):
         "gain": Param(float, 1.0, range=(0.0, None), doc="exaggerate (>1) or attenuate (<1)"),
         "clamp": Param(float, 3.0, range=(0.1, None), doc="clamp to +-clamp target sd's"),
         "warm_iters": Param(int, 4, range=(1, 100), doc="fit iterations per tracked frame"),
+        "lost_factor": Param(float, 2.0, range=(0.1, 100.0),
+                             doc="lost when the residual exceeds this times the model's "
+                                 "training maximum (as aam.fit)"),
+        "enrol_lost_factor": Param(float, 6.0, range=(0.1, 100.0),
+                                   doc="lost_factor for a face enrolled from a few seconds: "
+                                       "it fits later frames with a larger residual while "
+                                       "tracking as well (FGNET after 5 s: residual median "
+                                       "3x the training maximum, error 0.021 IOD against the "
+                                       "detector); 2 flagged 92% of such frames lost"),
         "enrol_seconds": Param(float, ENROL_DEFAULTS["seconds"], range=(0.5, 600.0),
                                doc="enrolment: seconds of the stream labelled by the detector "
                                    "before the performer's face is built"),
@@ -104,9 +113,11 @@ class Drive(Node):
             return None
 
     # --- tracking --------------------------------------------------------------------------
-    def _prepare_model(self, source, r=None, frame=None, landmarks=None, neutrals=None):
+    def _prepare_model(self, source, r=None, frame=None, landmarks=None, neutrals=None,
+                       lost_factor=None):
         """(Tracker, retarget.map node) for a performer model; warmed up on a frame."""
-        fitter = Fitter(source, warm_iters=self.p["warm_iters"])
+        fitter = Fitter(source, warm_iters=self.p["warm_iters"],
+                        lost_factor=lost_factor or self.p["lost_factor"])
         if r is None:
             r = Retargeting(clamp=self.p["clamp"], gain=self.p["gain"], **(neutrals or {})).fit(
                 source, self.target, source_name="performer", target_name="target")
@@ -119,7 +130,8 @@ class Drive(Node):
     def _prepare(self, face):
         """On the enrolment thread: the enrolled face ready to track."""
         return self._prepare_model(face.aam, None, *self._warm, neutrals={
-            "source_neutral": face.neutral, "target_neutral": self.target_neutral})
+            "source_neutral": face.neutral, "target_neutral": self.target_neutral},
+            lost_factor=self.p["enrol_lost_factor"])
 
     def _track(self, frame, t):
         res = self.tracker.step(frame)
