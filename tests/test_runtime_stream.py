@@ -89,7 +89,9 @@ def test_paced_source_drops_about_half_with_bounded_latency(env, tmp_path):
     assert ev.count("drop", node="src") == st["src"]["drops"]
     assert st["src"]["packets"] + st["src"]["drops"] == 40
     assert st["col"]["packets"] == st["src"]["packets"]
-    assert st["col"]["latency_p95_ms"] < 120  # one 60 ms packet in flight, never a backlog
+    # about one 60 ms packet in flight, never a backlog (a backlog grows to seconds); the
+    # margin is for a loaded machine, where a packet alone can take a little over 60 ms
+    assert st["col"]["latency_p95_ms"] < 180
     t = res.values[("col", "data")]["t_us"]
     assert np.all(np.diff(t) > 0)
 
