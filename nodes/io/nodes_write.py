@@ -7,9 +7,12 @@ moves finished files into place atomically; its value output is the path it wrot
 
 from __future__ import annotations
 
+import tempfile
+
 import numpy as np
 
 from facegraph.runtime import InputError, Node, Param, Port, value
+from facegraph.runtime.chunked import Spill
 
 from . import writers as W
 from ._util import out_path
@@ -86,8 +89,10 @@ class _TrackSink(Node):
     stateful = True
 
     def setup(self, values):
-        self.parts = {k: [] for k in self.stream_inputs()}
-        self.times = {k: [] for k in self.stream_inputs()}
+        # each stream goes to a scratch file as it arrives (read back as a memmap at the end),
+        # so an hour-long track does not grow the process's memory
+        scratch = self.ctx.cache_dir or tempfile.gettempdir()
+        self.spills = {k: Spill(scratch) for k in self.stream_inputs()}
         self.frame_size = None
         self.layout = {}
 
@@ -95,8 +100,7 @@ class _TrackSink(Node):
         for k, c in chunks.items():
             if c is None:
                 continue
-            self.parts[k].append(np.asarray(c.data))
-            self.times[k].append(c.t_us)
+            self.spills[k].add(c)
             if self.frame_size is None and c.meta.get("frame_size"):
                 self.frame_size = np.asarray(c.meta["frame_size"], np.int64)
             if k == "params":  # the AAMParams layout, so a reader can split the columns
@@ -107,12 +111,13 @@ class _TrackSink(Node):
 
     def collect(self):
         """The track dict of everything received (an InputError when it cannot be one)."""
-        got = [k for k in self.parts if self.parts[k]]
+        whole = {k: s.chunk() for k, s in self.spills.items()}
+        got = [k for k, c in whole.items() if c is not None]
         if not ("landmarks" in got or "params" in got):
             raise InputError(f"{self.ctx.node_id}: connect 'landmarks' or 'params' (nothing "
                              f"to write to {self.p['path']})")
-        track = {k: np.concatenate(self.parts[k]) for k in got}
-        times = {k: np.concatenate(self.times[k]) for k in got}
+        track = {k: np.asarray(whole[k].data) for k in got}
+        times = {k: whole[k].t_us for k in got}
         t = times[got[0]]
         for k in got[1:]:
             if len(times[k]) != len(t) or np.any(times[k] != t):
@@ -123,6 +128,11 @@ class _TrackSink(Node):
             track["frame_size"] = self.frame_size
         track.update(self.layout)
         return track
+
+
+    def close(self):
+        for spill in getattr(self, "spills", {}).values():
+            spill.discard()
 
 
 class WriteTrack(_TrackSink):

@@ -7,7 +7,6 @@ failed run leaves the previous output untouched.
 
 from __future__ import annotations
 
-import io
 import mmap
 import os
 from fractions import Fraction
@@ -17,7 +16,7 @@ import cv2
 import numpy as np
 
 from facegraph.nodes.common import Waveform
-from facegraph.nodes.io.pts import atomic_write_text, temp_beside
+from facegraph.nodes.io.pts import temp_beside
 from facegraph.runtime import InputError
 
 # Rates FFmpeg's native AAC encoder accepts; any other rate is resampled to 48 kHz.
@@ -345,12 +344,12 @@ def check_track(track, where="track", fps=25.0):
         out[key] = a
     T = len(out["landmarks"] if "landmarks" in out else out["params"])
     if "landmarks" in out:
-        lm = out["landmarks"].astype(np.float64)
+        lm = out["landmarks"].astype(np.float64, copy=False)
         if lm.ndim != 3 or lm.shape[2] != 2:
             raise InputError(f"{where}: landmarks must have shape (T, n_points, 2), got {lm.shape}")
         out["landmarks"] = lm
     if "params" in out:
-        p = out["params"].astype(np.float64)
+        p = out["params"].astype(np.float64, copy=False)
         if p.ndim != 2:
             raise InputError(f"{where}: params must have shape (T, n_params), got {p.shape}")
         out["params"] = p
@@ -384,6 +383,9 @@ def write_track(path, track, fps=25.0):
     return Path(path)
 
 
+_CSV_BLOCK_ROWS = 4096
+
+
 def write_track_csv(path, track, fps=25.0):
     """Write a track as CSV, one row per frame (atomic).
 
@@ -406,10 +408,18 @@ def write_track_csv(path, track, fps=25.0):
         cols.extend(track["params"].T)
         names += [f"p{i}" for i in range(track["params"].shape[1])]
         fmts += ["%.9g"] * track["params"].shape[1]
-    buf = io.StringIO()
-    np.savetxt(buf, np.column_stack(cols) if len(t) else np.zeros((0, len(names))),
-               fmt=fmts, delimiter=",", header=",".join(names), comments="")
-    atomic_write_text(path, buf.getvalue())
+    tmp = _temp_beside(path, ".csv")
+    try:  # in blocks of rows: an hour-long track is never one table of text in memory
+        with open(tmp, "w", encoding="utf-8", newline="") as f:
+            f.write(",".join(names) + "\n")
+            for i in range(0, len(t), _CSV_BLOCK_ROWS):
+                rows = slice(i, i + _CSV_BLOCK_ROWS)
+                np.savetxt(f, np.column_stack([c[rows] for c in cols]), fmt=fmts,
+                           delimiter=",")
+        os.replace(tmp, path)
+    except BaseException:
+        _unlink(tmp)
+        raise
     return Path(path)
 
 
