@@ -24,7 +24,7 @@ import time
 from concurrent.futures import FIRST_COMPLETED, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 
-from .cache import Cache, signatures
+from .cache import Cache, StaleEntry, signatures
 from .cancel import Cancellation
 from .chunked import DEFAULT_CHUNK, SegmentRun, internal_values, segments
 from .errors import Cancelled, FacegraphError, NodeError
@@ -216,6 +216,15 @@ class BatchScheduler:
         alone, without generating their stream, when nothing here needs that stream (the
         streaming scheduler's value phase: a live camera or file replay is not drained twice).
         """
+        for attempt in range(3):  # an unreadable cache entry is removed, then planned again
+            try:
+                return self._run_once(graph, targets, keep_streams, values_only)
+            except StaleEntry as why:
+                if attempt == 2:
+                    raise FacegraphError(str(why)) from why
+                self.events.emit("warning", node=None, message=str(why))
+
+    def _run_once(self, graph, targets, keep_streams, values_only):
         self.cancellation.clear()
         run = _BatchRun(self, graph, targets, keep_streams, values_only)
         with self.cancellation.signals(self._on_signal):
@@ -439,8 +448,9 @@ class _BatchRun:
         exc = f.exception()
         if exc is not None:
             if error is None:
-                self.sched.events.emit("error", node=getattr(exc, "node_id", None) or u[0],
-                                       message=str(exc))
+                if not isinstance(exc, StaleEntry):  # run() reports those and plans again
+                    self.sched.events.emit("error", node=getattr(exc, "node_id", None) or u[0],
+                                           message=str(exc))
                 return exc
             return error
         for n, secs in f.result().items():

@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .errors import FacegraphError
 from .files import atomic_folder
 from .paths import cache_root
 
@@ -102,6 +103,11 @@ def signatures(graph, salt=""):
 
 class NotCacheable(Exception):
     """A value that neither its type's codec nor the built-in codec can store."""
+
+
+class StaleEntry(FacegraphError):
+    """A cache entry that looked complete but could not be read (written by another version
+    of a codec, or damaged on disk): it has been removed, and the run computes it again."""
 
 
 class _Skip(Exception):
@@ -200,13 +206,21 @@ class Cache:
         return all(Path(p).exists() for p in spec.output_paths.values())
 
     def load(self, sig, spec, port):
-        m = json.loads((self.entry(sig) / "manifest.json").read_text())
-        codec = m["outputs"][port]["codec"]
-        if codec == "builtin":
-            load = load_builtin
-        else:
-            _, _, load = codec_for(self.types, codec)
-        return load(self.entry(sig) / port)
+        """The cached value of ``spec``'s output ``port``; raises :class:`StaleEntry` (after
+        removing the entry) when it cannot be read, so the caller computes it again."""
+        entry = self.entry(sig)
+        try:
+            m = json.loads((entry / "manifest.json").read_text())
+            codec = m["outputs"][port]["codec"]
+            if codec == "builtin":
+                load = load_builtin
+            else:
+                _, _, load = codec_for(self.types, codec)
+            return load(entry / port)
+        except Exception as exc:
+            shutil.rmtree(entry, ignore_errors=True)
+            raise StaleEntry(f"the cached output {port!r} of node {spec.id!r} ({entry}) could "
+                             f"not be read ({exc}); computing it again") from exc
 
     def save(self, sig, spec, values, seconds=0.0):
         """Store a node's value outputs; returns None, or the reason it could not (the entry

@@ -85,6 +85,27 @@ def test_second_run_executes_nothing_and_one_param_reruns_dependents(env, tmp_pa
     assert len(fifth.executed) == 7
 
 
+def test_an_unreadable_cache_entry_is_computed_again(env, tmp_path):
+    """A complete-looking entry whose stored value cannot be read (damaged on disk, or left
+    by another codec version) is removed and computed again, with one warning naming it."""
+    cache, out = tmp_path / "cache", tmp_path / "o.json"
+    run(env, graph_doc(out), cache)
+    g = build_graph(load_graph_doc(graph_doc(out)), env)
+    entry = cache / signatures(g)["c"][:2] / signatures(g)["c"]
+    stored = [p for p in (entry / "value").rglob("*") if p.is_file()]
+    assert stored
+    for p in stored:
+        p.write_bytes(b"\x00 not what was stored")
+    os.remove(str(out) + ".c")  # w2 runs again and needs c's cached value
+    CALLS.clear()
+    res, ev = run(env, graph_doc(out), cache)
+    assert CALLS.get("test.const") == 1  # c computed again, once
+    assert json.loads(Path(str(out) + ".c").read_text()) == 1.5
+    assert ev.count("warning") == 1 and ev.count("error") == 0
+    again, _ = run(env, graph_doc(out), cache)  # and stored again
+    assert again.executed == []
+
+
 def test_signatures_follow_input_file_contents(env, tmp_path):
     f = tmp_path / "in.txt"
     f.write_text("one")
