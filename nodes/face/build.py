@@ -120,15 +120,11 @@ def choose_diverse(L, k):
     return np.sort(np.array(chosen))
 
 
-def _mouth(L):
-    return mouth_opening(L)
-
-
 def _neutral_index(L):
     """The shape nearest the mean with the mouth closed: aligned distance to the mean plus the
     mouth opening (both about 0.01-0.1 for real faces)."""
     X = _aligned(L)
-    return int(np.argmin(np.linalg.norm(X - X.mean(0), axis=1) + _mouth(L)))
+    return int(np.argmin(np.linalg.norm(X - X.mean(0), axis=1) + mouth_opening(L)))
 
 
 def _placed_mean(aam, L):
