@@ -25,12 +25,6 @@ FACE_PARAM_DOC = ("a face: " + ", ".join(BUILTIN_FACES) + ", or a face folder "
 ENROL = "enrol"  # a performer without a model yet: face.drive enrols them live
 
 
-def face_param(default=None):
-    """The face parameter every graph node that names a face uses (one convention; None:
-    grid_s1)."""
-    return Param("path", default, names=tuple(BUILTIN_FACES), doc=FACE_PARAM_DOC)
-
-
 class LoadFace(Node):
     """A face by name or path: its AAM, the still it is drawn over by default (its own frame,
     never another person's) and the still's landmarks."""
