@@ -55,7 +55,8 @@ def seams_3d(path, yaws=(0, 40, -40, 150)):
     """Before/after of the 3D seams on the sample model's mean face (dense model from
     ``aam.dense_model``'s defaults): top row the first texture (2 px erosion, nearest-pixel fill,
     texture coordinates clamped to the reference frame) with the back drawn, bottom row the
-    current defaults (6 px, smoothed fill fading to skin, the padded atlas, back culled)."""
+    current defaults (3 px and the backdrop-coloured edge texels, harmonic fill from the skin,
+    the padded atlas, back culled)."""
     sys.path.insert(0, str(ROOT / "tests"))
     from test_3d_support import dense_for, mean_params
 
@@ -70,7 +71,7 @@ def seams_3d(path, yaws=(0, 40, -40, 150)):
                                1 - np.clip(dense.mean2d[:, 1], 0, h - 1) / (h - 1)])
     rows = []
     for label, fill, cull, uv, pad in (
-            ("before", dict(erode=2, smooth=0), False, clamped, (0, 0, 0, 0)),
+            ("before", dict(erode=2, fill="nearest", backdrop=False), False, clamped, (0, 0, 0, 0)),
             ("after", {}, True, dense.uv, dense.uv_pad)):
         tex = AppearanceTexture(aam, pad=pad, **fill)(P[0, 4 + aam.n_shape:])
         tiles = []

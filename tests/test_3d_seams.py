@@ -46,7 +46,7 @@ def test_texture_has_no_background_on_its_edge(grid):
     texture of the mean face keeps skin colours (red over blue) on nearly every texel."""
     aam, _ = grid
     lam = np.zeros(aam.n_app)
-    old = AppearanceTexture(aam, erode=2, smooth=0)(lam).astype(int)
+    old = AppearanceTexture(aam, erode=2, fill="nearest", backdrop=False)(lam).astype(int)
     new = AppearanceTexture(aam)(lam).astype(int)
     blue_old = (old[..., 2] > old[..., 0]).mean()
     blue_new = (new[..., 2] > new[..., 0]).mean()
@@ -62,8 +62,8 @@ def test_filled_texels_are_smooth():
     mask[20:40, 20:40] = True
     img = np.zeros((60, 60, 3), np.uint8)
     img[mask] = rng.integers(0, 255, (mask.sum(), 3))     # a high-contrast edge to extrude
-    streaky = TextureFill(mask, erode=0, smooth=0)(img).astype(float)
-    smooth = TextureFill(mask, erode=0, smooth=4)(img).astype(float)
+    streaky = TextureFill(mask, erode=0, fill="nearest")(img).astype(float)
+    smooth = TextureFill(mask, erode=0)(img).astype(float)
     np.testing.assert_array_equal(smooth[mask], img[mask])
     assert np.abs(np.diff(smooth, axis=1))[~mask[:, 1:]].mean() < \
         0.5 * np.abs(np.diff(streaky, axis=1))[~mask[:, 1:]].mean()
@@ -94,7 +94,7 @@ def test_forehead_is_filled_not_stretched(grid):
     clamped = np.column_stack([np.clip(dense.mean2d[:, 0], 0, w - 1) / (w - 1),
                                1 - np.clip(dense.mean2d[:, 1], 0, h - 1) / (h - 1)])
     inside = AppearanceTexture(aam)(lam)
-    old = _texels(AppearanceTexture(aam, erode=2, smooth=0)(lam), clamped[above])
+    old = _texels(AppearanceTexture(aam, erode=2, fill="nearest", backdrop=False)(lam), clamped[above])
     skin = np.median(inside[np.asarray(aam.ref_mask)].reshape(-1, 3), axis=0)
     print("forehead texel spread old/new:", old.std(0).mean(), new.std(0).mean(),
           "distance to skin old/new:", np.abs(old.mean(0) - skin).mean(),
@@ -148,3 +148,59 @@ def test_no_crease_from_the_right_mouth_corner(grid):
     old_right = _corner_roughness(aam, old, mesh.landmark_index[54])
     print(f"mouth-corner roughness: left {left:.1f}, right {right:.1f}, shipped map {old_right:.1f}")
     assert right < 1.45 * left < old_right
+
+
+def test_fgnet_texture_has_no_backdrop_on_its_jaw():
+    """FGNET's talking face sits before a pale blue wall, which his AAM's warp sees along the
+    right jaw and the temples: a bluish band 6 px of erosion did not remove. The edge texels
+    less red or bluer than his face (chromaticity) are found on the mean appearance and
+    filled; his brows, dark but redder, stay."""
+    from facegraph.nodes.face import resolve_face
+    from facegraph.nodes.render.mesh3d import face_texels
+    aam = resolve_face("fgnet").aam
+    lam = np.zeros(aam.n_app)
+
+    def bluish(tex):
+        t = tex.astype(float) + 1
+        return float((t[..., 2] / t.sum(2) > 0.31).mean())
+
+    old = bluish(AppearanceTexture(aam, erode=6, fill="nearest", backdrop=False)(lam))
+    new = bluish(AppearanceTexture(aam)(lam))
+    print(f"bluish texels: {old:.4f} before, {new:.4f} now")
+    assert new < 0.002 and new < 0.1 * old
+    mask = np.asarray(aam.ref_mask, bool)
+    ref = np.zeros(mask.shape + (3,), np.uint8)
+    rp = np.asarray(aam.ref_pixels, int)
+    ref[rp[:, 0], rp[:, 1]] = np.clip(aam.app_mean, 0, 255).reshape(-1, 3)
+    face, source = face_texels(ref, mask)
+    L = np.asarray(aam.shape_mean, float).reshape(-1, 2)
+    brows = np.round(L[17:27]).astype(int)
+    on = mask[brows[:, 1], brows[:, 0]]       # brow points inside the mask (a few sit on its edge)
+    assert on.sum() >= 7 and face[brows[on, 1], brows[on, 0]].all()      # the brows are kept
+    assert source.sum() < face.sum() < mask.sum()
+
+
+def test_fill_continues_the_skin(grid):
+    """The forehead and temples are filled by the harmonic interpolation of the skin around
+    them, so the fill meets the face without a step (a flat skin colour, the face's median,
+    steps by the skin's own variation) and varies smoothly over the forehead."""
+    from test_3d_support import mean_params
+    aam, dense = grid
+    P = mean_params(aam)
+    texture = AppearanceTexture(aam, pad=dense.uv_pad)
+    tex = texture(P[0, 4 + aam.n_shape:]).astype(float)
+    fill = texture._fill
+    face = fill.face
+    flat = tex.copy()
+    flat[~face] = np.median(tex[face], axis=0)
+
+    def step(img):      # mean colour step between a face texel and a filled neighbour
+        a, b = face[:, :-1] != face[:, 1:], face[:-1] != face[1:]
+        return np.mean(np.r_[np.abs(img[:, :-1] - img[:, 1:])[a].ravel(),
+                             np.abs(img[:-1] - img[1:])[b].ravel()])
+    print(f"step at the fill's edge: harmonic {step(tex):.2f}, flat {step(flat):.2f}")
+    assert step(tex) < 0.5 * step(flat)
+    top = int(dense.uv_pad[0])
+    forehead = tex[:top, face.shape[1] // 4:3 * face.shape[1] // 4]
+    assert forehead.std(axis=(0, 1)).mean() > 1.0                          # not one colour
+    assert np.abs(np.diff(forehead, axis=1)).mean() < 1.5                 # and smooth

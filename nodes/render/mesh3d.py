@@ -357,64 +357,133 @@ def dense_vertices(dense, aam, params, *, use_3d=True):
     return np.concatenate([xy, z[..., None]], axis=2)
 
 
+def _grid_laplacian(h, w):
+    """The 4-neighbour graph Laplacian (h w, h w) of an h x w pixel grid (scipy CSR); the grid's
+    edge has fewer neighbours, a zero-flux (Neumann) border."""
+    import scipy.sparse  # deferred: heavy (CONTRIBUTING.md, "Imports")
+    idx = np.arange(h * w).reshape(h, w)
+    a = np.concatenate([idx[:, :-1].ravel(), idx[:-1].ravel()])
+    b = np.concatenate([idx[:, 1:].ravel(), idx[1:].ravel()])
+    adj = scipy.sparse.csr_matrix((np.ones(2 * len(a)), (np.r_[a, b], np.r_[b, a])),
+                                  shape=(h * w, h * w))
+    return (scipy.sparse.diags(np.asarray(adj.sum(1)).ravel()) - adj).tocsr()
+
+
+def face_texels(reference, mask, *, band=0.1, z=3.0):
+    """The texels of an appearance image that show the face, and those the fill may start from.
+
+    The AAM's mask reaches the landmarks' hull, and along the jaw and the temples its pixels see
+    the backdrop (GRID's and FGNET's are blue): those texels have the backdrop's colour in the
+    mean appearance. Within ``band`` (a fraction of the mask's width) of the mask's edge, a texel
+    whose chromaticity (R and B over R + G + B: brightness left out) is more than ``z`` robust
+    deviations less red or more blue than the inner face's is backdrop (skin is the reddest thing
+    in the picture; brows and beard, dark but redder, are not caught). The edge band's dark
+    texels (under 0.85 of the face's median brightness: the brows) stay in the texture but are
+    no source of the fill: drawn upwards, they made a second pair of brows.
+
+    Parameters
+    ----------
+    reference : np.ndarray [shape=(h, w, 3), dtype=uint8]
+        RGB, the mean appearance (with any colour outside ``mask``).
+    mask : np.ndarray [shape=(h, w), dtype=bool]
+
+    Returns
+    -------
+    face, source : np.ndarray [shape=(h, w), dtype=bool]
+        ``source`` is a subset of ``face``, which is a subset of ``mask``.
+    """
+    import scipy.ndimage  # deferred: heavy (CONTRIBUTING.md, "Imports")
+    mask = np.asarray(mask, bool)
+    cols = np.flatnonzero(mask.any(0))
+    width = int(round(band * (cols[-1] - cols[0] + 1))) if len(cols) else 0
+    inner = scipy.ndimage.binary_erosion(mask, iterations=width) if width else mask
+    if not inner.any():
+        return mask, mask
+    rgb = np.asarray(reference, np.float32) + 1.0
+    total = rgb.sum(2)
+    chroma = np.stack([rgb[..., 0] / total, rgb[..., 2] / total], axis=-1)
+    med = np.median(chroma[inner], axis=0)
+    mad = 1.4826 * np.median(np.abs(chroma[inner] - med), axis=0) + 1e-3
+    dev = (chroma - med) / mad
+    edge = mask & ~inner
+    backdrop = edge & ((dev[..., 0] < -z) | (dev[..., 1] > z))
+    dark = edge & (total < 0.85 * np.median(total[inner]))
+    # a texel next to the backdrop is a blend of the two: shave two more
+    face = mask & ~scipy.ndimage.binary_dilation(backdrop, iterations=2)
+    return face, face & ~dark
+
+
 class TextureFill:
-    """Fill the pixels of a reference-frame image outside its mask with the nearest pixel inside.
+    """Fill the pixels of a reference-frame image outside its face texels.
 
     The dense mesh reaches beyond the sparse landmarks' hull (forehead, temples), where the AAM
-    has no appearance; those texels take the colour of the nearest masked pixel. The nearest
-    pixel of every texel is found once (``scipy.ndimage.distance_transform_edt``), so a fill is
-    one gather. Nearest-pixel colours alone draw streaks (each edge pixel extruded outwards), so
-    the filled texels are then smoothed (about a Gaussian of ``smooth`` pixels: two box
-    filters), the texels with appearance left as they are.
+    has no appearance. By default (``fill="harmonic"``) those texels are the harmonic (Laplace,
+    membrane) interpolation of the face texels around them: the skin's colours and their
+    gradients carried smoothly outwards (the left temple's shade on the left, the brow ridge's
+    above the nose), neither one flat colour nor streaks. It is a sparse linear solve whose
+    matrix depends only on the mask, so it is factorised once (``scipy.sparse.linalg.splu``)
+    and each image costs one triangular solve for its three channels. ``fill="nearest"`` is the
+    first texture's fill: each texel the colour of the nearest face texel (streaks extruded from
+    the edge), kept for before/after figures.
 
     Parameters
     ----------
     mask : np.ndarray [shape=(h, w), dtype=bool]
         Pixels with appearance (``aam.ref_mask``).
     erode : int
-        Pixels to shave off the mask's edge first: the warp's edge pixels carry background
-        colour (on GRID s1, a blue band along the jaw at 2 px; gone at 6).
-    smooth : float
-        Standard deviation in pixels of the smoothing of the filled texels (0: none, and no
-        fade either: the raw nearest-pixel fill).
-    fade : (float, float)
-        Texels farther than ``fade[0]`` pixels from the (eroded) mask fade over ``fade[1]``
-        more to the median colour of the masked pixels, the skin: the forehead above the
-        brows is skin, not the brows' colour drawn upwards.
+        Pixels to shave off the mask's edge first: the warp's edge pixels blend in background.
+    reference : np.ndarray [shape=(h, w, 3)] or None
+        The mean appearance: its backdrop-coloured edge texels are dropped from the face and
+        its dark edge texels (brows) are no source of the fill (:func:`face_texels`). None:
+        every (eroded) mask texel is face and source.
+    fill : {"harmonic", "nearest"}
     """
 
-    def __init__(self, mask, erode=6, smooth=4.0, fade=(3.0, 8.0)):
-
+    def __init__(self, mask, erode=3, *, reference=None, fill="harmonic"):
         mask = np.asarray(mask, bool)
         if not mask.any():
             raise InputError("texture fill: the mask is empty")
+        if fill not in ("harmonic", "nearest"):
+            raise InputError(f"texture fill: fill must be 'harmonic' or 'nearest', got {fill!r}")
         import scipy.ndimage  # deferred: heavy (CONTRIBUTING.md, "Imports")
-        inner = scipy.ndimage.binary_erosion(mask, iterations=erode) if erode else mask
-        if not inner.any():
-            inner = mask
-        dist, (self._rows, self._cols) = scipy.ndimage.distance_transform_edt(
-            ~inner, return_indices=True)
-        self._outside = ~inner
-        self._outside_idx = np.flatnonzero(self._outside)
-        self._inside_idx = np.flatnonzero(inner)
-        self.smooth = float(smooth)
-        d0, d1 = (float(x) for x in fade)
-        self._fade = np.clip((dist.reshape(-1)[self._outside_idx] - d0) / max(d1, 1e-6), 0,
-                             1)[:, None].astype(np.float32)
+        face = scipy.ndimage.binary_erosion(mask, iterations=erode) if erode else mask
+        if not face.any():
+            face = mask
+        source = face
+        if reference is not None:
+            face, source = face_texels(reference, face)
+            if not source.any():
+                face = source = mask
+        # the nearest face texel of every texel: a fill by one gather, and AppearanceTexture's
+        # index into the appearance vector
+        _, (self._rows, self._cols) = scipy.ndimage.distance_transform_edt(
+            ~face, return_indices=True)
+        self.face = face
+        self.fill = fill
+        self._outside_idx = np.flatnonzero(~face)
+        if fill == "harmonic" and len(self._outside_idx):
+            import scipy.sparse.linalg  # deferred: heavy (CONTRIBUTING.md, "Imports")
+            lap = _grid_laplacian(*mask.shape)
+            known = source.reshape(-1)
+            unknown = np.flatnonzero(~known)
+            self._unknown = unknown
+            self._known = np.flatnonzero(known)
+            # symmetric ordering, single precision: ~2x faster solves than the defaults
+            self._lu = scipy.sparse.linalg.splu(
+                lap[unknown][:, unknown].astype(np.float32).tocsc(),
+                permc_spec="MMD_AT_PLUS_A", options={"SymmetricMode": True})
+            self._rhs = (-lap[unknown][:, self._known]).astype(np.float32)
+            # where each outside texel sits among the unknowns
+            self._pick = np.searchsorted(unknown, self._outside_idx)
 
     def smoothed(self, filled):
-        """The nearest-pixel fill ``filled`` (h, w, 3) with its filled texels smoothed."""
-        if self.smooth <= 0 or not self._outside.any():
+        """``filled`` (h, w, 3), whose face texels are set, with the rest filled."""
+        if self.fill == "nearest" or not len(self._outside_idx):
             return filled
-        # Two box filters of width ~ sigma * sqrt(6): close to a Gaussian, several times faster
-        # than cv2.GaussianBlur at this size on the shared machine.
-        k = max(3, int(round(self.smooth * 6 ** 0.5)) | 1)
-        filled = np.ascontiguousarray(filled)
-        blurred = cv2.blur(cv2.blur(filled, (k, k)), (k, k))
-        out = filled.reshape(-1, filled.shape[-1]).copy()
-        skin = np.median(out[self._inside_idx], axis=0).astype(np.float32)
-        far = blurred.reshape(out.shape)[self._outside_idx].astype(np.float32)
-        out[self._outside_idx] = (far + self._fade * (skin - far) + 0.5).astype(out.dtype)
+        flat = np.ascontiguousarray(filled).reshape(-1, filled.shape[-1])
+        x = self._lu.solve(np.asarray(self._rhs @ flat[self._known].astype(np.float32)))
+        out = flat.copy()
+        out[self._outside_idx] = np.clip(x[self._pick] + 0.5, 0, 255).astype(out.dtype)
         return out.reshape(filled.shape)
 
     def __call__(self, image):
@@ -424,21 +493,26 @@ class TextureFill:
 
 class AppearanceTexture:
     """The AAM appearance for lambda as a texture: ``aam.appearance_image`` followed by
-    :class:`TextureFill`, fused into one product and one gather (every texel reads the
-    appearance-vector pixel it shows, the nearest masked one outside the mask).
+    :class:`TextureFill`, fused into one product, one gather and the fill's solve (every face
+    texel reads the appearance-vector pixel it shows).
 
     Parameters
     ----------
     aam : facegraph.nodes.aam.AAM
         Uses ``app_mean``, ``app_modes``, ``ref_pixels``, ``ref_mask``, ``ref_size``.
-    erode, smooth : int, float
+    erode : int
         As :class:`TextureFill`.
+    fill : {"harmonic", "nearest"}
+        As :class:`TextureFill`.
+    backdrop : bool
+        Find the texels that show the backdrop in the mean appearance and fill them too
+        (:func:`face_texels`).
     pad : (top, bottom, left, right)
         Texels added around the reference frame (a dense model's ``uv_pad``: its forehead
         and temples reach past the frame), filled like the rest of the outside.
     """
 
-    def __init__(self, aam, erode=6, smooth=4.0, pad=(0, 0, 0, 0)):
+    def __init__(self, aam, erode=3, fill="harmonic", backdrop=True, pad=(0, 0, 0, 0)):
         top, bottom, left, right = (int(x) for x in pad)
         h0, w0 = (int(x) for x in aam.ref_size)
         h, w = h0 + top + bottom, w0 + left + right
@@ -447,10 +521,14 @@ class AppearanceTexture:
         index[rp[:, 0], rp[:, 1]] = np.arange(len(rp))
         mask = np.zeros((h, w), bool)
         mask[top:top + h0, left:left + w0] = aam.ref_mask
-        fill = self._fill = TextureFill(mask, erode=erode, smooth=smooth)
-        self._gather = index[fill._rows, fill._cols].reshape(-1)
         self._mean = np.asarray(aam.app_mean, np.float32).reshape(-1)
         self._modes = np.asarray(aam.app_modes, np.float32)
+        reference = None
+        if backdrop:
+            reference = np.zeros((h, w, 3), np.uint8)
+            reference[rp[:, 0], rp[:, 1]] = np.clip(self._mean, 0, 255).reshape(-1, 3)
+        fill = self._fill = TextureFill(mask, erode=erode, reference=reference, fill=fill)
+        self._gather = index[fill._rows, fill._cols].reshape(-1)
         self.shape = (h, w, 3)
 
     def __call__(self, lam):
