@@ -47,6 +47,8 @@ import sys
 import time
 from pathlib import Path
 
+from typing import NamedTuple
+
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -66,6 +68,14 @@ SR, FPS = 16000, 25.0
 # ------------------------------------------------------------------------------------------
 # data
 # ------------------------------------------------------------------------------------------
+class Other(NamedTuple):
+    """One grid_others clip: its audio's inputs and the speaker's own mouth opening."""
+    features: np.ndarray
+    phones: object
+    dlib: np.ndarray
+    face: np.ndarray
+
+
 def opening(landmarks):
     """Inner-lip gap (T,) in pixels of landmarks (T, 68, 2)."""
     lm = np.asarray(landmarks, dtype=np.float64)
@@ -88,11 +98,34 @@ def recognised(paths):
                     lambda n=n, p=p: one(n, p)) for n, p in paths.items()}
 
 
+def own_face_mouth(video):
+    """The mouth opening (T,) of every frame of ``video`` as the speaker's own face tracks it:
+    ``build_face`` on the recording (dlib on a spread of frames, the person's own AAM), then
+    the AAM tracks every frame (face.json's ``face_track_error_iod_grid_others``: 0.009 IOD
+    from dlib's landmarks). A model of one face moves only as that face can, so dlib's
+    frame-to-frame jitter (large against a small mouth) is not in it. Cached (a few s)."""
+    from facegraph.nodes.aam import track
+    from facegraph.nodes.face import build_face
+    from facegraph.nodes.io.media import read_video
+    from facegraph.runtime.cache import memo, path_digest
+
+    def compute():
+        face = build_face(video)
+        res = track(face.aam, read_video(str(video))[0])
+        lm = np.asarray(res["landmarks"], np.float64)
+        lm[~np.asarray(res["converged"], bool)] = np.nan
+        return lm
+
+    key = {"what": "bench_voice.own_face_track", "v": 1, "file": path_digest(video)}
+    return opening(np.asarray(memo(key, compute)))
+
+
 def other_speakers():
-    """``{clip: (features (T, 13) MFCC, real mouth opening (T,), recognised PhoneTrack)}`` for
-    the ten grid_others clips. Landmarks on every frame by dlib (HOG face detector + the
-    68-point predictor of
-    ``face-recognition-models``), kept in the cache's memo (dlib takes ~1 s per clip)."""
+    """``{clip: Other}`` for the ten grid_others clips: MFCC features (T, 13), the recognised
+    PhoneTrack and the speaker's own mouth opening (T,) twice: ``dlib``, landmarks on every
+    frame by dlib (HOG face detector + the 68-point predictor of ``face-recognition-models``,
+    the annotator of the shipped labels), and ``face``, tracked by the speaker's own
+    face-folder AAM (:func:`own_face_mouth`); both kept in the cache's memo."""
     import dlib
     import face_recognition_models
 
@@ -124,7 +157,7 @@ def other_speakers():
         key = {"what": "bench_voice.dlib68", "v": 1, "file": path_digest(video)}
         lm = np.asarray(memo(key, lambda: detect(video)))
         feats = clip_features(video, "mfcc", n_frames=len(lm))
-        out[video.stem] = (feats, opening(lm), phones[video.stem])
+        out[video.stem] = Other(feats, phones[video.stem], opening(lm), own_face_mouth(video))
     return out
 
 
@@ -193,10 +226,11 @@ def heldout_mouth(model, aam, tracks, feats, clips, phones=None):
     return float(np.mean(rs)), float(np.mean(arts))
 
 
-def others_mouth(model, aam, others):
-    """``{clip: r}`` against each grid_others speaker's own mouth."""
-    return {c: _r(predicted_opening(model, f, aam, ph), real)
-            for c, (f, real, ph) in others.items()}
+def others_mouth(model, aam, others, reference="dlib"):
+    """``{clip: r}`` against each grid_others speaker's own mouth (``reference``: "dlib" or
+    "face", see :func:`other_speakers`)."""
+    return {c: _r(predicted_opening(model, o.features, aam, o.phones), getattr(o, reference))
+            for c, o in others.items()}
 
 
 def silence_rest(model, aam, tracks, corpus, clips, seconds=1.0):
@@ -298,6 +332,7 @@ def run(quick=False):
 # the study: which speaker-independent inputs, measured
 # ------------------------------------------------------------------------------------------
 WARPS = (0.85, 0.9, 1.0, 1.1, 1.2)
+PH = {"hidden": 20}
 STUDY = [  # (label, network parameters, warps, with recognised phone classes)
     ("MFCC, recordings only, H=10 (the issue-7 network)", {"hidden": 10}, (1.0,), False),
     ("MFCC, recordings only, H=20", {"hidden": 20}, (1.0,), False),
@@ -305,48 +340,85 @@ STUDY = [  # (label, network parameters, warps, with recognised phone classes)
     ("MFCC, warps 0.85..1.2, H=20 (the MFCC-only default)", {"hidden": 20}, WARPS, False),
     ("MFCC, warps 0.85..1.2, H=30", {"hidden": 30}, WARPS, False),
     ("MFCC + phone classes, recordings only, H=20", {"hidden": 20}, (1.0,), True),
-    ("MFCC + phone classes, warps 0.85..1.2, H=20 (voice_to_face)", {"hidden": 20}, WARPS, True),
+    ("MFCC + phone classes, warps 0.85..1.2, H=20 (issue-14 session 2)", PH, WARPS, True),
     ("MFCC + phone classes, warps 0.85..1.2, H=30", {"hidden": 30}, WARPS, True),
+    ("the same H=20, seed 1", dict(PH, random_state=1), WARPS, True),
+    ("the same H=20, seed 2", dict(PH, random_state=2), WARPS, True),
+    ("MFCC + phone classes, warps, H=20, 3 members averaged", dict(PH, members=3), WARPS, True),
+    ("MFCC + phone classes, warps, H=20, 5 members averaged", dict(PH, members=5), WARPS, True),
+    ("MFCC + phone classes, warps, H=20, outputs scaled by block (shape / appearance)",
+     dict(PH, output_scaling="block"), WARPS, True),
+    ("MFCC + phone classes, warps, H=20, with the linear skip layer", dict(PH, skip=True),
+     WARPS, True),
+    ("MFCC + phone classes, warps, H=20, weaker L2 (alpha 30)", dict(PH, alpha=30.0), WARPS,
+     True),
+    ("MFCC + phone classes, warps, H=20, context 9 frames each side", dict(PH, context=9),
+     WARPS, True),
 ]
 
 
-def study():
+def study_network(corpus, tracks, aam, train, feats, phones, params, warps):
+    """A study row's network, trained once and kept in the cache's memo (``(net, train_s)``)."""
+    from facegraph.nodes.speech.network import VoiceNetwork
+    from facegraph.runtime.cache import memo
+    key = {"what": "bench_voice.study_net", "v": 1, "params": params, "warps": list(warps),
+           "phones": phones is not None, "clips": train}
+
+    def fit():
+        t0 = time.perf_counter()
+        net = train_default_network(corpus, tracks, aam, train, feats, phones, warps=warps,
+                                    **params)
+        net.meta["study_train_s"] = time.perf_counter() - t0
+        return net
+
+    net = memo(key, fit, save=lambda m, f: m.save(f), load=VoiceNetwork.load)
+    return net, net.meta["study_train_s"]
+
+
+def study(rows=None):
+    """The study table (``rows``: indices into :data:`STUDY`, default all); trained networks
+    are cached, so a table re-runs in minutes."""
     aam, tracks, corpus, train, held, feats, phones = load_sample()
     others = other_speakers()
-    rows = []
-    for label, params, warps, with_phones in STUDY:
-        t0 = time.perf_counter()
-        net = train_default_network(corpus, tracks, aam, train, feats,
-                                    phones if with_phones else None, warps=warps, **params)
-        s = time.perf_counter() - t0
+    out = []
+    for i in (range(len(STUDY)) if rows is None else rows):
+        label, params, warps, with_phones = STUDY[i]
+        net, s = study_network(corpus, tracks, aam, train, feats,
+                               phones if with_phones else None, params, warps)
         r, art = heldout_mouth(net, aam, tracks, feats, held, phones)
         gain = net.gain_.copy()
         net.gain_[:] = 1
         _, raw = heldout_mouth(net, aam, tracks, feats, held, phones)
         net.gain_ = gain
-        o = others_mouth(net, aam, others)
-        rows.append({"variant": label, "heldout_r": r, "articulation": art,
-                     "articulation_raw": raw, "others_mean": float(np.mean(list(o.values()))),
-                     "others_min": float(min(o.values())), "train_s": s})
-        print(rows[-1], flush=True)
-    lines = ["| variant | held-out r | articulation (no gain) | others mean | others min | "
-             "train s |", "|---|---|---|---|---|---|"]
+        row = {"variant": label, "heldout_r": r, "articulation": art, "articulation_raw": raw,
+               "train_s": s}
+        for ref in ("dlib", "face"):
+            o = others_mouth(net, aam, others, ref)
+            row[f"others_{ref}_mean"] = float(np.mean(list(o.values())))
+            row[f"others_{ref}_min"] = float(min(o.values()))
+        out.append(row)
+        print(row, flush=True)
+    lines = ["| variant | held-out r | articulation (no gain) | others mean / min (dlib) | "
+             "others mean / min (own-face AAM) | train s |", "|---|---|---|---|---|---|"]
     lines += [f"| {w['variant']} | {w['heldout_r']:.3f} | {w['articulation']:.2f} "
-              f"({w['articulation_raw']:.2f}) | {w['others_mean']:.3f} | {w['others_min']:.3f} "
-              f"| {w['train_s']:.0f} |" for w in rows]
+              f"({w['articulation_raw']:.2f}) | {w['others_dlib_mean']:.3f} / "
+              f"{w['others_dlib_min']:.3f} | {w['others_face_mean']:.3f} / "
+              f"{w['others_face_min']:.3f} | {w['train_s']:.0f} |" for w in out]
     RESULTS.mkdir(parents=True, exist_ok=True)
-    (RESULTS / "voice_study.md").write_text("\n".join(lines) + "\n")
+    if rows is None:
+        (RESULTS / "voice_study.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
-    return rows
+    return out
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--study", action="store_true", help="the input study (several minutes)")
+    ap.add_argument("--rows", type=int, nargs="*", help="only these rows of the study")
     args = ap.parse_args(argv)
     if args.study:
-        study()
+        study(args.rows)
         return
     figures = run(args.quick)
     RESULTS.mkdir(parents=True, exist_ok=True)

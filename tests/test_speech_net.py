@@ -118,6 +118,39 @@ def test_training_is_reproducible_with_a_seed(voice, net):
     assert 1 <= net.best_iter_ <= net.n_iter_
 
 
+def test_members_are_averaged_in_one_network(voice, net, tmp_path):
+    """members=2: member 0 is the single network of the same seed, member 1 another optimum;
+    the model is one network with both hidden layers side by side averaging them, its gain
+    measured on the average, and it saves and loads like any network."""
+    two = train_voice_network(voice["feats"], voice["tracks"], voice["train"], aam=voice["aam"],
+                              hidden=H, context=C, random_state=0, members=2)
+    assert two.W1_.shape == (net.W1_.shape[0], 2 * H) and two.W2_.shape[0] == 2 * H
+    np.testing.assert_array_equal(two.W1_[:, :H], net.W1_)
+    np.testing.assert_array_equal(two.W2_[:H] * 2, net.W2_)
+    assert not np.allclose(two.W1_[:, H:], net.W1_)
+    assert two.n_iter_ > net.n_iter_ and len(two.member_best_iters_) == 2
+    # the prediction is the mean of the two members' (ungained) outputs, times the gain
+    x = voice["feats"][voice["held"][0]]
+    Z = two._standardise(x)
+    from facegraph.nodes.speech.common import stack_context
+    Z = stack_context(Z, C, C)
+    members = [np.tanh(Z @ two.W1_[:, k] + two.b1_[k]) @ (two.W2_[k] * 2)
+               for k in (slice(0, H), slice(H, 2 * H))]
+    raw = (np.mean(members, 0) + two.b2_) * two.gain_ * two.y_scale_ + two.y_mean_
+    np.testing.assert_allclose(two.predict(x), np.clip(raw, two.y_lo_, two.y_hi_), atol=1e-9)
+    assert two.gain_.min() >= 1
+    two.save(tmp_path / "two")
+    back = VoiceNetwork.load(tmp_path / "two")
+    assert back.members == 2
+    np.testing.assert_array_equal(back.predict(x), two.predict(x))
+    # averaging does not lose accuracy on held-out clips
+    r1 = evaluate_clips(_predict(net, voice["feats"], voice["held"]), voice["tracks"],
+                        voice["held"])["corr"]
+    r2 = evaluate_clips(_predict(two, voice["feats"], voice["held"]), voice["tracks"],
+                        voice["held"])["corr"]
+    assert r2 > r1 - 0.01, (r1, r2)
+
+
 def test_model_folder_round_trip(voice, net, net_folder):
     manifest = json.loads((net_folder / "manifest.json").read_text())
     assert manifest["kind"] == "voice_network" and manifest["fields"]["params"]["context"] == C

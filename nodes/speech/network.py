@@ -161,6 +161,15 @@ class VoiceNetwork:
     random_state : int
         Seed for the weight initialisation and the validation split: same seed, same data ->
         the same network, bit for bit.
+    members : int
+        Train this many networks from different initial weights (on the same clips and
+        validation split) and average their outputs: the average of several local optima of
+        the same least-squares problem varies less with the seed and generalises better
+        (``benchmarks/bench_voice.py --study``). The average of M one-hidden-layer networks
+        is itself one such network with M x ``hidden`` units (the hidden layers side by side,
+        the output weights divided by M), so the model folder, prediction and streaming are
+        those of a single network; training costs M times as much. The articulation gain is
+        measured on the average.
 
     Attributes
     ----------
@@ -209,6 +218,7 @@ class VoiceNetwork:
         "skip": [bool],
         "silence_column": [Interval(int, 0, None), None],
         "random_state": [Interval(int, 0, 2**32 - 1)],  # what np.random.RandomState takes
+        "members": [Interval(int, 1, 50)],
     }
     _PARAMS = tuple(_parameter_constraints)  # the estimator parameters a folder keeps
     model_kind = KIND                        # model.load's kind
@@ -216,7 +226,7 @@ class VoiceNetwork:
     def __init__(self, hidden=10, context=6, *, activation="tanh", alpha=100.0, max_iter=400,
                  validation_fraction=0.15, patience=50, articulation="match", max_gain=3.0,
                  output_scaling="each", n_shape=None, skip=False, silence_column=None,
-                 random_state=0):
+                 random_state=0, members=1):
         self.hidden = hidden
         self.context = context
         self.activation = activation
@@ -231,6 +241,7 @@ class VoiceNetwork:
         self.skip = skip
         self.silence_column = silence_column
         self.random_state = random_state
+        self.members = members
         self.meta = {}
 
     def get_params(self):
@@ -294,30 +305,50 @@ class VoiceNetwork:
 
         Xtr, Ytr, ctr = design(train)
         Xva, Yva, cva = design(val)
-        n_in = Xtr.shape[1]
-        net = _MLP(n_in, H, K, self.skip, self.activation, float(self.alpha), len(Xtr))
-        theta0 = net.init(rng)
-        state = self._minimise(net, theta0, Xtr, Ytr, Xva, Yva, progress)
-        theta = state["theta"]
-        parts = [a.copy() for a in net.unpack(theta)]
-        self.W1_, self.b1_, self.W2_, self.b2_ = parts[:4]
-        self.Wl_ = parts[4] if self.skip else np.zeros((n_in, K))
-        self.n_iter_ = len(self.loss_curve_)
-        self.best_iter_ = state["it"]
+        net = _MLP(Xtr.shape[1], H, K, self.skip, self.activation, float(self.alpha), len(Xtr))
+        Xg, Yg, cg = (Xva, Yva, cva) if Xva is not None else (Xtr, Ytr, ctr)
+        Pg = self._fit_members(net, rng, Xtr, Ytr, Xva, Yva, Xg, progress)
         self.train_clips_, self.val_clips_, self.n_features_in_, self.n_outputs_ = (
             train, val, D, K)
 
-        self.gain_ = self._articulation_gain(net, theta, *(
-            (Xva, Yva, cva) if Xva is not None else (Xtr, Ytr, ctr)))
+        self.gain_ = self._articulation_gain(Pg, Yg, cg)
         return self
 
-    def _articulation_gain(self, net, theta, Xg, Yg, cg):
-        """Per-output gain from clips ``cg`` the weights were not fitted to (ones unless
-        ``articulation="match"``): real over predicted movement, per clip as the articulation
-        figure is measured (movement within an utterance), limited to [1, max_gain]."""
+    def _fit_members(self, net, rng, Xtr, Ytr, Xva, Yva, Xg, progress):
+        """Train ``members`` networks (early stopping each) and set the weights of the one
+        network averaging them; returns their mean (standardised, ungained) output on ``Xg``."""
+        M, parts, Pg, curves, best, train_s = int(self.members), [], 0.0, [], [], 0.0
+        for m in range(M):
+            # member 0 continues the split's generator (as a single network always has)
+            theta0 = net.init(rng if m == 0 else np.random.RandomState([self.random_state, m]))
+            state = self._minimise(net, theta0, Xtr, Ytr, Xva, Yva, (
+                None if progress is None else
+                lambda it, n, m=m: progress(m * int(self.max_iter) + it, M * int(self.max_iter))))
+            parts.append([a.copy() for a in net.unpack(state["theta"])])
+            Pg = Pg + net.forward(state["theta"], Xg)[1].astype(np.float64) / M
+            curves.append((self.loss_curve_, self.val_curve_))
+            best.append(state["it"])
+            train_s += self.train_s_
+        # the members side by side: one network with M x H hidden units averaging them
+        self.W1_ = np.hstack([w[0] for w in parts])
+        self.b1_ = np.concatenate([w[1] for w in parts])
+        self.W2_ = np.vstack([w[2] for w in parts]) / M
+        self.b2_ = np.mean([w[3] for w in parts], axis=0)
+        self.Wl_ = (np.mean([w[4] for w in parts], axis=0) if self.skip
+                    else np.zeros((net.n_in, net.K)))
+        self.loss_curve_, self.val_curve_ = curves[-1]
+        self.n_iter_ = sum(len(c[0]) for c in curves)
+        self.best_iter_, self.member_best_iters_ = best[0], best
+        self.train_s_ = train_s
+        return Pg
+
+    def _articulation_gain(self, Pg, Yg, cg):
+        """Per-output gain from the predictions ``Pg`` of clips ``cg`` the weights were not
+        fitted to (ones unless ``articulation="match"``): real over predicted movement, per
+        clip as the articulation figure is measured (movement within an utterance), limited to
+        [1, max_gain]."""
         if self.articulation != "match":
             return np.ones(Yg.shape[1])
-        Pg = net.forward(theta, Xg)[1].astype(np.float64)
         sd_pred = np.mean([Pg[cg == j].std(0) for j in np.unique(cg)], axis=0)
         sd_real = np.mean([Yg[cg == j].astype(np.float64).std(0) for j in np.unique(cg)], 0)
         return np.clip(sd_real / np.maximum(sd_pred, 1e-9), 1.0, self.max_gain)

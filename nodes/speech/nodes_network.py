@@ -70,6 +70,9 @@ class TrainNetwork(Node):
             articulation="scale output movement to the real one (validation clips)"),
         "seed": node_param(VoiceNetwork, "random_state",
                            "random seed (initial weights, validation clips)"),
+        "members": node_param(VoiceNetwork, "members",
+                              "networks from different initial weights, averaged (one network "
+                              "of members x hidden units; training costs members x)"),
         "feature": Param(str, "mfcc", choices=("mfcc", "lpc", "lsf", "formants", "energy"),
                          doc="audio feature set"),
         "n_mfcc": Param(int, 13, range=(2, 64), doc="MFCC coefficients (feature mfcc)"),
@@ -114,6 +117,7 @@ class TrainNetwork(Node):
                 alpha=p["alpha"], max_iter=p["max_iter"],
                 validation_fraction=p["validation_fraction"], patience=p["patience"],
                 articulation=p["articulation"], random_state=p["seed"],
+                members=p["members"],
                 progress=lambda d, t: self.ctx.progress(d, t, "training"))
         except InputError as exc:
             raise InputError(f"{self.ctx.node_id}: {exc}") from None
