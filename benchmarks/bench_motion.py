@@ -26,7 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-FIGURES = ["text_head_motion_ratio", "text_eye_motion_ratio", "text_blinks_per_min",
+FIGURES = ["text_head_motion_ratio", "text_head_step_ratio", "text_motion_run_s",
+           "text_eye_motion_ratio", "text_blinks_per_min",
            "mouth_articulation_ratio_text", "mouth_articulation_ratio_lipsync",
            "lipsync_mouth_corr", "lipsync_closure_ratio", "lipsync_silence_ratio",
            "resynth_face_ssim", "resynth_face_ssim_build_face"]
@@ -100,7 +101,7 @@ def run(quick=False):
                                 {c: audio[c] for c in fit_clips}, n_shape=aam.n_shape,
                                 converged={c: t[c]["converged"] for c in fit_clips})
     proj = M.region_weights(aam)
-    real, text, lips, ssim = [], [], [], []
+    real, text, lips, ssim, runs = [], [], [], [], []
     closure = {"synth": [], "real": []}
     silence = {"synth": [], "real": []}
     for i, c in enumerate(held):
@@ -108,8 +109,12 @@ def run(quick=False):
         real.append(_stats(L))
         # text: espeak-ng's voice and timing
         wav, phones = speak(corpus[c].transcript)
-        p, _ = units.synthesize(phones, path=units.motion_path(phones, seed=i))
+        path = units.motion_path(phones, seed=i)
+        p, _ = units.synthesize(phones, path=path)
         text.append(_stats(aam.landmarks(p)))
+        first = units.runs(phones, path)
+        for f in np.unique(first):   # each run's length (s): one recording in real time
+            runs.append(phones["end_s"][np.flatnonzero(first == f).max()] - phones["start_s"][f])
         # lip-sync: the clip's own sound, aligned
         if c in alignment["clips"]:
             ph = alignment["clips"][c]
@@ -152,6 +157,15 @@ def run(quick=False):
                     f"text, unit selection carrying the selected recordings' whole face / the "
                     f"clip's track (real {np.mean([r['head'] for r in real]):.4f} IOD); mean "
                     f"frame-to-frame head step {ratio('head_step', text):.2f}x the real one"},
+        "text_head_step_ratio": {
+            "value": ratio("head_step", text), "unit": "ratio", "aim": "~ 1",
+            "note": f"{n}: mean frame-to-frame head-centre step, espeak-ng text / tracked (> 1: "
+                    f"a jittery head; 1.12 when each phone picked its own recording)"},
+        "text_motion_run_s": {
+            "value": float(np.mean(runs)), "unit": "s",
+            "note": f"{n}: mean length of the runs of one recording whose whole face plays in "
+                    f"real time ({len(runs)} runs; median {np.median(runs):.2f} s; "
+                    f"UnitIndex.motion_path carry_cost 0.45; ~0.25 s before carrying)"},
         "text_eye_motion_ratio": {
             "value": ratio("eye", text), "unit": "ratio", "aim": ">= 0.7",
             "note": f"{n}: eyelid-gap standard deviation, synthesised / tracked"},

@@ -70,31 +70,37 @@ def test_heldout_synthesis_follows_the_tracked_mouth(text_corpus, units):
 
 
 def test_unit_selection_carries_the_whole_face_of_its_recordings(text_corpus, units):
-    """Head pose, brows, eyes and blinks run on from the recordings of one selected instance
-    per phone: the head moves (about as much as the speaker's on unseen clips), the eyes
-    too, the mouth stays the k-instance average, the pieces of a long track join up, seeds
-    give other performances and the controls work."""
+    """Head pose, brows, eyes and blinks run on from the recordings of selected instances,
+    carried over several phones: the head moves (about as much as the speaker's on unseen
+    clips, in steps like his), the eyes too, the mouth stays the k-instance average, the
+    pieces of a long track join up, seeds give other performances and the controls work."""
     from facegraph.nodes.retarget.measures import mouth_opening
     from facegraph.nodes.speech import motion as M
     aam, tracks, alignment, _, held = text_corpus
-    head, eye, follow = [], [], []
+    head, eye, step, run_s = [], [], [], []
     for i, c in enumerate(c for c in held if c in alignment["clips"]):
         tr = alignment["clips"][c]
         path = units.motion_path(tr, seed=i)
         sel = units.select(np.array([PHONE_INDEX[units.backoff(p)] for p in tr["phone"]]),
                            np.subtract(tr["end_s"], tr["start_s"]), k=12)
-        assert all(j in row for j, row in zip(path, sel))   # one of each phone's selected
-        follow.append(np.mean(units._follows(path[:-1], path[1:])))
+        first = units.runs(tr, path)
+        starts = np.unique(first)
+        assert all(path[f] in sel[f] for f in starts)   # each run starts on a selected one
+        ends = [np.flatnonzero(first == f).max() for f in starts]
+        run_s.append(np.mean(np.take(tr["end_s"], ends) - np.take(tr["start_s"], starts)))
         moving, _ = units.synthesize(tr, path=path)
         plain, _ = units.synthesize(tr)
         L, real = aam.landmarks(moving), np.asarray(tracks[c]["landmarks"])
         head.append(np.linalg.norm(M.head_centre(L).std(0))
                     / np.linalg.norm(M.head_centre(real).std(0)))
         eye.append(M.eye_opening(L).std() / M.eye_opening(real).std())
+        step.append(np.linalg.norm(np.diff(M.head_centre(L), axis=0), axis=1).mean()
+                    / np.linalg.norm(np.diff(M.head_centre(real), axis=0), axis=1).mean())
         assert np.corrcoef(mouth_opening(L), mouth_opening(aam.landmarks(plain)))[0, 1] > 0.9
     assert 0.4 < np.median(head) < 2.5, head
     assert np.median(eye) > 0.6, eye
-    assert np.mean(follow) > 0.2          # recordings run on over several phones
+    assert np.mean(run_s) > 0.5, run_s    # recordings run on over several phones
+    assert 0.6 < np.median(step) < 1.6, step     # not jittery
     _, tr = E.synthesize("place green with q nine soon please")
     path = units.motion_path(tr, seed=0)
     whole, _ = units.synthesize(tr, path=path)

@@ -10,10 +10,11 @@ whole utterance), so synthesis runs far faster than real time.
 
 The mouth is the average of the ``k`` instances; the rest of the face (head pose, brows, eyes and
 their blinks) cannot be averaged without going still, so :meth:`UnitIndex.motion_path` picks *one*
-of each phone's selected instances by dynamic programming (Hunt & Black's unit selection: the
-selection cost plus a join cost that is zero where the next phone's instance follows on in the
-same recording and the pose jump otherwise), and :meth:`UnitIndex.synthesize` carries those
-recordings' whole-face trajectories, time-warped and cross-faded like the mouth, onto the output.
+recording per run of phones by dynamic programming (Hunt & Black's unit selection: a run starts
+on one of a phone's selected instances and may carry its recording on, in real time, over the
+next phones; the selection costs, a cost per carried phone and the pose jump at each join
+between runs), and :meth:`UnitIndex.synthesize` carries those recordings' whole-face
+trajectories, cross-faded between runs like the mouth, onto the output.
 """
 
 from __future__ import annotations
@@ -512,17 +513,24 @@ class UnitIndex(EstimatorFolder):
         return (out, out_cost) if return_cost else out
 
     def motion_path(self, track, *, k=12, context=1, duration_weight=0.2, seed=0, blinks=True,
-                    break_cost=0.5, join_weight=1.0, jitter=0.3, exclude_clip=None):
-        """One instance per target phone, among its ``k`` selected ones, whose recording the
-        whole face (pose, brows, eyes, blinks) is taken from.
+                    break_cost=0.5, join_weight=1.0, carry_cost=0.45, jitter=0.3,
+                    exclude_clip=None):
+        """One instance per target phone whose recording the whole face (pose, brows, eyes,
+        blinks) is taken from: runs of one recording played in real time over several phones.
 
-        A Viterbi search over the phones: each pick costs its selection cost (:meth:`select`)
-        plus seeded uniform noise of ``jitter`` (another seed, another performance), and each
-        join between consecutive picks costs nothing when the second follows the first in
-        the same recording (the recorded motion runs on), else ``break_cost`` plus
-        ``join_weight`` times the mean squared jump of the relative pose (in standard
-        deviations) from the end of one to the start of the other. ``blinks=False`` avoids
-        instances with a blink in them (when a phone has another).
+        A Viterbi search over the phones. A phone's states are its ``k`` selected instances
+        (:meth:`select`; their selection cost plus seeded uniform noise of ``jitter``: another
+        seed, another performance) and, for each state of the phone before, the *carry* of its
+        run: the same recording played on in real time (the instance it reaches at the phone's
+        middle; ``carry_cost`` a phone, and only while the recording lasts and is tracked). A
+        join between runs costs ``break_cost`` plus ``join_weight`` times the mean squared jump
+        of the relative pose (in standard deviations) from where the run left its recording to
+        the new instance's start; a selected instance its predecessor's run reaches anyway
+        continues the run for free. Runs start only on selected instances, so each begins on a
+        phone that suits the target's; carried, a run lasts as long as a person holds a head
+        movement (picking among the selected instances alone made runs of ~0.25 s: a jittery
+        head). ``blinks=False`` avoids instances with a blink in them (when a phone has
+        another).
 
         Returns
         -------
@@ -533,34 +541,86 @@ class UnitIndex(EstimatorFolder):
         sel, cost = self.select(ids, te - ts, k=k, context=context, exclude_clip=exclude_clip,
                                 duration_weight=duration_weight, return_cost=True)
         cost = cost + jitter * np.random.default_rng(seed).random(cost.shape)
-        clip = self.inst_clip_
-        start = self.clip_start_[clip]
-        last = self.clip_len_[clip] - 1
-        g0 = start + np.clip(np.round(self.inst_t0_ * self.fps).astype(int), 0, last)
-        g1 = start + np.clip(np.ceil(self.inst_t1_ * self.fps).astype(int) - 1, 0, last)
+        clip_of, t0 = self.inst_clip_, self.inst_t0_
         cum = np.r_[0, np.cumsum(self.blink_)]
-        if not blinks:
-            cost = cost + 1e3 * (cum[g1[sel] + 1] - cum[g0[sel]] > 0)
-        feat = self.pose_ / self.pose_sd_.astype(np.float32)
-        acc, back = cost[0], []
-        for i in range(1, len(ids)):
-            a, b = sel[i - 1], sel[i]
-            jump = ((feat[g0[b]][None] - feat[g1[a]][:, None]) ** 2).mean(-1)       # (k, k)
-            follows = self._follows(a[:, None], b[None])
-            total = acc[:, None] + np.where(follows, 0.0, break_cost + join_weight * jump)
-            j = np.argmin(total, axis=0)
-            back.append(j)
-            acc = total[j, np.arange(total.shape[1])] + cost[i]
-        pick = [int(np.argmin(acc))]
-        for j in reversed(back):
-            pick.append(int(j[pick[-1]]))
-        return sel[np.arange(len(ids)), pick[::-1]]
 
-    def _follows(self, a, b):
-        """True where instance ``b`` is the next phone after ``a`` in the same recording."""
-        return ((b == a + 1) & (self.inst_clip_[a] == self.inst_clip_[np.minimum(
-            b, len(self.inst_clip_) - 1)]) & (np.abs(self.inst_t0_[np.minimum(
-                b, len(self.inst_t0_) - 1)] - self.inst_t1_[a]) < 1.0 / self.fps))
+        def blinky(inst, a, b):   # a blink between recording times a and b (s)?
+            rec = clip_of[inst]
+            return cum[self._frame(rec, b) + 1] - cum[self._frame(rec, a)] > 0
+
+        if not blinks:
+            cost = cost + 1e3 * blinky(sel, t0[sel], self.inst_t1_[sel])
+        feat = self.pose_ / self.pose_sd_.astype(np.float32)
+        # a state: its instance, its run's offset (recording time - target time), its cost
+        inst, off, acc = sel[0], t0[sel[0]] - ts[0], cost[0]
+        insts, back = [inst], []
+        for i in range(1, len(ids)):
+            carry, ok = self._carry(inst, off, ts[i], te[i])
+            c_acc = acc + np.where(ok, carry_cost, np.inf)
+            if not blinks:
+                c_acc = c_acc + 1e3 * blinky(carry, off + ts[i], off + te[i])
+            b = sel[i]
+            left = self._frame(clip_of[inst], off + te[i - 1])        # where the runs leave
+            jump = ((feat[self._frame(clip_of[b], t0[b])][None] - feat[left][:, None]) ** 2
+                    ).mean(-1)                                        # (states, k)
+            on = (carry[:, None] == b[None]) & ok[:, None]
+            total = acc[:, None] + np.where(on, 0.0, break_cost + join_weight * jump)
+            j = np.argmin(total, axis=0)
+            cols = np.arange(len(b))
+            s_off = np.where(on[j, cols], off[j], t0[b] - ts[i])
+            back.append(np.r_[j, np.arange(len(inst))])
+            inst, off = np.r_[b, carry], np.r_[s_off, off]
+            acc = np.r_[total[j, cols] + cost[i], c_acc]
+            insts.append(inst)
+        state = int(np.argmin(acc))
+        path = [insts[-1][state]]
+        for i in range(len(back) - 1, -1, -1):
+            state = int(back[i][state])
+            path.append(insts[i][state])
+        return np.asarray(path[::-1], np.int64)
+
+    def _frame(self, rec, t):
+        """Global frame indices of times ``t`` (s) in recordings ``rec`` (held at their ends)."""
+        return self.clip_start_[rec] + np.clip(np.round(t * self.fps).astype(np.int64), 0,
+                                               self.clip_len_[rec] - 1)
+
+    def _carry(self, inst, off, ts, te):
+        """Where runs now at instances ``inst`` with offsets ``off`` (recording - target time,
+        s) get to over the target phone ``[ts, te]``: the instance of the same recording whose
+        span holds the run's time at the phone's middle (within a frame), and whether it can
+        (the recording lasts to the phone's end and has an instance there, i.e. is tracked)."""
+        rec = self.inst_clip_[inst]
+        pos = off + (ts + te) / 2
+        span = self.clip_len_.max() / self.fps + 1.0     # recordings apart on one time axis
+        key = self.inst_clip_ * span + self.inst_t0_
+        j = np.searchsorted(key, rec * span + pos + 1.0 / self.fps, side="right") - 1
+        j = np.maximum(j, 0)
+        ok = ((self.inst_clip_[j] == rec) & (self.inst_t1_[j] + 1.0 / self.fps >= pos)
+              & (off + te <= (self.clip_len_[rec] - 1) / self.fps))
+        return np.where(ok, j, inst), ok
+
+    def runs(self, track, path):
+        """The first phone of each phone's run in ``path`` (:meth:`motion_path`): a pick
+        continues its predecessor's run when it is the instance that run reaches
+        (:meth:`_carry`); the whole face plays each run's recording in real time.
+
+        Returns
+        -------
+        np.ndarray [shape=(n_phones,), dtype=int]
+        """
+        _, ts, te = self._targets(track)
+        return self._runs(np.asarray(path, np.int64), ts, te)
+
+    def _runs(self, path, ts, te):
+        first = np.zeros(len(path), np.int64)
+        off = self.inst_t0_[path[0]] - ts[0]
+        for i in range(1, len(path)):
+            carry, ok = self._carry(path[i - 1:i], np.array([off]), ts[i], te[i])
+            if ok[0] and carry[0] == path[i]:
+                first[i] = first[i - 1]
+            else:
+                first[i], off = i, self.inst_t0_[path[i]] - ts[i]
+        return first
 
     def _targets(self, track):
         """Target phone ids (after back-off), start and end times of a PhoneTrack."""
@@ -639,19 +699,17 @@ class UnitIndex(EstimatorFolder):
         out[:, 4:] = body
         if path is not None:
             first = np.asarray(path, np.int64)
-            out = self._whole_face(out, first, live[pair_phone], pair_frame - f0, t, ts, w,
-                                   motion)
+            out = self._whole_face(out, first, live[pair_phone], pair_frame - f0, t, ts, te,
+                                   w, motion)
         return out, report
 
-    def _whole_face(self, out, path, phone, frame, t, ts, w, gain):
+    def _whole_face(self, out, path, phone, frame, t, ts, te, w, gain):
         """``out`` (T, n_params) with the pose and upper face of the ``path`` recordings, from
         the (output frame ``frame``, target ``phone``) pairs at times ``t`` with cross-fade
         weights ``w`` (as the mouth's): the whole face runs in real time through each run of
-        picks that follow on in one recording (its head motion and blinks unwarped),
+        picks in one recording (:meth:`runs`; its head motion and blinks unwarped),
         cross-faded between runs."""
-        run = np.maximum.accumulate(np.where(np.r_[False, self._follows(path[:-1], path[1:])],
-                                             0, np.arange(len(path))))
-        first = run[phone]
+        first = self._runs(path, ts, te)[phone]
         src = self.inst_t0_[path[first]] + (t - ts[first])
         rec = self.inst_clip_[path[first]]
         T = len(out)
