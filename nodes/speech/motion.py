@@ -25,7 +25,7 @@ from facegraph.runtime.models import EstimatorFolder
 from ..constraints import Interval, Items, validate_params
 
 __all__ = ["MotionIndex", "apply_motion", "prosody", "eye_opening", "detect_blinks",
-           "head_centre", "region_weights", "UPPER_POINTS"]
+           "recorded_motion", "head_centre", "region_weights", "UPPER_POINTS"]
 
 # iBUG 68: brows 17-26, nose bridge 27-30, eyes 36-47 carry the motion; jaw, lower nose and
 # lips stay with the mouth source.
@@ -153,6 +153,36 @@ def relative_pose(sim):
     return np.column_stack([np.log(np.abs(z)), np.angle(z), rel[:, 0, 2], rel[:, 1, 2]])
 
 
+def recorded_motion(params, landmarks, clips, *, fps=25.0):
+    """The whole-face motion of tracked recordings, concatenated in the order of ``clips``:
+    what the text and the voice motion indexes play back.
+
+    Parameters
+    ----------
+    params : dict clip -> np.ndarray [shape=(T, >= 4)]   tracked parameters (similarity first)
+    landmarks : dict clip -> np.ndarray [shape=(T, 68, 2)] or None
+        A clip without landmarks (or with another frame count) has no blinks.
+
+    Returns
+    -------
+    pose : np.ndarray [shape=(N, 4), dtype=float32]   :func:`relative_pose` of each clip
+    pose_sd : np.ndarray [shape=(4,)]                 its standard deviation (+ 1e-9)
+    blink : np.ndarray [shape=(N,), dtype=bool]       :func:`detect_blinks` flags
+    n_blinks : int
+    """
+    pose, blink, n_blinks = [], [], 0
+    for c in clips:
+        P = np.asarray(params[c], float)
+        pose.append(relative_pose(P[:, :4]))
+        L = None if landmarks is None else landmarks.get(c)
+        flags, n = (detect_blinks(eye_opening(L), fps=fps) if L is not None
+                    and len(L) == len(P) else (np.zeros(len(P), bool), 0))
+        blink.append(flags)
+        n_blinks += n
+    pose = np.concatenate(pose).astype(np.float32)
+    return pose, pose.std(0).astype(np.float64) + 1e-9, np.concatenate(blink), n_blinks
+
+
 def compose_pose(sim, rel, gain=1.0):
     """Similarities ``S R^gain``: the relative poses ``rel`` (T, 4) of :func:`relative_pose`
     applied within the reference frame of ``sim`` (T, 4) or (4,)."""
@@ -225,37 +255,31 @@ class MotionIndex(EstimatorFolder):
                  if converged is None or np.all(converged.get(c, True))]
         if not clips:
             raise InputError("speech.build_motion: no clip has a track, landmarks and sound")
-        pose, shape, app, pros, blink, lens = [], [], [], [], [], []
-        n_blinks = 0
+        shape, app, pros, lens = [], [], [], []
         for c in clips:
             P = np.asarray(params[c], float)
             if P.ndim != 2 or P.shape[1] < 4 + n_shape or not np.all(np.isfinite(P)):
                 raise InputError(f"speech.build_motion: track of {c} has shape {P.shape} or "
                                  "non-finite values")
             y, sr = audio[c]
-            pose.append(relative_pose(P[:, :4]))
             shape.append(P[:, 4:4 + n_shape] - P[:, 4:4 + n_shape].mean(0))
             app.append(P[:, 4 + n_shape:] - P[:, 4 + n_shape:].mean(0))
             pros.append(prosody(y, sr, len(P), fps=self.fps))
-            flags, nb = detect_blinks(eye_opening(landmarks[c]), fps=self.fps)
-            blink.append(flags)
-            n_blinks += nb
             lens.append(len(P))
         grand_s = np.concatenate([np.asarray(params[c], float)[:, 4:4 + n_shape]
                                   for c in clips]).mean(0)
         grand_a = np.concatenate([np.asarray(params[c], float)[:, 4 + n_shape:]
                                   for c in clips]).mean(0)
-        self.pose_ = np.concatenate(pose).astype(np.float32)
+        self.pose_, self.pose_sd_, self.blink_, n_blinks = recorded_motion(
+            params, landmarks, clips, fps=self.fps)
         self.shape_ = (np.concatenate(shape) + grand_s).astype(np.float32)
         self.app_ = (np.concatenate(app) + grand_a).astype(np.float32)
         self.prosody_ = np.concatenate(pros).astype(np.float32)
-        self.blink_ = np.concatenate(blink)
         self.clip_len_ = np.asarray(lens, np.int64)
         self.clip_start_ = np.r_[0, np.cumsum(lens)[:-1]].astype(np.int64)
         self.clip_names_ = clips
         self.n_shape_ = int(n_shape)
         self.blinks_per_min_ = float(n_blinks / (sum(lens) / self.fps / 60.0))
-        self.pose_sd_ = self.pose_.std(0).astype(np.float64) + 1e-9
         return self
 
     def _check_fitted(self):

@@ -21,8 +21,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from facegraph.nodes.speech.motion import (apply_motion, detect_blinks, eye_opening,
-                                            region_weights, relative_pose)
+from facegraph.nodes.speech.motion import apply_motion, recorded_motion, region_weights
 from facegraph.runtime import InputError
 from facegraph.runtime.models import EstimatorFolder
 
@@ -299,16 +298,8 @@ class UnitIndex(EstimatorFolder):
         sims = np.concatenate([np.asarray(params[c], float)[:, :4] for c in self.clip_names_])
         self.default_similarity_ = (sims.mean(0) if default_similarity is None else
                                     np.asarray(default_similarity, float).reshape(4))
-        poses, blinks = [], []
-        for name in self.clip_names_:
-            P = np.asarray(params[name], float)
-            poses.append(relative_pose(P[:, :4]))
-            L = None if landmarks is None else landmarks.get(name)
-            blinks.append(detect_blinks(eye_opening(L), fps=self.fps)[0]
-                          if L is not None and len(L) == len(P) else np.zeros(len(P), bool))
-        self.pose_ = np.concatenate(poses).astype(np.float32)
-        self.pose_sd_ = self.pose_.std(0).astype(np.float64) + 1e-9
-        self.blink_ = np.concatenate(blinks)
+        self.pose_, self.pose_sd_, self.blink_, _ = recorded_motion(
+            params, landmarks, self.clip_names_, fps=self.fps)
         Ms, Ma = projectors if projectors is not None else (np.zeros((0, 0)), np.zeros((0, 0)))
         self.upper_shape_ = np.asarray(Ms, np.float32)
         self.upper_app_ = np.asarray(Ma, np.float32)
