@@ -30,7 +30,7 @@ def test_generic_mesh(mesh):
 
 
 def test_rbf_passes_through_the_constraints(mesh):
-    f = RBFMeshFitter(reg=0.0).fit(mesh)
+    f = RBFMeshFitter(reg=0.0, depth_reg=0.0).fit(mesh)
     rng = np.random.default_rng(0)
     base2 = mesh.landmarks[:, :2] * 12 + [180, 140]
     for target in (base2 + rng.normal(0, 2.0, base2.shape),                 # 2D, pixels

@@ -147,7 +147,8 @@ def test_no_crease_from_the_right_mouth_corner(grid):
                          coefs=basis.coefs_)
     old_right = _corner_roughness(aam, old, mesh.landmark_index[54])
     print(f"mouth-corner roughness: left {left:.1f}, right {right:.1f}, shipped map {old_right:.1f}")
-    assert right < 1.45 * left < old_right
+    # (the smoothing fit of the depth, test_no_pit_beside_the_mouth_corners, evens the two)
+    assert right < 1.15 * left and old_right > 1.15 * max(left, right)
 
 
 def test_fgnet_texture_has_no_backdrop_on_its_jaw():
@@ -204,3 +205,48 @@ def test_fill_continues_the_skin(grid):
     forehead = tex[:top, face.shape[1] // 4:3 * face.shape[1] // 4]
     assert forehead.std(axis=(0, 1)).mean() > 1.0                          # not one colour
     assert np.abs(np.diff(forehead, axis=1)).mean() < 1.5                 # and smooth
+
+
+def _corner_pit(aam, dense, rings=2):
+    """How far (reference-frame pixels) the depth displacement (dense 3D mean - the generic
+    mesh aligned to it) of a free vertex near a mouth corner leaves the range of the
+    landmarks' displacements around it: a pit (or bump) the landmarks do not ask for."""
+    from facegraph.nodes.aam.dense import load_face_mesh
+    from facegraph.nodes.geometry import umeyama
+    mesh = load_face_mesh()
+    V = dense.mean3d
+    s, R, t = umeyama(mesh.vertices, V)
+    disp = V[:, 2] - (s * mesh.vertices @ R.T + t)[:, 2]
+    T = dense.triangles
+    worst = 0.0
+    for corner in (48, 54):
+        zone = {int(dense.landmark_index[corner])}
+        for _ in range(rings):
+            zone |= set(T[np.isin(T, list(zone)).any(1)].ravel().tolist())
+        zone = np.array(sorted(zone))
+        fixed = np.isin(zone, dense.landmark_index)
+        lo, hi = disp[zone[fixed]].min(), disp[zone[fixed]].max()
+        free = disp[zone[~fixed]]
+        worst = max(worst, float(np.max(np.maximum(lo - free, free - hi), initial=0.0)))
+    return worst
+
+
+def test_no_pit_beside_the_mouth_corners(grid):
+    """NRSfM puts the outer and inner mouth corners (0.3 cm apart on the generic mesh) at
+    depths ~2.6 px apart; fitted exactly, the Gaussian RBF rang and sank the cheek vertex
+    beside the left corner ~4 px behind both: the groove from the left mouth corner into the
+    cheek. The smoothing fit of the depth (depth_reg) leaves no such pit."""
+    from test_3d_support import small_basis
+
+    from facegraph.nodes.aam.dense import DenseAAM
+    aam, dense = grid
+    basis = small_basis()
+    exact = DenseAAM.build(aam, basis, depth_reg=1e-6, coefs=basis.coefs_,
+                           shape_params=aam.params_from_landmarks(basis.x2d_)[:, 4:4 + aam.n_shape])
+    before, now = _corner_pit(aam, exact), _corner_pit(aam, dense)
+    print(f"deepest pit beside the mouth corners: {before:.2f} px exact, {now:.2f} px now")
+    assert before > 3.0 and now < 0.6
+    # x and y still pass through the landmarks (the texture and the 2D shape need them)
+    lm = dense.landmark_index
+    np.testing.assert_allclose(dense.mean2d[lm], np.asarray(aam.shape_mean).reshape(-1, 2),
+                               atol=0.05)

@@ -208,6 +208,13 @@ class RBFMeshFitter:
         Tikhonov regularisation added to the kernel matrix's diagonal (its diagonal is 1), which
         keeps the solve stable when constrained vertices are close together. 0 interpolates
         exactly (when the kernel matrix is invertible).
+    depth_reg : float >= 0
+        The same for the depth (z) of 3D shapes. Exact interpolation rings where constrained
+        vertices close together are displaced apart: NRSfM's depths of the outer and inner
+        mouth corners (0.3 cm apart on the mesh) differ by ~2.6 cm, and the cheek vertex beside
+        the corner sank 5 cm behind them, a groove from the mouth corner into the cheek. A
+        smoothing fit (0.3) leaves the depth a fraction off at the landmarks and no pit; x and y
+        stay exact (the texture coordinates and the 2D shape need them).
 
     Attributes
     ----------
@@ -215,6 +222,8 @@ class RBFMeshFitter:
         The generic mesh fitted.
     interp_ : np.ndarray [shape=(n_vertices, n_landmarks)]
         ``Phi_all @ (Phi + reg I)^-1``: dense displacement = ``interp_ @ sparse displacement``.
+    depth_interp_ : np.ndarray [shape=(n_vertices, n_landmarks)]
+        ``Phi_all @ (Phi + depth_reg I)^-1``, for the z displacement of 3D shapes.
     size_ : float
         The mesh size used to scale ``width``.
     condition_ : float
@@ -222,11 +231,13 @@ class RBFMeshFitter:
     """
 
     _parameter_constraints = {"width": [Interval(float, 0, None, closed="neither")],
-                              "reg": [Interval(float, 0, None)]}
+                              "reg": [Interval(float, 0, None)],
+                              "depth_reg": [Interval(float, 0, None)]}
 
-    def __init__(self, *, width=0.35, reg=1e-6):
+    def __init__(self, *, width=0.35, reg=1e-6, depth_reg=0.3):
         self.width = width
         self.reg = reg
+        self.depth_reg = depth_reg
 
     def fit(self, mesh):
         """Factorise the RBF system of ``mesh`` (a :class:`FaceMesh`); returns self."""
@@ -248,6 +259,9 @@ class RBFMeshFitter:
             self.interp_ = scipy.linalg.cho_solve(cf, A.T).T
         except np.linalg.LinAlgError:  # singular without reg (duplicate constraints)
             self.interp_ = A @ np.linalg.pinv(K)
+        # depth: a smoothing RBF (depth_reg), not the exact one
+        Kz = K + (self.depth_reg - self.reg) * np.eye(len(K))
+        self.depth_interp_ = np.linalg.solve(Kz, A.T).T
         mu2 = C[:, :2].mean(0)
         self._A2 = np.ascontiguousarray(C[:, :2] - mu2)                 # centred constraints
         self._A2perp = np.ascontiguousarray(np.column_stack([-self._A2[:, 1], self._A2[:, 0]]))
@@ -288,12 +302,7 @@ class RBFMeshFitter:
         # Interpolate in the generic mesh's frame (where the kernel was factorised): map the
         # target into it, displace, map back.
         Xm = (X - t) @ R / s
-        out = V.copy()
-        out[:, :d] += self.interp_ @ (Xm - C)
-        out[:, :d] = apply_similarity(sim, out[:, :d])
-        if d == 2:
-            out[:, 2] *= s
-        return out
+        return apply_similarity(sim, V + self.displace(Xm - C))
 
     def _transform2d(self, X):
         """:meth:`transform` of a 2D shape, with the similarity in closed form around the precomputed
@@ -349,7 +358,8 @@ class RBFMeshFitter:
         return len(before), len(folds())
 
     def displace(self, displacement):
-        """The dense displacement field of sparse displacements in the mesh frame.
+        """The dense displacement field of sparse displacements in the mesh frame (the depth of
+        3D ones through ``depth_interp_``).
 
         Parameters
         ----------
@@ -359,7 +369,11 @@ class RBFMeshFitter:
         -------
         np.ndarray [shape=(..., n_vertices, d)]
         """
-        return np.einsum("vl,...ld->...vd", self.interp_, displacement)
+        displacement = np.asarray(displacement, float)
+        out = np.einsum("vl,...ld->...vd", self.interp_, displacement)
+        if displacement.shape[-1] == 3:
+            out[..., 2] = np.einsum("vl,...l->...v", self.depth_interp_, displacement[..., 2])
+        return out
 
 
 def _signed_area(vertices, triangles):
@@ -453,7 +467,7 @@ class DenseAAM(ModelFolder):
     # -- building ------------------------------------------------------------------------
     @classmethod
     def build(cls, aam, basis, *, shape_params=None, coefs=None, mesh=None, width=0.35,
-              reg=1e-6, data_root=None):
+              reg=1e-6, depth_reg=0.3, data_root=None):
         """Make an AAM dense and 3D.
 
         Parameters
@@ -469,8 +483,8 @@ class DenseAAM(ModelFolder):
             projects the 2D image of each 3D mode on the AAM's shape modes.
         mesh : FaceMesh or None
             Default: :func:`load_face_mesh`.
-        width, reg : float
-            RBF kernel width and regularisation (:class:`RBFMeshFitter`).
+        width, reg, depth_reg : float
+            RBF kernel width and regularisations (:class:`RBFMeshFitter`).
         """
         n = int(aam.n_points)
         mesh = mesh or load_face_mesh(data_root, n_landmarks=n)
@@ -478,7 +492,7 @@ class DenseAAM(ModelFolder):
         if basis.mean_.shape != (n, 3):
             raise InputError(f"dense model: the 3D basis has {basis.mean_.shape[0]} points, the "
                              f"AAM {n}")
-        fitter = RBFMeshFitter(width=width, reg=reg).fit(mesh)
+        fitter = RBFMeshFitter(width=width, reg=reg, depth_reg=depth_reg).fit(mesh)
         s0 = np.asarray(aam.shape_mean, float)
         folds = fitter.untangle(s0)   # the crease from the mouth corner (see untangle)
         S = np.asarray(aam.shape_modes, float).reshape(-1, n, 2)
@@ -519,7 +533,8 @@ class DenseAAM(ModelFolder):
             if len(modes3) else np.zeros((0, mesh.n_vertices, 3))
 
         p_to_c, how = _p_to_c_map(S, modes3, shape_params, coefs)
-        info = {"rbf_width": width, "rbf_reg": reg, "rbf_condition": fitter.condition_,
+        info = {"rbf_width": width, "rbf_reg": reg, "rbf_depth_reg": depth_reg,
+                "rbf_condition": fitter.condition_,
                 "folds_untangled": list(folds),
                 "p_to_c": how, "n_points": n, "mesh": mesh.source,
                 "nrsfm": dict(getattr(basis, "info_", {}) or {})}

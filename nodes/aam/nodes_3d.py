@@ -161,7 +161,7 @@ class DenseModel(Node):
     in the AAM's reference frame. With ``path``, also written as a model folder."""
 
     type_name = "aam.dense_model"
-    version = "3"  # 3: the RBF untangled at the mouth corners (RBFMeshFitter.untangle)
+    version = "4"  # 4: a smoothing RBF for the depth (depth_reg); 3: RBFMeshFitter.untangle
     inputs = {
         "model": value("AAMModel", "the AAM"),
         "basis": value("Json", "aam.nrsfm's basis"),
@@ -171,7 +171,8 @@ class DenseModel(Node):
                              optional=True)}
     params = {
         **node_params(RBFMeshFitter, width="RBF kernel width, relative to the face size",
-                      reg="RBF regularisation (kernel diagonal is 1)"),
+                      reg="RBF regularisation (kernel diagonal is 1)",
+                      depth_reg="RBF regularisation of the depth (smoothing: no pits)"),
         "path": Param("outpath", None, doc="also write the model folder here"),
     }
 
@@ -186,7 +187,8 @@ class DenseModel(Node):
             c = basis.coefs_
         mesh = load_face_mesh(self.ctx.data_root or None, n_landmarks=aam.n_points)
         dense = DenseAAM.build(aam, basis, shape_params=p, coefs=c, mesh=mesh,
-                               width=self.p["width"], reg=self.p["reg"])
+                               width=self.p["width"], reg=self.p["reg"],
+                               depth_reg=self.p["depth_reg"])
         path = None
         if self.p["path"]:
             path = str(self.p["path"])
