@@ -242,10 +242,11 @@ def test_nrsfm_node_from_corpus_and_tracks():
 def test_untangle_removes_the_folds_at_the_mouth_corners(grid, mesh):
     """On GRID s1's mean shape the RBF folds triangles over in the cheek between the nose wing
     and the mouth corner (their texture showed mirrored: a crease); untangling the operator
-    leaves at most a few, keeps the landmarks exact, and the dense model records both counts."""
+    leaves at most one (with jaw points 1 and 4 on the mirrors of 15 and 12), keeps the landmarks
+    exact, and the dense model records both counts."""
     from facegraph.nodes.aam.dense import _signed_area
     aam, dense = grid
-    assert dense.info["folds_untangled"][1] <= 2
+    assert dense.info["folds_untangled"][1] <= 1
     s0 = np.asarray(aam.shape_mean, float).reshape(-1, 2)
     f = RBFMeshFitter().fit(mesh)
     a0 = _signed_area(mesh.vertices, mesh.triangles)
@@ -257,6 +258,6 @@ def test_untangle_removes_the_folds_at_the_mouth_corners(grid, mesh):
 
     n0 = folds(f)
     before, after = f.untangle(s0)
-    assert before == n0 >= 5 and after == folds(f) <= 2
+    assert before == n0 >= 5 and after == folds(f) <= 1
     np.testing.assert_allclose(f.transform(s0)[mesh.landmark_index, :2], s0, atol=0.05)
     assert f.untangle(s0)[0] == after          # idempotent on what is left

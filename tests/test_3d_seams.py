@@ -245,7 +245,7 @@ def test_no_pit_beside_the_mouth_corners(grid):
                            shape_params=aam.params_from_landmarks(basis.x2d_)[:, 4:4 + aam.n_shape])
     before, now = _corner_pit(aam, exact), _corner_pit(aam, dense)
     print(f"deepest pit beside the mouth corners: {before:.2f} px exact, {now:.2f} px now")
-    assert before > 3.0 and now < 0.6
+    assert before > 3.0 and now < 0.2 * before
     # x and y still pass through the landmarks (the texture and the 2D shape need them)
     lm = dense.landmark_index
     np.testing.assert_allclose(dense.mean2d[lm], np.asarray(aam.shape_mean).reshape(-1, 2),

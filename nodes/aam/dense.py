@@ -157,25 +157,35 @@ def load_face_mesh(data_root=None, *, n_landmarks=68):
         raise InputError(f"cannot read the landmark map {mp}: {exc}") from exc
     vertices = vertices * [1.0, -1.0, 1.0]
     if n_landmarks == 68 and len(index) == 68:
-        index = _mirror_inner_mouth_corner(vertices, index)
+        index = _mirror_entries(vertices, index)
     mesh = FaceMesh(vertices, uv, triangles, index, str(obj))
     check_landmark_map(mesh, n_landmarks, where=str(mp))
     return mesh
 
 
-def _mirror_inner_mouth_corner(vertices, index):
-    """The map with iBUG 64 (inner right mouth corner) on the mirror image of iBUG 60's vertex.
+# (landmark, its mirror image): the shipped map's entry for the first is replaced by the mirror of
+# the second's vertex (see _mirror_entries)
+MIRRORED = ((64, 60), (1, 15), (4, 12))
 
-    The shipped map is matched from detections and approximate; it puts 64 on the upper lip
-    (vertex 407) while 60 sits on the inner corner (78), so the fitted mesh's mouth line ran on
-    past the right corner into the cheek: the crease of the textured 3D face. The canonical
-    mesh is left-right symmetric, so the mirror of 60's vertex is the inner corner (308).
+
+def _mirror_entries(vertices, index, pairs=MIRRORED):
+    """The map with each pair's first landmark on the mirror image of the second's vertex.
+
+    The shipped map is matched from detections and approximate, and not left-right symmetric
+    although the canonical mesh and the iBUG scheme are. It put 64 (inner right mouth corner)
+    on the upper lip (vertex 407) while 60 sits on the inner corner (78), so the fitted mesh's
+    mouth line ran on past the right corner into the cheek: the crease of the textured 3D
+    face; the mirror of 60's vertex is the inner corner (308). Jaw points 1 and 4 sat 1.8 cm
+    and 1 cm below the mirror images of 15 and 12: the RBF folded triangles over along the
+    jaw, and on the mirrors the folds left after untangling the mean shape fall from 2, 2, 7,
+    4 to 1, 1, 3, 2 (GRID s1, FGNET, the woman, the man; no other mirrored pair lowered it).
     """
     index = np.array(index, int)
-    target = vertices[index[60]] * [-1.0, 1.0, 1.0]
-    mirror = int(np.argmin(((vertices - target) ** 2).sum(1)))
-    if mirror not in set(index.tolist()):
-        index[64] = mirror
+    for moved, kept in pairs:
+        target = vertices[index[kept]] * [-1.0, 1.0, 1.0]
+        mirror = int(np.argmin(((vertices - target) ** 2).sum(1)))
+        if mirror not in set(index.tolist()):
+            index[moved] = mirror
     return index
 
 
