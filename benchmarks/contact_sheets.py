@@ -2,6 +2,7 @@
 """Contact sheets of the face graphs' output, for looking at motion and seams frame by frame.
 
     python benchmarks/contact_sheets.py [--tag after] [--out docs/figures]
+    python benchmarks/contact_sheets.py --seams-3d | --faces-3d [--tag after]
 
 Runs ``text_to_face``, ``voice_to_face``, ``clone_batch`` (one clip, onto the woman) and
 ``preview`` offscreen (the dense 3D face, turning through 240 degrees) into
@@ -88,6 +89,42 @@ def seams_3d(path, yaws=(0, 40, -40, 150)):
     print(path)
 
 
+def faces_3d(path, yaws=(0, 35, -35)):
+    """The mean faces of GRID s1 (dense model as in ``seams_3d``) and of FGNET (``build_3d.json``
+    on his conversation) in 3D with the current defaults, one row each, front and turned both
+    ways: the forehead fill, FGNET's jaw edge, the cheek beside the mouth corners.
+    ``sheet_3d_faces_before.png`` is this figure rendered before issue 14's third session."""
+    sys.path.insert(0, str(ROOT / "tests"))
+    from test_3d_support import dense_for, mean_params
+
+    from facegraph.nodes.aam.dense import DenseAAM
+    from facegraph.nodes.face import resolve_face
+    from facegraph.nodes.render.mesh3d import AppearanceTexture, MeshRenderer, dense_vertices
+    folder = ROOT / "out" / "sheets" / "fgnet_dense"
+    subprocess.run([sys.executable, "-m", "facegraph", "run", str(ROOT / "graphs/build_3d.json"),
+                    "--set", "model=fgnet", "--set", "corpus=data:talking_face",
+                    "--set", f"out={folder}", "--quiet"], check=True, cwd=ROOT)
+    rows = []
+    for name in ("grid_s1", "fgnet"):
+        aam = resolve_face(name).aam
+        dense = DenseAAM.load(folder) if name == "fgnet" else dense_for(aam)
+        P = mean_params(aam)
+        verts = dense_vertices(dense, aam, P)[0]
+        tex = AppearanceTexture(aam, pad=dense.uv_pad)(P[0, 4 + aam.n_shape:])
+        tiles = []
+        for yaw in yaws:
+            with MeshRenderer(dense.triangles, dense.uv, size=(360, 360), yaw=yaw,
+                              zoom=1.3) as r:
+                img = r.render(verts, tex)
+            cv2.putText(img, f"{name}, yaw {yaw}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                        (255, 255, 0), 1)
+            tiles.append(img)
+        rows.append(np.concatenate(tiles, axis=1))
+    cv2.imwrite(str(path), np.concatenate(rows, axis=0)[..., ::-1],
+                [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    print(path)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tag", default="after")
@@ -95,9 +132,15 @@ def main(argv=None):
     ap.add_argument("names", nargs="*", default=list(RUNS))
     ap.add_argument("--seams-3d", action="store_true",
                     help="only the 3D seams before/after (sheet_3d_seams.png, a few seconds)")
+    ap.add_argument("--faces-3d", action="store_true",
+                    help="only the 3D mean faces of GRID s1 and FGNET "
+                         "(sheet_3d_faces_<tag>.png, under a minute)")
     args = ap.parse_args(argv)
     if args.seams_3d:
         seams_3d(Path(args.out) / "sheet_3d_seams.png")
+        return
+    if args.faces_3d:
+        faces_3d(Path(args.out) / f"sheet_3d_faces_{args.tag}.png")
         return
     from facegraph.nodes.io.media import read_video
     work = ROOT / "out" / "sheets"
