@@ -11,7 +11,8 @@ so the numbers are identical:
 
 - **Context.** A node with ``context = (b, a)`` gets chunks carrying ``b`` packets before and
   ``a`` after the ones it must output (``chunk.pad``): real neighbours inside the stream, the
-  first and last packet repeated at its ends (as :func:`facegraph.runtime.pad_edges` does);
+  first and last packet repeated at its ends (:func:`facegraph.runtime.node.pad_side`, as
+  :func:`facegraph.runtime.pad_edges` and streaming pad them);
   it lags ``a`` packets behind its input.
 - **State.** One node instance sees its chunks in time order (a tracker warm-starts across
   chunk boundaries exactly as across packets).
@@ -42,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .node import Chunk
+from .node import Chunk, pad_side
 
 DEFAULT_CHUNK = 25  # packets per chunk: 1 s of 25 fps video, 7.8 MB of 360x288 RGB frames
 
@@ -184,7 +185,6 @@ class _Stage:
                        if p in self.spec.inputs and p in used}
         self.before, self.after = node.context  # the instance's (it may depend on its params)
         self.left = self.pending = None  # context: packets already output / not yet output
-        self.step = None
         self.mark = -math.inf  # this node's outputs are complete up to here
         self.seconds = 0.0
         self.ended = False
@@ -231,24 +231,14 @@ class _Stage:
         if pend is None or not len(pend):
             self.mark = upto if ended else self.mark
             return {}
-        if self.step is None and len(pend) > 1:
-            self.step = int(pend.t_us[1] - pend.t_us[0])
         n_out = len(pend) if ended else len(pend) - self.after
         if n_out <= 0:
             return {}
-        step = self.step or int(pend.meta.get("period_us", 40000))
         b, a = self.before, self.after
-        if self.left is None:  # the stream's start: the first packet repeated (pad_edges)
-            idx = np.zeros(b, int)
-            self.left = Chunk(_rows(pend.data, idx), pend.t_us[0] - step * np.arange(b, 0, -1),
-                              pend.meta) if b else pend[0:0]
+        if self.left is None:  # the stream's start: the first packet repeated
+            self.left = pad_side(pend, b, "before")
         core = pend[0:n_out]
-        if ended:  # the stream's end: the last packet repeated
-            last = len(pend) - 1
-            right = Chunk(_rows(pend.data, np.full(a, last)),
-                          pend.t_us[last] + step * np.arange(1, a + 1), pend.meta)
-        else:
-            right = pend[n_out:n_out + a]
+        right = pad_side(pend, a, "after") if ended else pend[n_out:n_out + a]
         parts = [c for c in (self.left, core, right) if len(c)]
         whole = Chunk.concat(parts)
         out = self.call({port: Chunk(whole.data, whole.t_us, whole.meta, pad=(b, a))})
@@ -257,10 +247,6 @@ class _Stage:
         self.pending = pend[n_out:]
         self.mark = math.inf if ended else int(core.t_us[-1])
         return out
-
-
-def _rows(data, idx):
-    return data[idx] if isinstance(data, np.ndarray) else [data[i] for i in idx]
 
 
 class SegmentRun:

@@ -440,25 +440,47 @@ class Node:
         }
 
 
-def pad_edges(chunk: Chunk, before: int, after: int) -> Chunk:
-    """``chunk`` with its first packet repeated ``before`` times in front and its last packet
-    ``after`` times behind (timestamps extrapolated one packet period at a time), ``pad`` set.
+def pad_step(chunk: Chunk) -> int:
+    """The timestamp step that edge padding extrapolates with: the stream's declared period
+    (``meta["period_us"]``, which every built-in source sets), else the step between the
+    chunk's first two packets, else 40 ms."""
+    if chunk.meta.get("period_us"):
+        return int(chunk.meta["period_us"])
+    return int(chunk.t_us[1] - chunk.t_us[0]) if len(chunk) > 1 else 40000
 
-    Both schedulers pad stream ends this way, so a node with context computes the same numbers
+
+def pad_side(chunk: Chunk, n: int, side: str) -> Chunk:
+    """One stream end's padding for a node with context: ``n`` copies of ``chunk``'s first
+    packet (``side="before"``, timestamps :func:`pad_step` apart before it) or of its last
+    (``side="after"``, after it), as a chunk of ``n`` packets.
+
+    The one padding rule of every scheduler (:func:`pad_edges` for a whole stream, the chunked
+    batch window and the streaming window), so a node with context computes the same numbers
     in batch and in streaming mode.
     """
+    if len(chunk) == 0:
+        raise ValueError("cannot pad an empty chunk")
+    step = pad_step(chunk)
+    if side == "before":
+        i, t = 0, chunk.t_us[0] - step * np.arange(n, 0, -1)
+    elif side == "after":
+        i, t = len(chunk) - 1, chunk.t_us[-1] + step * np.arange(1, n + 1)
+    else:
+        raise ValueError(f"side must be 'before' or 'after', got {side!r}")
+    data = (chunk.data[np.full(n, i)] if isinstance(chunk.data, np.ndarray)
+            else [chunk.data[i]] * n)
+    return Chunk(data, t, chunk.meta)
+
+
+def pad_edges(chunk: Chunk, before: int, after: int) -> Chunk:
+    """``chunk`` with its first packet repeated ``before`` times in front and its last packet
+    ``after`` times behind (:func:`pad_side`), ``pad`` set: a whole stream as a node with
+    context ``(before, after)`` gets it."""
     if not (before or after):
         return chunk
-    n = len(chunk)
-    if n == 0:
-        raise ValueError("cannot pad an empty chunk")
-    idx = np.concatenate([np.zeros(before, int), np.arange(n), np.full(after, n - 1)])
-    step = int(np.median(np.diff(chunk.t_us))) if n > 1 else int(chunk.meta.get("period_us", 40000))
-    t = chunk.t_us[idx].copy()
-    t[:before] = chunk.t_us[0] - step * np.arange(before, 0, -1)
-    t[before + n:] = chunk.t_us[-1] + step * np.arange(1, after + 1)
-    data = chunk.data[idx] if isinstance(chunk.data, np.ndarray) else [chunk.data[i] for i in idx]
-    return Chunk(data, t, chunk.meta, pad=(before, after))
+    whole = Chunk.concat([c for c in (pad_side(chunk, before, "before"), chunk,
+                                      pad_side(chunk, after, "after")) if len(c)])
+    return whole.replace(pad=(before, after))
 
 
 def run_node(node_cls, params=None, inputs=None, ctx=None):

@@ -11,10 +11,9 @@
    timestamps. A node with several stream inputs joins packets by timestamp (a packet whose
    timestamp another input has passed can never be matched: it is dropped and counted). A node
    with ``context = (b, a)`` sees a sliding window of ``b + 1 + a`` packets with the stream ends
-   padded by repeating the first and last packet, exactly as :func:`facegraph.runtime.pad_edges`
-   pads in batch mode, so both modes give the same numbers; it is thereby delayed by ``a``
-   packets. (Padding packets' timestamps use the first interval of the stream; batch uses the
-   median interval; only padding timestamps can differ.)
+   padded by repeating the first and last packet, by the one rule batch mode pads with
+   (:func:`facegraph.runtime.node.pad_side`), so both modes give the same numbers; it is
+   thereby delayed by ``a`` packets.
 3. **Paced sources** (``node.paced()``: a camera, real-time playback) release each packet at its
    timestamp against the wall clock. A flow limiter admits at most ``max_in_flight`` packets of
    a paced source into the graph at once (a packet leaves when every packet derived from it has
@@ -48,7 +47,7 @@ import numpy as np
 from .batch import BatchScheduler, RunResult, _wrap_error, check_outputs
 from .errors import Cancelled
 from .events import NullEvents, observed
-from .node import Chunk, run_node
+from .node import Chunk, pad_side, run_node
 
 _END = object()  # the end-of-stream marker on a port
 _TIMEOUT = 0.05  # seconds: how often blocked threads look at the stop flags
@@ -539,7 +538,6 @@ class _Worker:
         self.missing = {p: None for p in spec.cls.stream_inputs() if p not in spec.inputs}
         self.before, self.after = node.context  # the instance's (it may depend on its params)
         self.window = deque() if (self.before or self.after) else None
-        self.step = None
         self.buffers = {p: deque() for p in self.ports}
         self.ended = set()
 
@@ -574,38 +572,30 @@ class _Worker:
         st.latency.add(time.perf_counter() - born)
 
     def push_window(self, chunks, born, origins, t_us):
-        # entries: (chunks, anchor t_us, k): the packet's timestamp is anchor + k * step,
-        # k = 0 for real packets, -before..-1 for front padding, 1..after for the tail
-        window = self.window
-        if not window:  # the stream's first packet: pad the front like pad_edges
-            for k in range(self.before, 0, -1):
-                window.append((chunks, t_us, -k))
-        elif self.step is None:
-            self.step = t_us - window[-1][1]
-        window.append((chunks, t_us, 0))
+        window = self.window  # the packets (port -> 1-packet chunk) of the node's context
+        if not window:  # the stream's first packet: its start padded as pad_edges pads it
+            pads = {p: pad_side(c, self.before, "before") for p, c in chunks.items()}
+            window.extend({p: c[k] for p, c in pads.items()} for k in range(self.before))
+        window.append(chunks)
         if len(window) == self.before + 1 + self.after:
             self.process_window(born, origins)
 
     def process_window(self, born, origins):
         frames = list(self.window)
-        first = frames[0][0]
-        s = self.step or int(next(iter(first.values())).meta.get("period_us", 40000))
-        ts = np.array([t + k * s for _, t, k in frames], np.int64)
-        chunks = {}
-        for p in first:
-            c = Chunk.concat([f[0][p] for f in frames])
-            chunks[p] = Chunk(c.data, ts, c.meta, pad=(self.before, self.after))
+        chunks = {p: Chunk.concat([f[p] for f in frames]).replace(pad=(self.before, self.after))
+                  for p in frames[0]}
+        t_us = int(next(iter(chunks.values())).t_us[self.before])
         if self.missing:
             chunks.update(self.missing)
-        self.process(chunks, born, origins, int(ts[self.before]))
+        self.process(chunks, born, origins, t_us)
         self.window.popleft()
 
     def flush_window(self):
         if not self.window:
             return
-        last, t_last, _ = self.window[-1]
-        for j in range(1, self.after + 1):
-            self.window.append((last, t_last, j))
+        pads = {p: pad_side(c, self.after, "after") for p, c in self.window[-1].items()}
+        for j in range(self.after):
+            self.window.append({p: c[j] for p, c in pads.items()})
             if len(self.window) == self.before + 1 + self.after:
                 self.process_window(time.perf_counter(), ())
 

@@ -150,6 +150,37 @@ def test_track_npz_and_csv_round_trip(tmp_path, track):
     assert header[:5] == ["frame", "t_us", "converged", "x0", "y0"] and header[-1] == "p11"
 
 
+def test_npz_written_in_blocks_reads_back_as_np_savez_writes_it(tmp_path, track):
+    """savez_blocks (what write_track uses) gives np.load the same arrays, dtypes and shapes as
+    np.savez_compressed, from a memmapped float32 track (as the track writers' spill hands
+    over) converted to float64 a block at a time; the memmap's pages are released as written."""
+    rng = np.random.default_rng(1)
+    lm = np.memmap(tmp_path / "lm.f32", np.float32, "w+", shape=(9001, 68, 2))
+    lm[:] = rng.normal(200, 50, size=lm.shape)
+    lm.flush()
+    arrays = {"landmarks": np.asarray(np.memmap(tmp_path / "lm.f32", np.float32, "r",
+                                                shape=lm.shape)),
+              "converged": rng.random(9001) > 0.1, "timestamps_us": np.arange(9001) * 40000,
+              "n_shape": np.int64(7), "frame_size": np.array([360, 288]),
+              "empty": np.zeros((0, 3))}
+    dtypes = {"landmarks": np.float64}
+    with open(tmp_path / "blocks.npz", "wb") as f:
+        W.savez_blocks(f, arrays, dtypes, rows=1000)
+    np.savez_compressed(tmp_path / "numpy.npz", **{k: np.asarray(v, dtypes.get(k)) for k, v
+                                                  in arrays.items()})
+    with np.load(tmp_path / "blocks.npz", allow_pickle=False) as a, \
+            np.load(tmp_path / "numpy.npz", allow_pickle=False) as b:
+        assert a.files == b.files
+        for k in b.files:
+            assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
+            np.testing.assert_array_equal(a[k], b[k])
+    assert W._mapping(arrays["landmarks"]) is not None and W._mapping(lm[:5]) is not None
+    assert W._mapping(np.zeros(3)) is None
+    write_track(tmp_path / "t.npz", dict(track, landmarks=track["landmarks"].astype(np.float32)))
+    np.testing.assert_array_equal(read_track(tmp_path / "t.npz")["landmarks"],
+                                  track["landmarks"].astype(np.float32).astype(np.float64))
+
+
 def test_track_bad_input(tmp_path, track):
     with pytest.raises(InputError, match="'converged' has 4 frames"):
         write_track(tmp_path / "t.npz", dict(track, converged=track["converged"][:4]))

@@ -52,6 +52,36 @@ def test_recognised_phones_agree_with_the_forced_alignment_on_heldout_clips(grid
     assert np.mean(agree) > 0.5 and np.mean(vis) > 0.6
 
 
+def test_a_long_recording_is_recognised_in_segments_cut_at_pauses(grid_s1, heldout, monkeypatch):
+    """Past SEGMENT_S the phone loop decodes pieces cut at the quietest moment near each limit
+    (memory bounded for an hour of sound): on 4 GRID clips back to back (12 s, stereo, cut
+    every 4 s at most) the cuts fall in pauses and the phones agree with one whole-utterance
+    decoding of the same sound."""
+    waves = [read_audio(grid_s1 / "video" / f"{c}.mpg") for c in heldout + heldout[:1]]
+    y = np.concatenate([np.asarray(w.samples) for w in waves])  # (n, 2) at 44.1 kHz
+    sr = waves[0].sr
+    whole = A.PhoneRecogniser().recognise(y, sr, "whole")
+    monkeypatch.setattr(A, "SEGMENT_S", 4.0)
+    monkeypatch.setattr(A, "PAUSE_SEARCH_S", 1.5)
+    cuts = A.pause_cuts(y, sr)
+    assert len(cuts) >= 4 and cuts[0] == 0 and np.all(np.diff(cuts) <= 400)
+    mono = y.mean(axis=1)
+    rms = lambda f: np.sqrt(np.mean(np.square(mono[int(f * sr / 100) - 441:int(f * sr / 100) + 441])))
+    loud = np.sqrt(np.mean(np.square(mono)))
+    assert all(rms(c) < 0.3 * loud for c in cuts[1:-1]), [rms(c) / loud for c in cuts[1:-1]]
+    pieces = A.PhoneRecogniser().recognise(y, sr, "pieces")
+    check_track(pieces)
+    assert pieces["end_s"][-1] == pytest.approx(whole["end_s"][-1]) == pytest.approx(
+        len(y) / sr, abs=0.02)
+    n = int(round(len(y) / sr * 100))
+    a, b = frame_labels(whole, n), frame_labels(pieces, n)
+    agree = np.mean(a == b)  # cepstral means per piece differ: not identical, close
+    shapes = np.mean([X.RHUBARB[u] == X.RHUBARB[v] for u, v in zip(a, b)])
+    assert agree > 0.7 and shapes > 0.8, (agree, shapes)
+    short = A.PhoneRecogniser().recognise(y[:3 * sr], sr)  # one piece: as before
+    assert short["phone"] == A.PhoneRecogniser().recognise(y[:3 * sr].mean(axis=1), sr)["phone"]
+
+
 def test_recognised_track_from_segments_closes_gaps_and_merges_pauses():
     segs = [("SIL", 0, 20), ("+NSN+", 21, 30), ("B", 31, 40), ("AH0", 42, 50), ("SIL", 51, 80)]
     tr = A.recognised_track(segs, 100)

@@ -46,12 +46,19 @@ def _check_frames(frames, where):
     return frames
 
 
+def _mapping(a):
+    """The ``mmap.mmap`` under an array (a memmap, or a view of one), else None."""
+    while a is not None and not isinstance(a, mmap.mmap):
+        a = getattr(a, "_mmap", None) or getattr(a, "base", None)
+    return a
+
+
 def _release_pages(mapped, upto):
-    """Drop this process's pages of a read-only memmap (``mapped._mmap``, a sound track that
-    ``media.read_audio`` decoded to a file) below the address ``upto``: reading an hour of sound
-    through it would otherwise leave 1.3 GB resident (file pages, in RSS); the data stays in
-    the file and the page cache."""
-    mm = getattr(mapped, "_mmap", None)
+    """Drop this process's pages of a read-only memmap (or a view of one: a sound track that
+    ``media.read_audio`` decoded to a file, a track spilled by the track writers) below the
+    address ``upto``: reading an hour of sound through it would otherwise leave 1.3 GB resident
+    (file pages, in RSS); the data stays in the file and the page cache."""
+    mm = _mapping(mapped)
     if mm is None:
         return
     base = np.frombuffer(mm, np.uint8).ctypes.data
@@ -323,12 +330,18 @@ def write_mp4(path, frames, fps=25.0, audio=None, t_us=None, **options):
 
 # --- tracks ---------------------------------------------------------------------------------
 
-def check_track(track, where="track", fps=25.0):
+_TRACK_DTYPES = {"landmarks": np.float64, "params": np.float64, "timestamps_us": np.int64,
+                 "converged": bool}
+
+
+def check_track(track, where="track", fps=25.0, cast=True):
     """Validate and normalise a track dict; returns a new dict.
 
     Keys: ``landmarks`` float64 (T, n, 2) 0-based pixels and/or ``params`` float64 (T, P);
     ``timestamps_us`` int64 (T,) (default: frames at ``fps``); ``converged`` bool (T,)
-    (optional). Other keys must be numeric or boolean arrays and are kept.
+    (optional). Other keys must be numeric or boolean arrays and are kept. ``cast=False``
+    checks the same but leaves the arrays in their own dtypes (no copy of a memmapped track:
+    the writers convert a block at a time).
     """
     if not isinstance(track, dict):
         raise InputError(f"{where}: a track is a dict of arrays, got {type(track).__name__}")
@@ -343,21 +356,20 @@ def check_track(track, where="track", fps=25.0):
             raise InputError(f"{where}: {key!r} must be a numeric array, got {a.dtype}")
         out[key] = a
     T = len(out["landmarks"] if "landmarks" in out else out["params"])
-    if "landmarks" in out:
-        lm = out["landmarks"].astype(np.float64, copy=False)
-        if lm.ndim != 3 or lm.shape[2] != 2:
-            raise InputError(f"{where}: landmarks must have shape (T, n_points, 2), got {lm.shape}")
-        out["landmarks"] = lm
-    if "params" in out:
-        p = out["params"].astype(np.float64, copy=False)
-        if p.ndim != 2:
-            raise InputError(f"{where}: params must have shape (T, n_params), got {p.shape}")
-        out["params"] = p
+    if "landmarks" in out and (out["landmarks"].ndim != 3 or out["landmarks"].shape[2] != 2):
+        raise InputError(f"{where}: landmarks must have shape (T, n_points, 2), got "
+                         f"{out['landmarks'].shape}")
+    if "params" in out and out["params"].ndim != 2:
+        raise InputError(f"{where}: params must have shape (T, n_params), got "
+                         f"{out['params'].shape}")
     if "timestamps_us" not in out:
         out["timestamps_us"] = np.round(np.arange(T) * 1e6 / fps).astype(np.int64)
-    out["timestamps_us"] = out["timestamps_us"].astype(np.int64).reshape(-1)
-    if "converged" in out:
-        out["converged"] = out["converged"].astype(bool).reshape(-1)
+    for key in ("timestamps_us", "converged"):
+        if key in out:
+            out[key] = out[key].reshape(-1)
+    if cast:
+        out.update({k: out[k].astype(d, copy=False) for k, d in _TRACK_DTYPES.items()
+                    if k in out})
     for key in ("landmarks", "params", "timestamps_us", "converged"):
         if key in out and len(out[key]) != T:
             raise InputError(f"{where}: {key!r} has {len(out[key])} frames, expected {T}")
@@ -371,11 +383,11 @@ def write_track(path, track, fps=25.0):
     -------
     Path
     """
-    track = check_track(track, path, fps)
+    track = check_track(track, path, fps, cast=False)
     tmp = _temp_beside(path, ".npz")
     try:
         with open(tmp, "wb") as f:
-            np.savez_compressed(f, **track)
+            savez_blocks(f, track, {k: d for k, d in _TRACK_DTYPES.items() if k in track})
         os.replace(tmp, path)
     except BaseException:
         _unlink(tmp)
@@ -383,7 +395,40 @@ def write_track(path, track, fps=25.0):
     return Path(path)
 
 
-_CSV_BLOCK_ROWS = 4096
+_BLOCK_ROWS = 4096
+
+
+def savez_blocks(file, arrays, dtypes=None, rows=_BLOCK_ROWS):
+    """``np.savez_compressed(file, **arrays)`` written ``rows`` rows at a time: what
+    ``np.load`` reads back is the same, but an hour-long track (a memmap of a spilled stream) is
+    never converted or held whole in memory, and the pages of a memmap already written are
+    released (:func:`_release_pages`). numpy writes each array in one piece, hence this.
+
+    Parameters
+    ----------
+    file : binary file object, opened for writing
+    arrays : dict of str -> np.ndarray
+    dtypes : dict of str -> dtype, optional
+        Convert these arrays to these dtypes (a block at a time) as they are written.
+    """
+    import zipfile
+    fmt = np.lib.format
+    dtypes = dtypes or {}
+    with zipfile.ZipFile(file, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as zf:
+        for key, a in arrays.items():
+            a = np.asanyarray(a)
+            dtype = np.dtype(dtypes.get(key, a.dtype))
+            with zf.open(key + ".npy", "w", force_zip64=True) as member:  # as np.savez does
+                fmt.write_array_header_1_0(member, {"descr": fmt.dtype_to_descr(dtype),
+                                                    "fortran_order": False, "shape": a.shape})
+                if a.ndim == 0:
+                    member.write(np.asarray(a, dtype).tobytes())
+                    continue
+                for i in range(0, len(a), rows):
+                    block = a[i:i + rows]
+                    member.write(np.ascontiguousarray(block, dtype).tobytes())
+                    if block.size:
+                        _release_pages(a, block.ctypes.data + block.nbytes)
 
 
 def write_track_csv(path, track, fps=25.0):
@@ -392,7 +437,7 @@ def write_track_csv(path, track, fps=25.0):
     Columns: ``frame``, ``t_us``, ``converged`` (when present), ``x0, y0, ..., x{n-1}, y{n-1}``
     (0-based pixels), ``p0, ..., p{P-1}`` (the parameters).
     """
-    track = check_track(track, path, fps)
+    track = check_track(track, path, fps, cast=False)
     t = track["timestamps_us"]
     cols, names, fmts = [np.arange(len(t)), t], ["frame", "t_us"], ["%d", "%d"]
     if "converged" in track:
@@ -412,10 +457,14 @@ def write_track_csv(path, track, fps=25.0):
     try:  # in blocks of rows: an hour-long track is never one table of text in memory
         with open(tmp, "w", encoding="utf-8", newline="") as f:
             f.write(",".join(names) + "\n")
-            for i in range(0, len(t), _CSV_BLOCK_ROWS):
-                rows = slice(i, i + _CSV_BLOCK_ROWS)
+            for i in range(0, len(t), _BLOCK_ROWS):
+                rows = slice(i, i + _BLOCK_ROWS)
                 np.savetxt(f, np.column_stack([c[rows] for c in cols]), fmt=fmts,
                            delimiter=",")
+                for key in ("landmarks", "params"):  # a memmapped track's pages read so far
+                    if key in track and len(track[key][rows]):
+                        b = track[key][rows]
+                        _release_pages(track[key], b.ctypes.data + b.nbytes)
         os.replace(tmp, path)
     except BaseException:
         _unlink(tmp)

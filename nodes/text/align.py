@@ -257,9 +257,37 @@ class PhoneRecogniser:
     def __init__(self):
         self._decoder = None
 
-    def recognise(self, y, sr, source="audio"):
-        """Recognise the phones of mono samples ``y`` (any rate ``sr``); returns a PhoneTrack."""
-        pcm, n_frames = decoder_input(y, sr, source)
+    def recognise(self, y, sr, source="audio", check=None):
+        """Recognise the phones of samples ``y`` (any rate ``sr``; shape (n,), or (n, channels)
+        mixed to mono a segment at a time); returns a PhoneTrack.
+
+        A recording longer than :data:`SEGMENT_S` is decoded in segments cut at pauses
+        (:func:`pause_cuts`), each one utterance, so memory stays bounded (one whole-hour
+        utterance would hold an hour of features and search state, and its float64 and 16 kHz
+        copies); a shorter one is one utterance, as before. ``check()`` is called between
+        segments (a cancellation check).
+        """
+        y = np.asarray(y)
+        n = len(y)
+        if n < sr * 0.1:
+            raise InputError(f"text.align: {source} is shorter than 0.1 s or not finite")
+        cuts = pause_cuts(y, sr)
+        bounds = [int(round(c * sr * FRAME_S)) for c in cuts[:-1]] + [n]  # the last to the end
+        segs, n_frames = [], 0
+        for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
+            if check is not None:
+                check()
+            block = np.asarray(y[a:b], np.float32)
+            block = block.mean(axis=1) if block.ndim == 2 else block.reshape(-1)
+            if not np.all(np.isfinite(block)):
+                raise InputError(f"text.align: {source} is shorter than 0.1 s or not finite")
+            pcm = to_pcm16(block, sr)
+            n_frames = len(pcm) // 2 // int(SR * FRAME_S)
+            segs.extend((w, cuts[k] + s, cuts[k] + e) for w, s, e in self._decode(pcm))
+        return recognised_track(segs, cuts[-2] + n_frames)
+
+    def _decode(self, pcm):
+        """One utterance's ``(unit, start frame, end frame exclusive)`` segments."""
         with _LOCK:
             if self._decoder is None:
                 lm = os.path.join(get_model_path(), "en-us", "en-us-phone.lm.bin")
@@ -269,8 +297,38 @@ class PhoneRecogniser:
             dec.start_utt()
             dec.process_raw(pcm, full_utt=True)
             dec.end_utt()
-            segs = [(s.word, s.start_frame, s.end_frame + 1) for s in dec.seg()]
-        return recognised_track(segs, n_frames)
+            return [(s.word, s.start_frame, s.end_frame + 1) for s in dec.seg()]
+
+
+SEGMENT_S = 60.0  # phone recognition of longer recordings runs in segments of at most this
+PAUSE_SEARCH_S = 10.0  # each cut at the quietest moment of the segment's last this many s
+_PAUSE_WIN = 10  # 10 ms frames: the quietest 100 ms
+
+
+def pause_cuts(y, sr, *, segment_s=None, search_s=None):
+    """Where to cut samples ``y`` (n,) or (n, channels) at ``sr`` for decoding in pieces:
+    10 ms frame indices ``[0, c1, ..., n_frames]``, each piece at most ``segment_s``
+    (default :data:`SEGMENT_S`) long, each cut in the middle of the quietest 100 ms (lowest
+    energy) of the piece's last ``search_s`` (default :data:`PAUSE_SEARCH_S`), a pause when
+    there is one. A recording no longer than ``segment_s`` is one piece. Only the searched
+    windows are read (an hour is not copied)."""
+    segment_s = SEGMENT_S if segment_s is None else segment_s
+    search_s = min(PAUSE_SEARCH_S if search_s is None else search_s, segment_s / 2)
+    hop = sr * FRAME_S
+    total = int(len(y) // hop)
+    seg, search = int(segment_s / FRAME_S), int(search_s / FRAME_S)
+    cuts = [0]
+    while total - cuts[-1] > seg:
+        lo = cuts[-1] + seg - search
+        a = int(round(lo * hop))
+        w = np.asarray(y[a:int(round((lo + search) * hop))], np.float64)
+        w = np.square(w.mean(axis=1) if w.ndim == 2 else w)
+        edges = np.round(np.arange(int(len(w) // hop)) * hop).astype(int)  # 10 ms frames
+        energy = np.add.reduceat(w, edges)
+        smooth = np.convolve(energy, np.ones(_PAUSE_WIN), "valid")
+        cuts.append(lo + int(np.argmin(smooth)) + _PAUSE_WIN // 2)
+    cuts.append(max(total, cuts[-1] + 1))
+    return cuts
 
 
 def recognised_track(segments, n_frames):

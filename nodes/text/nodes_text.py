@@ -96,7 +96,8 @@ class Align(Node):
                                  f"{exc}") from None
         source = self.audio.source or "audio"
         if text is None or (path is None and not text.strip()):
-            track = A.PhoneRecogniser().recognise(self.audio.mono(), self.audio.sr, source)
+            track = A.PhoneRecogniser().recognise(self.audio.samples, self.audio.sr, source,
+                                                  check=self.ctx.check_cancelled)
             return {"phones": track, "report": {"score": None, "ok": True, "recognised": True,
                                                 "llr_per_frame": None, "added_words": []}}
         if not text.strip():
