@@ -27,7 +27,8 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 FIGURES = ["batch_peak_rss_mb_75_frames", "batch_peak_rss_mb_4800_frames",
            "batch_peak_rss_mb_90000_frames", "stream_peak_rss_mb_4800_frames",
-           "batch_peak_rss_mb_voice_to_face_1h", "stream_rss_growth_bytes_per_packet",
+           "batch_peak_rss_mb_voice_to_face_3s", "batch_peak_rss_mb_voice_to_face_1h",
+           "stream_rss_growth_bytes_per_packet",
            "soak_drop_fraction", "soak_rss_growth_kb_per_s", "cancel_latency_s",
            "dask_speedup_2_workers"]
 
@@ -176,23 +177,32 @@ def looped_wav(path, seconds, clip="bbaf2n"):
 
 
 def voice_memory(quick, folder):
-    """voice_to_face.json (batch) on an hour of sound (quick: 5 minutes): completes, peak RSS."""
+    """voice_to_face.json (batch) on one GRID s1 clip's sound (3 s) and on an hour of it
+    looped (quick: 5 minutes): completes, peak RSS of each (the trained maps come from the
+    cache: a cold run trains them first, and that training's peak is not the input's)."""
     seconds = 300 if quick else 3600
-    wav = looped_wav(folder / "long.wav", seconds)
-    code, rss, secs, err = _run(["run", ROOT / "graphs" / "voice_to_face.json", "--set",
-                                 f"audio={wav}", "--set", f"out={folder}/voice.mp4", "--quiet"],
-                                folder, timeout=7200)
-    if code != 0:
-        raise RuntimeError(f"voice_to_face failed: {err}")
-    from facegraph.nodes.io.media import video_info
-    n = video_info(folder / "voice.mp4")["n_frames"]
-    (folder / "voice.mp4").unlink()
-    return {"batch_peak_rss_mb_voice_to_face_1h" if not quick else
-            "batch_peak_rss_mb_voice_to_face_5min": {
-                "value": round(rss / 2**20, 1), "unit": "MiB", "aim": "completes",
-                "note": f"voice_to_face.json in batch mode on {seconds / 60:.0f} min of looped "
-                        f"GRID s1 sound (16 kHz WAV): {n} frames written, {secs:.0f} s wall "
-                        "(trained maps from the cache)"}}
+    out, base = {}, None
+    for secs_in in (3, seconds):
+        wav = looped_wav(folder / f"voice{secs_in}.wav", secs_in)
+        code, rss, secs, err = _run(["run", ROOT / "graphs" / "voice_to_face.json", "--set",
+                                     f"audio={wav}", "--set", f"out={folder}/voice.mp4",
+                                     "--quiet"], folder, timeout=7200)
+        if code != 0:
+            raise RuntimeError(f"voice_to_face failed: {err}")
+        from facegraph.nodes.io.media import video_info
+        n = video_info(folder / "voice.mp4")["n_frames"]
+        (folder / "voice.mp4").unlink()
+        wav.unlink()
+        mb = rss / 2**20
+        base = base or mb
+        name = {3: "3s", 300: "5min", 3600: "1h"}[secs_in]
+        out[f"batch_peak_rss_mb_voice_to_face_{name}"] = {
+            "value": round(mb, 1), "unit": "MiB",
+            "aim": "completes" if secs_in == 3 else "completes; <= 1.5x the 3 s run",
+            "note": f"voice_to_face.json in batch mode on {secs_in} s of looped GRID s1 sound "
+                    f"(16 kHz WAV): {n} frames written, {secs:.0f} s wall, {mb / base:.2f}x the "
+                    "3 s run (trained maps from the cache)"}
+    return out
 
 
 def soak(quick, folder):

@@ -280,6 +280,7 @@ class SegmentRun:
         self.wrap, self.check_stream, self.cancelled = wrap, check_stream, cancelled
         self.members = set(segment)
         self.finished = finished if finished is not None else {}
+        self.rest = {}  # source -> {port: Chunk} it yielded beyond a chunk, for the next pull
 
     def run(self):
         """Returns ``(values, streams, seconds)``: per node its value outputs from ``finish``,
@@ -342,14 +343,18 @@ class SegmentRun:
             n: st.seconds for n, st in stages.items()}
 
     def _pull(self, n, gen):
-        """Up to ``chunk`` packets from a source: ``({port: Chunk}, more)``."""
+        """Up to ``chunk`` packets from a source: ``({port: Chunk}, more)``. What a source
+        yields beyond that at once (a whole recording as one chunk) is cut by time and kept
+        for the next pulls, so what flows through the segment stays bounded."""
         spec = self.graph.nodes[n]
-        parts, count = {}, 0
+        parts = {p: [c] for p, c in self.rest.pop(n, {}).items()}
+        count, more = max((len(v[0]) for v in parts.values()), default=0), True
         while count < self.chunk:
             try:
                 out = next(gen)
             except StopIteration:
-                return self._join(parts), False
+                more = False
+                break
             except Exception as exc:
                 raise self.wrap(spec, exc) from exc
             self.check_stream(spec, out)
@@ -357,15 +362,25 @@ class SegmentRun:
                 if c is not None and len(c):
                     parts.setdefault(port, []).append(c)
             count = max((sum(len(c) for c in v) for v in parts.values()), default=count + 1)
-        return self._join(parts), True
+        whole = self._join(parts)
+        longest = max(whole.values(), key=len, default=None)
+        if longest is not None and len(longest) > self.chunk:
+            cut = longest.t_us[self.chunk - 1]  # each port's packets up to the same time
+            rest = {}
+            for p, c in whole.items():
+                k = int(np.searchsorted(c.t_us, cut, "right"))
+                if k < len(c):
+                    whole[p], rest[p] = c[0:k], c[k:]
+            self.rest[n] = rest
+        return whole, more or bool(self.rest.get(n))
 
     @staticmethod
     def _join(parts):
         return {p: Chunk.concat(v) for p, v in parts.items()}
 
     def _send(self, n, st, out, spills):
-        """A node's output chunks to its consumers (in pieces of at most ``chunk`` packets)
-        and to the spills; the consumers' watermarks move to the node's."""
+        """A node's output chunks to its consumers and to the spills; the consumers'
+        watermarks move to the node's."""
         for port, c in out.items():
             if c is None or not len(c):
                 continue

@@ -36,6 +36,7 @@
 
 from __future__ import annotations
 
+import gc
 import math
 import queue
 import threading
@@ -278,16 +279,24 @@ class StreamScheduler:
 
     def _run_threads(self, graph, streaming, nodes):
         threads = []
+        # Everything set up so far (models, the libraries' modules: hundreds of thousands of objects) goes
+        # out of the cyclic collector's sight while packets flow: a full collection then
+        # scans only what the stream allocates, not a 50-100 ms pause (a dropped live frame)
+        gc.collect()
+        gc.freeze()
         self._t0 = time.perf_counter()
         self._started = {}
-        for n in streaming:
-            target = self._source if graph.nodes[n].cls.is_source() else self._worker
-            t = threading.Thread(target=self._guard, args=(target, n, nodes[n]),
-                                 name=f"facegraph:{n}", daemon=True)
-            threads.append(t)
-            self._started[n] = time.perf_counter()
-            t.start()
-        self._join_with_sigint(threads)
+        try:
+            for n in streaming:
+                target = self._source if graph.nodes[n].cls.is_source() else self._worker
+                t = threading.Thread(target=self._guard, args=(target, n, nodes[n]),
+                                     name=f"facegraph:{n}", daemon=True)
+                threads.append(t)
+                self._started[n] = time.perf_counter()
+                t.start()
+            self._join_with_sigint(threads)
+        finally:
+            gc.unfreeze()
 
     def _run_value_node(self, graph, n):
         spec, result = graph.nodes[n], self._result

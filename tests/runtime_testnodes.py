@@ -34,13 +34,16 @@ class Counter_(Node):
     params = {"n": Param(int, 10, range=(1, None), doc="packets"),
               "period_us": Param(int, 40000, range=(1, None)),
               "start": Param(float, 0.0),
+              "block": Param(int, 1, range=(1, None), doc="packets per chunk yielded"),
               "paced": Param(bool, False, doc="release packets in real time")}
 
     def generate(self):
         _count(self.type_name)
-        for i in range(self.p["n"]):
-            yield {"x": Chunk(np.array([[self.p["start"] + i]]),
-                              [i * self.p["period_us"]], {"period_us": self.p["period_us"]})}
+        n, b = self.p["n"], self.p["block"]
+        for i in range(0, n, b):
+            k = np.arange(i, min(n, i + b))
+            yield {"x": Chunk(self.p["start"] + k[:, None].astype(float),
+                              k * self.p["period_us"], {"period_us": self.p["period_us"]})}
 
 
 class WithValue(Node):

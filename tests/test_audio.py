@@ -56,6 +56,27 @@ def test_audio_frame_times_match_video_frames(grid_s1, clip):
     assert blocks.data.shape[1] == 640 and blocks.meta["sr"] == 16000
 
 
+def test_frame_audio_in_blocks_equals_the_whole_call(grid_wave):
+    """audio.frames frames a long recording BATCH_FRAMES at a time in batch mode: each block's
+    windows are the whole call's, sample for sample (ends zero-padded as before)."""
+    y = F.to_mono(grid_wave, 16000)
+    for offset in (0.0, 0.013, -0.05):
+        ref = F.frame_audio(y, 16000, offset_s=offset, n_frames=80)
+        parts = [F.frame_audio(y, 16000, offset_s=offset, first=a, n_frames=min(7, 80 - a))
+                 for a in range(0, 80, 7)]
+        np.testing.assert_array_equal(np.concatenate(parts), ref)
+    from facegraph.nodes.audio import nodes_features as NF
+    out = run_node(NF.AudioFrames, {}, {"audio": grid_wave})
+    whole = F.frame_audio(y, 16000, n_frames=len(out["blocks"]))
+    np.testing.assert_array_equal(out["blocks"].data, whole)
+    node = NF.AudioFrames({"n_frames": 600}, RunContext(node_id="f"))  # 24 s, zero-padded
+    node.setup({"audio": grid_wave})
+    blocks = [o["blocks"] for o in node.generate()]
+    assert [len(b) for b in blocks] == [250, 250, 100]
+    np.testing.assert_array_equal(np.concatenate([b.data for b in blocks]),
+                                  F.frame_audio(y, 16000, n_frames=600))
+
+
 def test_frame_audio_windows_are_centred_on_frame_instants():
     sr, fps = 16000, 25.0
     y = np.arange(1, 16000 + 1, dtype=np.float32)        # sample i holds i + 1

@@ -84,6 +84,18 @@ def test_chunks_are_bounded_and_kept_streams_spill_to_disk(env, tmp_path):
     finally:
         runtime_testnodes.Smooth.process = orig
     assert max(seen) <= 8 + 4 and sum(n - 4 for n in seen) == 100
+    # a source that yields its whole stream at once (audio.frames did) is cut into chunks too
+    g = graph(env, {"src": {"type": "test.counter", "params": {"n": 100, "block": 100}},
+                    "sm": {"type": "test.smooth", "in": {"x": "src.x"}}})
+    seen.clear()
+    runtime_testnodes.Smooth.process = spy
+    try:
+        res = BatchScheduler(env, use_cache=False, cache_dir=tmp_path, chunk=8).run(
+            g, keep_streams=True)
+    finally:
+        runtime_testnodes.Smooth.process = orig
+    assert max(seen) <= 8 + 4 and sum(n - 4 for n in seen) == 100
+    np.testing.assert_array_equal(np.asarray(res.streams[("sm", "y")].data), np.asarray(y.data))
 
 
 def test_spill_of_objects_and_of_changing_shapes(tmp_path):

@@ -100,7 +100,7 @@ def frame_times_us(n_frames, fps=DEFAULT_FPS):
 
 
 def frame_audio(y, sr, *, fps=DEFAULT_FPS, n_frames=None, window_s=DEFAULT_WINDOW_S,
-                offset_s=0.0):
+                offset_s=0.0, first=0):
     """Cut ``y`` into windows centred on the video frames' instants.
 
     Parameters
@@ -118,6 +118,9 @@ def frame_audio(y, sr, *, fps=DEFAULT_FPS, n_frames=None, window_s=DEFAULT_WINDO
     offset_s : number
         Time of the first sample of ``y`` relative to video frame 0 (0 for GRID: both streams
         start at pts 0).
+    first : int >= 0
+        Return frames ``first .. first + n_frames - 1`` only (``n_frames`` then required):
+        a long recording framed a block at a time, each window identical to the whole call's.
 
     Returns
     -------
@@ -138,12 +141,14 @@ def frame_audio(y, sr, *, fps=DEFAULT_FPS, n_frames=None, window_s=DEFAULT_WINDO
     n_frames = int(n_frames)
     if n_frames < 1:
         raise InputError(f"frame_audio: n_frames must be >= 1, got {n_frames}")
-    centres = np.round((np.arange(n_frames) / fps - offset_s) * sr).astype(np.int64)
+    centres = np.round((np.arange(first, first + n_frames) / fps - offset_s) * sr).astype(
+        np.int64)
     starts = centres - window // 2
-    lo = int(min(0, starts[0]))
-    hi = int(max(len(y), starts[-1] + window))
+    lo, hi = int(starts[0]), int(starts[-1] + window)  # only the samples these frames cover
     padded = np.zeros(hi - lo, dtype=np.float32)
-    padded[-lo:-lo + len(y)] = y
+    a, b = max(lo, 0), min(hi, len(y))
+    if b > a:
+        padded[a - lo:b - lo] = y[a:b]
     idx = (starts - lo)[:, None] + np.arange(window)[None, :]
     return padded[idx]
 

@@ -14,6 +14,8 @@ from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 
 from . import features as F
 
+BATCH_FRAMES = 250  # windows framed at once in batch mode (10 s at 25 fps; 640 KB at 16 kHz)
+
 
 class AudioFrames(Node):
     """Cut a recording into windows centred on the video frames' instants (frame t at t/fps s),
@@ -32,7 +34,8 @@ class AudioFrames(Node):
                           doc="frames to emit (the video's frame count); default from duration"),
         "offset_s": Param(float, 0.0, doc="time of the first audio sample after video frame 0, s"),
         "block": Param(int, 0, range=(0, None),
-                       doc="packets per chunk; 0: the whole recording in batch, 1 when streaming"),
+                       doc="packets per chunk; 0: BATCH_FRAMES (250) at a time in batch, 1 "
+                           "when streaming"),
         "paced": Param(bool, False, doc="release packets in real time (playback)"),
         "capture_block_s": Param(float, 0.010, range=(0.0, 1.0),
                                  doc="streaming: samples enter the framing ring buffer in "
@@ -54,13 +57,16 @@ class AudioFrames(Node):
                      "source": getattr(audio, "source", "")}
 
     def _windows(self):
-        """Yield arrays of consecutive windows: all at once in batch; in streaming mode as the
-        ring buffer completes them while the samples arrive in capture blocks."""
+        """Yield arrays of consecutive windows: :data:`BATCH_FRAMES` at a time in batch; in
+        streaming mode as the ring buffer completes them while the samples arrive in capture
+        blocks."""
         p = self.p
         step = int(round(p["capture_block_s"] * p["sr"]))
-        if self.ctx.mode != "stream" or step <= 0:
-            yield F.frame_audio(self.y, p["sr"], fps=p["fps"], n_frames=self.n_frames,
-                                window_s=p["window_s"], offset_s=p["offset_s"])
+        if self.ctx.mode != "stream" or step <= 0:  # a block at a time: an hour's windows
+            for first in range(0, self.n_frames, BATCH_FRAMES):  # are never all in memory
+                yield F.frame_audio(self.y, p["sr"], fps=p["fps"], first=first,
+                                    n_frames=min(BATCH_FRAMES, self.n_frames - first),
+                                    window_s=p["window_s"], offset_s=p["offset_s"])
             return
         framer = F.AudioFramer(p["sr"], fps=p["fps"], window_s=p["window_s"],
                                offset_s=p["offset_s"])

@@ -326,7 +326,8 @@ def read_audio(path, sr=None, mono=False, spill_dir=None):
         container.close()
 
 
-SPILL_BYTES = 64 * 2**20  # decoded sound beyond this goes to a file when a spill_dir is given
+SPILL_BYTES = 16 * 2**20  # decoded sound beyond this goes to a file when a spill_dir is given
+# (kept small: the blocks held before the switch stay in the allocator, part of the peak)
 
 
 class _SampleSink:
