@@ -73,6 +73,20 @@ def cmd_validate(args):
 
 
 def cmd_run(args):
+    from .mapping import EarlyCluster
+    if getattr(args, "data", None):  # before the workers start: they inherit the environment
+        os.environ["FACEGRAPH_DATA"] = os.path.abspath(os.path.expanduser(args.data))
+    # the embedded cluster's workers start while this process loads plugins and the graph
+    early = (EarlyCluster(args.dashboard) if args.map and args.executor == "dask"
+             and not args.scheduler else None)
+    try:
+        return _cmd_run(args, early)
+    finally:
+        if early is not None:
+            early.close()
+
+
+def _cmd_run(args, early):
     from .events import Events
     from .mapping import map_request, run_mapped
     from .validate import build_graph
@@ -93,7 +107,7 @@ def cmd_run(args):
             results = run_mapped(gdoc, env, name, items, from_cli, executor=args.executor,
                                  scheduler=args.scheduler, events=events,
                                  use_cache=not args.no_cache, cache_dir=args.cache, mode=mode,
-                                 dashboard=args.dashboard)
+                                 dashboard=args.dashboard, early=early)
             failed = [r for r in results if not r["ok"]]
             ok = not failed
             if args.json:

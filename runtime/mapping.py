@@ -166,6 +166,57 @@ def local_cluster(n_workers=2, dashboard=False):
     return cluster
 
 
+class EarlyCluster:
+    """An embedded cluster started in a background thread as soon as the command line asks
+    for one (``--map ... --executor dask``): its worker processes spawn, import facegraph and
+    load the plugins (:func:`_warm_worker`) while this process loads its own plugins and reads
+    and checks the graph. Those seconds were serial before every item, on 1 worker as on 2,
+    and they bounded the speed-up of 2 workers over 1.
+
+    :meth:`get` waits for the cluster (re-raising its start-up error); :meth:`close` closes
+    whatever was started (also when the run never got to use it)."""
+
+    def __init__(self, dashboard=False):
+        import threading
+        self.cluster = self.client = self.error = None
+        self.thread = threading.Thread(target=self._start, args=(dashboard,),
+                                       name="facegraph:cluster", daemon=True)
+        self.thread.start()
+
+    def _start(self, dashboard):
+        from distributed import Client
+        try:
+            self.cluster = local_cluster(dashboard=dashboard)
+            self.client = Client(self.cluster)
+            self.client.register_plugin(_quiet_worker_plugin())
+            self.client.run(_warm_worker)
+        except BaseException as exc:  # re-raised in the main thread by get()
+            self.error = exc
+
+    def get(self):
+        """``(cluster, client)``."""
+        self.thread.join()
+        if self.error is not None:
+            raise self.error
+        return self.cluster, self.client
+
+    def close(self):
+        self.thread.join()
+        if self.client is not None:
+            self.client.close()
+        if self.cluster is not None:
+            _close_quietly(self.cluster)
+        self.cluster = self.client = None
+
+
+def _warm_worker():
+    """On a fresh worker: the default plugin environment, as the first item would load it."""
+    import json
+    from .plugins import default_environment
+    env = default_environment()
+    _WORKER_ENVS.setdefault(json.dumps(env.spec(), sort_keys=True, default=str), env)
+
+
 def _stop_http(server):
     http = getattr(server, "http_server", None)
     if http is not None:
@@ -212,11 +263,12 @@ def sweep_outputs(paths):
 
 def run_mapped(gdoc, env, name, items, from_cli=False, executor="local", scheduler=None,
                events=None, use_cache=True, cache_dir=None, workers=None, mode="batch",
-               dashboard=False):
+               dashboard=False, early=None):
     """Run the graph once per item; returns a list of per-item summaries (with ``item``).
 
     On Dask, every exit path (success, a worker killed, Ctrl-C) ends by removing the
-    temporary files that killed writers left beside the items' outputs."""
+    temporary files that killed writers left beside the items' outputs. ``early``: an
+    :class:`EarlyCluster` already starting (the embedded cluster to use; closed here)."""
     from .events import NullEvents
     events = events if events is not None else NullEvents()
     docs = [item_doc(gdoc, name, item, from_cli) for item in items]
@@ -231,7 +283,7 @@ def run_mapped(gdoc, env, name, items, from_cli=False, executor="local", schedul
     if executor not in ("dask", "local"):
         raise InputError(f"unknown executor {executor!r}: use local or dask")
     from distributed import Client
-    cluster = None
+    early = early if early is not None and not scheduler else None
     try:
         if scheduler:
             _check_reachable(scheduler)
@@ -240,16 +292,16 @@ def run_mapped(gdoc, env, name, items, from_cli=False, executor="local", schedul
             except OSError as exc:
                 raise InputError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
         else:
-            cluster = local_cluster(dashboard=dashboard)
-            client = Client(cluster)
-            client.register_plugin(_quiet_worker_plugin())
+            early = early or EarlyCluster(dashboard)
+            _, client = early.get()
         try:
             results = _run_on_dask(client, items, docs, env, events, use_cache, cache_dir, mode)
         finally:
-            client.close()
+            if early is None:
+                client.close()
     finally:
-        if cluster is not None:
-            _close_quietly(cluster)
+        if early is not None:
+            early.close()
         # workers killed (by Dask, by the OS, by the cluster closing after Ctrl-C) leave their
         # temporary files; their processes are gone now, so those files can go too
         sweep_outputs(_output_paths(docs, env))

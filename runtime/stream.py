@@ -279,10 +279,11 @@ class StreamScheduler:
 
     def _run_threads(self, graph, streaming, nodes):
         threads = []
-        # Everything set up so far (models, the libraries' modules: hundreds of thousands of objects) goes
-        # out of the cyclic collector's sight while packets flow: a full collection then
-        # scans only what the stream allocates, not a 50-100 ms pause (a dropped live frame)
-        gc.collect()
+        # Everything set up so far (models, the libraries' modules) goes out of the cyclic
+        # collector's sight while packets flow: a full collection then scans only what the
+        # stream allocates (measured: 85-170 ms for one over everything, under load: a
+        # dropped live frame). No gc.collect() first: it takes as long, here, before Ctrl-C
+        # is handled.
         gc.freeze()
         self._t0 = time.perf_counter()
         self._started = {}

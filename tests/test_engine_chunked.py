@@ -188,6 +188,56 @@ def test_batch_peak_memory_does_not_grow_with_the_input(tmp_path):
     assert long_ < 1.5 * short, (short / 2**20, long_ / 2**20)
 
 
+_LONG_TRACK = r"""
+import json, sys
+from pathlib import Path
+import numpy as np
+from facegraph.runtime import Chunk, RunContext
+from facegraph.nodes.io.nodes_write import WriteTrack
+
+def hwm():
+    return int(Path("/proc/self/status").read_text().split("VmHWM:")[1].split()[0]) * 1024
+
+out, scratch, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
+node = WriteTrack({"path": out, "csv": False}, RunContext(node_id="track", cache_dir=scratch))
+node.setup({})
+rng = np.random.default_rng(0)
+lm, pr = rng.normal(180, 40, (25, 68, 2)), rng.normal(0, 1, (25, 40))
+for i in range(0, n, 25):  # an hour's track as the tracker hands it over, 25 frames a chunk
+    t = np.arange(i, i + 25) * 40000
+    node.process({"landmarks": Chunk(lm + i, t), "params": Chunk(pr, t),
+                  "converged": Chunk(np.ones(25, bool), t)})
+before = hwm()
+node.finish()
+node.close()
+print(json.dumps({"before": before, "after": hwm()}))
+"""
+
+
+@pytest.mark.slow
+def test_an_hour_long_track_is_written_without_growing_the_peak(tmp_path):
+    """io.write_track on an hour of tracking (90,000 frames: 98 MB of landmarks, 29 MB of
+    parameters) in a real subprocess: the streams spilled as they arrived are written out as
+    NPZ block by block, so finishing raises the peak RSS by a few MB, not by the track
+    (reading the whole spill back and converting it in one piece cost about 130 MB); the NPZ
+    reads back whole."""
+    out = tmp_path / "hour.npz"
+    proc = subprocess.run([sys.executable, "-c", _LONG_TRACK, str(out), str(tmp_path / "scratch"),
+                           "90000"], capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr
+    peak = json.loads(proc.stdout)
+    grew = (peak["after"] - peak["before"]) / 2**20
+    print(f"write_track of 90,000 frames: peak {peak['before'] / 2**20:.0f} -> "
+          f"{peak['after'] / 2**20:.0f} MiB")
+    assert grew < 30, grew
+    with np.load(out, allow_pickle=False) as z:
+        assert z["landmarks"].shape == (90000, 68, 2) and z["params"].shape == (90000, 40)
+        assert z["landmarks"].dtype == np.float64 and z["converged"].all()
+        np.testing.assert_array_equal(z["timestamps_us"], np.arange(90000) * 40000)
+        assert z["landmarks"][89999, 0, 0] > 89975
+    assert not list((tmp_path / "scratch").glob(".spill.*"))
+
+
 def test_long_sound_is_decoded_to_a_memmap(grid_s1, tmp_path, monkeypatch):
     """Past SPILL_BYTES, read_audio decodes into a file (unlinked at once) and returns a
     memmap with the same samples as in memory; the MP4 writer takes it without a copy."""

@@ -161,3 +161,30 @@ def test_embedded_workers_use_one_core_each_and_load_plugins_once():
             assert list(client.run(envs_after_two_loads).values()) == [True]
     finally:
         cluster.close()
+
+
+def test_the_embedded_cluster_starts_beside_the_command_with_its_workers_warm():
+    """`--map ... --executor dask` starts the cluster in a background thread at once
+    (mapping.EarlyCluster), so its workers spawn and load the plugins while the command loads
+    its own and reads the graph; closing it stops every process it started."""
+    from facegraph.runtime import mapping
+    early = mapping.EarlyCluster()
+    cluster, client = early.get()
+    pids = list(client.run(os.getpid).values())
+    assert len(pids) == 2 and all(client.run(lambda: bool(mapping._WORKER_ENVS)).values())
+    early.close()
+    assert early.cluster is None and early.client is None
+
+    def alive():
+        out = []
+        for p in pids:
+            try:
+                if psutil.Process(p).status() != psutil.STATUS_ZOMBIE:
+                    out.append(p)
+            except psutil.NoSuchProcess:
+                pass
+        return out
+    deadline = time.time() + 30
+    while time.time() < deadline and alive():
+        time.sleep(0.1)
+    assert not alive()

@@ -42,6 +42,16 @@ def test_prosody_follows_the_recording(grid_s1):
     assert np.corrcoef(p[:, 0], q[:, 0])[0, 1] > 0.97
 
 
+def test_prosody_in_blocks_is_the_whole_call(grid_s1, monkeypatch):
+    """prosody works a block of frames at a time (an hour at once held 2 GB of yin spectra):
+    blocks of 7 frames give the numbers of one block, bit for bit, at any n_frames."""
+    y = read_audio(grid_s1 / "video" / "bbaf2n.mpg")
+    whole = [M.prosody(y.mono(), y.sr, n) for n in (None, 60, 90)]
+    monkeypatch.setattr(M, "_PROSODY_BLOCK", 7)
+    for n, ref in zip((None, 60, 90), whole):
+        np.testing.assert_array_equal(M.prosody(y.mono(), y.sr, n), ref)
+
+
 def librosa_resample(y, sr, to):
     import librosa
     return librosa.resample(y, orig_sr=sr, target_sr=to)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import mmap
 import os
+import zipfile
 from fractions import Fraction
 from pathlib import Path
 
@@ -411,7 +412,6 @@ def savez_blocks(file, arrays, dtypes=None, rows=_BLOCK_ROWS):
     dtypes : dict of str -> dtype, optional
         Convert these arrays to these dtypes (a block at a time) as they are written.
     """
-    import zipfile
     fmt = np.lib.format
     dtypes = dtypes or {}
     with zipfile.ZipFile(file, "w", compression=zipfile.ZIP_DEFLATED, allowZip64=True) as zf:

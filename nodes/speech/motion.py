@@ -79,6 +79,9 @@ def detect_blinks(opening, *, fps=25.0, drop=0.6, max_s=0.5):
     return flags, n
 
 
+_PROSODY_BLOCK = 2500  # frames (100 s at 25 fps) of prosody computed at once
+
+
 def prosody(y, sr, n_frames=None, *, fps=25.0):
     """Per-frame prosody of a recording, normalised within it (so any voice and level compares).
 
@@ -104,11 +107,26 @@ def prosody(y, sr, n_frames=None, *, fps=25.0):
         sr = 16000
     hop = int(round(sr / fps))
     n = int(np.ceil(len(y) / hop)) if n_frames is None else int(n_frames)
-    y = np.pad(y, (0, max(0, (n + 2) * hop - len(y))))
-    frames = y[:n * hop].reshape(n, hop)
-    db = 10 * np.log10(np.mean(frames.astype(np.float64) ** 2, axis=1) + 1e-10)
-    f0 = librosa.yin(y, fmin=60, fmax=400, sr=sr, frame_length=1024, hop_length=hop,
-                     center=False)
+    total = max(len(y), (n + 2) * hop)  # y zero-padded to this many samples
+
+    def part(lo, hi):  # samples lo..hi of the padded y, without padding all of it
+        seg = y[lo:min(hi, len(y))]
+        return seg if hi <= len(y) else np.concatenate(
+            [seg, np.zeros(hi - max(lo, len(y)), np.float32)])
+    # In blocks of frames: yin over an hour at once holds its autocorrelation spectra for
+    # every frame (1.5 GB of complex128), the energy its float64 frames (0.5 GB); each
+    # frame's value depends on its own samples only, so the blocks give the same numbers.
+    db = np.empty(n)
+    for a in range(0, n, _PROSODY_BLOCK):
+        b = min(n, a + _PROSODY_BLOCK)
+        frames = part(a * hop, b * hop).reshape(b - a, hop)
+        db[a:b] = 10 * np.log10(np.mean(frames.astype(np.float64) ** 2, axis=1) + 1e-10)
+    m = min(n, 1 + (total - 1024) // hop)  # yin's frames over the padded y, as many as used
+    f0 = np.empty(m)
+    for a in range(0, m, _PROSODY_BLOCK):
+        b = min(m, a + _PROSODY_BLOCK)
+        f0[a:b] = librosa.yin(part(a * hop, (b - 1) * hop + 1024), fmin=60, fmax=400, sr=sr,
+                              frame_length=1024, hop_length=hop, center=False)
     f0 = np.pad(f0, (0, max(0, n - len(f0))), mode="edge")[:n]
     loud = db > np.max(db) - 30
     voiced = loud & (f0 < 390)
