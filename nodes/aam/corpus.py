@@ -30,11 +30,11 @@ from .model import AAM, DEFAULTS, build_aam
 
 __all__ = ["labelled_frames", "build_from_corpus", "track_clip", "track_corpus",
            "track_corpus_parallel", "bootstrap", "sample_model", "save_tracks", "load_tracks",
-           "TRACKS_KIND"]
+           "TRACKS_KIND", "SAMPLE_CLIPS"]
 
 TRACKS_KIND = "corpus_tracks"
 TRACKS_VERSION = 2  # 2: the runtime's model layer (one arrays.npz)
-SAMPLE_VERSION = 4  # bump when the sample model's recipe changes (invalidates caches)
+SAMPLE_VERSION = 5  # 5: the training clips' tracks apart from the held-out ones; bump when the sample model's recipe changes (invalidates caches)
 # The sample model is built from the labels of the first 40 training clips: measured on the 30
 # held-out clips (benchmarks/bench_aam.py), models from more labelled clips tracked *worse*
 # (40 clips: 0.0108 IOD, 100: 0.0121, all 270: 0.0153, with 20 shape modes and scales
@@ -260,27 +260,36 @@ def load_tracks(folder, clips=None):
 
 
 # --- the GRID s1 sample model ------------------------------------------------------------------
+SAMPLE_CLIPS = ("all", "train")
+
+
 def sample_model(data_root=None, cache=None, n_train=None, *, bootstrap_model=False,
-                 progress=None, with_tracks=True, **options):
-    """GRID s1's default person-specific AAM and its tracks of all 300 clips, cached.
+                 progress=None, with_tracks=True, clips="all", **options):
+    """GRID s1's default person-specific AAM and its tracks of the corpus, cached.
 
     Built from the sparse labels of the first ``n_train`` training clips of
     :func:`facegraph.nodes.common.split_clips` (default :data:`SAMPLE_TRAIN_CLIPS` = 40, the
     best measured; ``n_train=0`` uses all 270),
     optionally rebuilt from the converged tracked frames of the training clips
-    (``bootstrap_model``), then every clip of the corpus tracked with the final model. The
-    result is kept in the runtime's one cache (``cache``: its root, as ``--cache``; default
-    :func:`facegraph.runtime.paths.cache_root`) through
-    :func:`facegraph.runtime.cache.memo`; a second call with the same recipe loads it, and
-    concurrent callers wait for one build.
+    (``bootstrap_model``), then the clips tracked with the final model. The result is kept in
+    the runtime's one cache (``cache``: its root, as ``--cache``; default
+    :func:`facegraph.runtime.paths.cache_root`) through :func:`facegraph.runtime.cache.memo`,
+    as two entries: the model with the 270 training clips' tracks, and the 30 held-out clips'
+    tracks (made only when first asked for: the text job indexes the training clips only, so
+    its first run does not track the held-out ones). A second call with the same recipe loads
+    them, and concurrent callers wait for one build.
 
+    ``clips``: ``"all"`` (the 300 clips) or ``"train"`` (the training clips only).
     ``with_tracks=False`` returns only the AAM, and reads only the model from a cached entry
-    (its 300 tracks take most of the loading time).
+    (its tracks take most of the loading time).
 
     Returns
     -------
-    (AAM, dict {clip name: ClipTrack}), or the AAM alone with ``with_tracks=False``
+    (AAM, dict {clip name: ClipTrack} in corpus order), or the AAM alone with
+    ``with_tracks=False``
     """
+    if clips not in SAMPLE_CLIPS:
+        raise InputError(f"sample_model: clips must be one of {SAMPLE_CLIPS}, got {clips!r}")
     root = _data_root(data_root) / "grid_s1"
     n_train = SAMPLE_TRAIN_CLIPS if n_train is None else int(n_train)
     key = {"what": "aam.sample_model", "version": SAMPLE_VERSION, "data": str(root),
@@ -291,9 +300,18 @@ def sample_model(data_root=None, cache=None, n_train=None, *, bootstrap_model=Fa
         aam = memo_load(key, root=cache, load=lambda folder: AAM.load(Path(folder) / "model"))
         if aam is not None:
             return aam
-    got = memo(key, lambda: _build_sample(root, n_train, bootstrap_model, progress, options),
-               root=cache, save=_save_sample, load=_load_sample)
-    return got if with_tracks else got[0]
+    aam, tracks = memo(key, lambda: _build_sample(root, n_train, bootstrap_model, progress,
+                                                  options),
+                       root=cache, save=_save_sample, load=_load_sample)
+    if not with_tracks:
+        return aam
+    names = read_grid_corpus(root).names()
+    if clips == "all":
+        held = [n for n in names if n not in tracks]
+        tracks = {**tracks, **memo({**key, "tracks": "held-out"},
+                                   lambda: _track_sample(aam, root, held, progress),
+                                   root=cache, save=save_tracks, load=load_tracks)}
+    return aam, {n: tracks[n] for n in names if n in tracks}
 
 
 def _save_sample(value, folder):
@@ -305,26 +323,33 @@ def _load_sample(folder):
     return AAM.load(Path(folder) / "model"), load_tracks(Path(folder) / "tracks")
 
 
+def _track_sample(aam, root, names, progress):
+    """Tracks of ``names`` over every core; damaged-frame warnings summarised once."""
+    with tempfile.TemporaryDirectory(prefix="facegraph-tracking-") as work:
+        tracks, messages = track_corpus_parallel(aam, root, names, work,
+                                                 progress=progress or (lambda *a: None))
+    note = summarise_warnings(messages, f"tracking {len(tracks)} clips of {root.name}")
+    if note:
+        warnings.warn(note, stacklevel=3)
+    return tracks
+
+
 def _build_sample(root, n_train, bootstrap_model, progress, options):
+    """The sample model and its tracks of the training clips."""
     report = progress or (lambda *a: None)
     corpus = read_grid_corpus(root)
-    train, _ = split_clips(corpus.names())
-    train = train[:n_train] if n_train else train
+    all_train, _ = split_clips(corpus.names())
+    train = all_train[:n_train] if n_train else all_train
     t0 = time.perf_counter()
     aam = build_from_corpus(corpus, train, progress=report, **options)
     t_build = time.perf_counter() - t0
     if bootstrap_model:
         tr = track_corpus(aam, corpus, train, progress=lambda i, n, c: report(i, n, "bootstrap"))
         aam = bootstrap(aam, corpus, tr, train)
-    # the tracks of all clips, over every core; damaged-frame warnings summarised once
-    with tempfile.TemporaryDirectory(prefix="facegraph-tracking-") as work:
-        tracks, messages = track_corpus_parallel(aam, root, corpus.names(), work,
-                                                 progress=report)
-    note = summarise_warnings(messages, f"tracking the {len(tracks)} clips of {root.name}")
-    if note:
-        warnings.warn(note, stacklevel=2)
+    tracks = _track_sample(aam, root, all_train, progress)
     conv = np.concatenate([t["converged"] for t in tracks.values()])
     aam.manifest["sample"] = {"data": str(root), "build_s": round(t_build, 2),
                               "total_s": round(time.perf_counter() - t0, 2),
+                              "tracked": "training clips",
                               "converged_fraction": float(conv.mean())}
     return aam, tracks

@@ -19,7 +19,7 @@ from facegraph.runtime.models import SaveModel
 from facegraph.runtime.paths import resolve_input_path
 
 from .blend import StillFollower
-from .corpus import bootstrap, build_from_corpus, sample_model, track_corpus
+from .corpus import SAMPLE_CLIPS, bootstrap, build_from_corpus, sample_model, track_corpus
 from .fit import Fitter, Tracker
 from .image import load_detector
 from .model import AAM, DEFAULTS, build_aam
@@ -146,19 +146,25 @@ class Save(SaveModel):
 
 
 class Sample(Node):
-    """GRID s1's sample model and its tracks of all 300 clips (cached on disk after the
-    first run)."""
+    """GRID s1's sample model and its tracks of all 300 clips, or of the 270 training clips
+    only (cached on disk after the first run; the held-out clips are tracked when first asked
+    for)."""
 
     type_name = "aam.sample"
-    version = "1"
+    version = "2"  # 2: clips
     outputs = {"aam": value("AAMModel", "the model"),
-               "tracks": value("CorpusTracks", "tracks of every GRID s1 clip")}
+               "tracks": value("CorpusTracks", "tracks of the GRID s1 clips")}
     params = {"n_train": Param(int, None, range=(3, None),
-                               doc="build from only the first N training clips")}
+                               doc="build from only the first N training clips"),
+              "clips": Param(str, "all", choices=SAMPLE_CLIPS,
+                             doc="the clips tracked: all 300, or the training clips of "
+                                 "split_clips (what a job that never looks at the held-out "
+                                 "clips needs)")}
 
     def finish(self):
         aam, tracks = sample_model(self.ctx.data_root or None, self.ctx.cache_root or None,
-                                   n_train=self.p["n_train"], progress=self.ctx.progress)
+                                   n_train=self.p["n_train"], progress=self.ctx.progress,
+                                   clips=self.p["clips"])
         return {"aam": aam, "tracks": tracks}
 
 

@@ -119,11 +119,11 @@ class AlignCorpus(Node):
     word boundaries kept beside GRID's own for checking. JSON-able, so the runtime caches it."""
 
     type_name = "text.align_corpus"
-    version = "2"  # 2: the corpus sound decoded at 16 kHz by FFmpeg (io.corpus_sound)
+    version = "3"  # 3: "heldout" (2: the corpus sound decoded at 16 kHz, io.corpus_sound)
     inputs = {"corpus": value("Corpus", "clips with video and .align (default: root)",
                               optional=True)}
     outputs = {"alignment": value("Json", "{clips: {clip: PhoneTrack}, grid_words, scores, "
-                                          "failed}")}
+                                          "failed, heldout}")}
     params = {
         "root": Param("path", "data:grid_s1", doc="GRID speaker folder (when no corpus)"),
         "clips": Param(list, None, doc="clip names (default: all)"),
@@ -137,8 +137,10 @@ class AlignCorpus(Node):
         self.corpus = values.get("corpus")
 
     def _corpus_sound(self):
-        """``(corpus, clip names, their 16 kHz sound)`` for the clips asked for (``clips``,
-        ``split``, ``count``), the sound decoded once and cached (io.corpus_sound)."""
+        """``(corpus, clip names, their 16 kHz sound, held-out clips)`` for the clips asked for
+        (``clips``, ``split``, ``count``), the sound decoded once and cached
+        (io.corpus_sound); the held-out clips are split_clips's of the whole corpus, whatever
+        part of it is aligned, so a consumer (text.build_units) keeps them out explicitly."""
         if self.corpus is not None:
             names = self.corpus.names()
         else:
@@ -157,15 +159,15 @@ class AlignCorpus(Node):
         cache = self.ctx.cache_root or None
         sound = corpus_sound(corpus, names, cache=cache,   # shared with speech.build_motion
                              progress=_progress(self, "decoding the corpus sound"))
-        return corpus, names, sound
+        return corpus, names, sound, held
 
     def finish(self):
-        corpus, names, sound = self._corpus_sound()
+        corpus, names, sound, held = self._corpus_sound()
         out = A.align_corpus(corpus=corpus, clips=names, confidence=self.p["confidence"],
                              progress=_progress(self, "align"), sound=sound)
         if out["failed"]:
             self.ctx.warn(f"{len(out['failed'])} clips did not align: {out['failed'][:5]}")
-        return {"alignment": out}
+        return {"alignment": {**out, "heldout": held}}
 
 
 class RecogniseCorpus(AlignCorpus):
@@ -175,17 +177,18 @@ class RecogniseCorpus(AlignCorpus):
     text.align_corpus (every clip succeeds, score 1, no word timings)."""
 
     type_name = "text.recognise_corpus"
-    version = "1"
+    version = "2"  # 2: "heldout"
     inputs = {"corpus": value("Corpus", "clips with their audio (default: root)",
                               optional=True)}
-    outputs = {"alignment": value("Json", "{clips: {clip: PhoneTrack}, scores, failed: []}")}
+    outputs = {"alignment": value("Json", "{clips: {clip: PhoneTrack}, scores, failed: [], "
+                                          "heldout}")}
     params = {k: v for k, v in AlignCorpus.params.items() if k != "confidence"}
 
     def finish(self):
-        corpus, names, sound = self._corpus_sound()
-        return {"alignment": A.align_corpus(corpus=corpus, clips=names, sound=sound,
-                                            recognise=True,
-                                            progress=_progress(self, "recognise"))}
+        corpus, names, sound, held = self._corpus_sound()
+        out = A.align_corpus(corpus=corpus, clips=names, sound=sound, recognise=True,
+                             progress=_progress(self, "recognise"))
+        return {"alignment": {**out, "heldout": held}}
 
 
 class BuildUnits(Node):
@@ -226,9 +229,12 @@ class BuildUnits(Node):
         aligned = self.alignment.get("clips", {}) if isinstance(self.alignment, dict) else {}
         names = sorted(set(self.tracks) & set(aligned))
         if self.p["split"] == "train":
-            # the held-out clips of the whole tracked corpus (the one split every figure
-            # uses), not a re-split of whatever subset was aligned
-            _, held = split_clips(sorted(self.tracks))
+            # the held-out clips of the whole corpus (the one split every figure uses): as the
+            # alignment names them (text.align_corpus), else split_clips of the tracked clips
+            # (then all of the corpus), never a re-split of whatever subset was aligned
+            held = self.alignment.get("heldout") if isinstance(self.alignment, dict) else None
+            if held is None:
+                _, held = split_clips(sorted(self.tracks))
             names = [c for c in names if c not in set(held)]
         what = f"indexing the phones of {len(names)} clips, their visual similarity"
         self.ctx.progress(0, 1, what)   # one stage, so a first run says what it is doing
