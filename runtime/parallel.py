@@ -34,6 +34,11 @@ def cpu_workers(limit=None):
 
 
 def _init_worker():
+    # One core per worker, as for a Dask worker (runtime.mapping.WORKER_ENV), set before the
+    # task's modules import OpenCV or open a video: with the workers on every core, OpenCV's
+    # parallel loops and FFmpeg's decoder threads only spin against the other workers.
+    from .mapping import WORKER_ENV
+    os.environ.update(WORKER_ENV)
     from threadpoolctl import threadpool_limits
     threadpool_limits(1)
     warnings.simplefilter("default")

@@ -139,10 +139,19 @@ def track_corpus(aam, corpus, clips=None, progress=None, fitter=None):
     return out
 
 
+_WORKER_MODEL = {}   # model folder -> the AAM a worker process loaded from it
+
+
 def _track_part(model_dir, root, names, out_dir):
     """Worker task of :func:`track_corpus_parallel`: track ``names`` of the GRID folder
-    ``root`` with the model in ``model_dir``, write them to ``out_dir``."""
-    aam = AAM.load(model_dir)
+    ``root`` with the model in ``model_dir``, write them to ``out_dir``. A worker loads the
+    model (and makes its fitter) once for all its tasks (0.25 CPU s a load: 7 s over 300
+    clips in tasks of 10); the folder is the caller's own temporary one, so it cannot change
+    between a worker's tasks."""
+    if model_dir not in _WORKER_MODEL:
+        _WORKER_MODEL.clear()
+        _WORKER_MODEL[model_dir] = AAM.load(model_dir)
+    aam = _WORKER_MODEL[model_dir]
     save_tracks(track_corpus(aam, read_grid_corpus(root, clips=names), names), out_dir)
     return out_dir
 

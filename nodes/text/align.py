@@ -440,20 +440,33 @@ def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progre
     return out
 
 
+_WORKER_ALIGNERS = {}   # (recognise, confidence) -> the worker process's aligner
+
+
 def _align_part(items, samples, confidence, min_score, out_path, recognise=False):
     """Worker task of :func:`align_corpus`: align ``items`` (their sound in the ``.npz`` file
-    ``samples``), write the result as JSON."""
+    ``samples``), write the result as JSON. A worker keeps its aligner for its next tasks:
+    making pocketsphinx's decoder and its first utterance (loading the acoustic model and
+    dictionary) cost about 0.3-0.5 CPU s, several clips' alignment, and the results do not
+    depend on what a decoder saw before (``cmn="batch"``)."""
     with np.load(samples, allow_pickle=False) as z:
         sound = {name: z[name] for name, _ in items}
+    key = (bool(recognise), bool(confidence))
+    if key not in _WORKER_ALIGNERS:
+        _WORKER_ALIGNERS[key] = PhoneRecogniser() if recognise else Aligner(confidence)
     Path(out_path).write_text(json.dumps(_align_items(items, sound, confidence, min_score,
-                                                      recognise=recognise)))
+                                                      recognise=recognise,
+                                                      aligner=_WORKER_ALIGNERS[key])))
     return out_path
 
 
-def _align_items(items, sound, confidence, min_score, progress=None, recognise=False):
+def _align_items(items, sound, confidence, min_score, progress=None, recognise=False,
+                 aligner=None):
     """Align ``(name, align path or None)`` items one after another (``sound``: their 16 kHz
-    samples), or recognise their phones."""
-    aligner = PhoneRecogniser() if recognise else Aligner(confidence=confidence)
+    samples), or recognise their phones (``aligner``: the Aligner or PhoneRecogniser to use,
+    default a new one)."""
+    if aligner is None:
+        aligner = PhoneRecogniser() if recognise else Aligner(confidence=confidence)
     out = {"clips": {}, "grid_words": {}, "scores": {}, "failed": [],
            "phone_set": "arpabet-nostress"}
     for i, (name, align_path) in enumerate(items):
