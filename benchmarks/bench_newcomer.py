@@ -1,8 +1,11 @@
 """The newcomer's figures: a cold quick start, CLI start-up, and lip-sync from audio alone.
 
 quickstart_cold_s              ``facegraph run graphs/text_to_face.json`` with an empty cache (what
-                               ``quickstart.sh`` runs after pip): the sample model, tracking 300
-                               clips, aligning 270, the unit index, the video
+                               ``quickstart.sh`` runs after pip): the sample model, tracking and
+                               aligning the 270 training clips, the unit index, the video
+quickstart_cold_cpu_s          the same run's CPU seconds (user + system of all its processes):
+                               what a shared machine does not blur (the wall time on 2 idle cores
+                               is about half of it plus the serial tail)
 cli_startup_s                  the slowest of ``facegraph validate GRAPH``, ``facegraph nodes`` and
                                ``facegraph --help`` (median of 5 runs each, a fresh process each)
 audio_only_lipsync_mouth_corr  held-out GRID s1 clips: unit selection driven by phones recognised
@@ -27,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-FIGURES = ["quickstart_cold_s", "cli_startup_s", "audio_only_lipsync_mouth_corr",
+FIGURES = ["quickstart_cold_s", "quickstart_cold_cpu_s", "cli_startup_s", "audio_only_lipsync_mouth_corr",
            "phone_frame_agreement", "phone_viseme_agreement"]
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -69,6 +72,49 @@ def quickstart_cold():
         if r.returncode != 0:
             raise RuntimeError(f"text_to_face failed:\n{r.stderr[-2000:]}")
     return secs, cpu, f"{before} before, {_load()} after"
+
+
+def cold_stages():
+    """``[(stage, wall s, CPU s here, CPU s in worker processes)]`` of the cold run's work done
+    one stage after another in this process (an empty cache in a temporary folder): where the
+    CPU seconds of ``quickstart_cold_cpu_s`` go. Run by ``bench_newcomer.py --stages``."""
+    from facegraph.nodes.aam.corpus import build_from_corpus, track_corpus_parallel
+    from facegraph.nodes.common import split_clips
+    from facegraph.nodes.io.corpus import corpus_sound, read_grid_corpus
+    from facegraph.nodes.text.align import align_corpus
+    from facegraph.nodes.text.unitsel import build_units
+    from facegraph.runtime.paths import data_root
+    from threadpoolctl import threadpool_limits
+
+    def cpu():
+        s, c = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(
+            resource.RUSAGE_CHILDREN)
+        return time.perf_counter(), s.ru_utime + s.ru_stime, c.ru_utime + c.ru_stime
+
+    rows, last = [], [cpu()]
+
+    def stage(name):
+        now = cpu()
+        rows.append((name,) + tuple(b - a for a, b in zip(last[0], now)))
+        last[0] = now
+
+    root = data_root() / "grid_s1"
+    corpus = read_grid_corpus(root)
+    train, _ = split_clips(corpus.names())
+    with tempfile.TemporaryDirectory(prefix="facegraph-stages-") as tmp:
+        with threadpool_limits(1):   # as aam.sample builds it beside the alignment workers
+            aam = build_from_corpus(corpus, train[:40])
+        stage("sample AAM from 40 clips' labels")
+        tracks, _ = track_corpus_parallel(aam, root, train, Path(tmp) / "tracks")
+        stage(f"tracking {len(train)} clips (workers)")
+        sound = corpus_sound(corpus, train, cache=Path(tmp) / "cache")
+        stage(f"decoding {len(train)} clips' sound")
+        alignment = align_corpus(root, train, sound=sound)
+        stage(f"aligning {len(train)} clips (workers)")
+        with threadpool_limits(1):
+            build_units(aam, tracks, alignment, train)
+        stage("unit index")
+    return rows
 
 
 def cli_startup(repeats=5):
@@ -160,6 +206,9 @@ def run(quick=False):
         figs["quickstart_cold_s"] = {"value": round(secs, 1), "unit": "s", "aim": "<= 40",
                                      "note": f"text_to_face.json from an empty cache, "
                                              f"{cpu:.0f} CPU s in all its processes; {load}"}
+        figs["quickstart_cold_cpu_s"] = {"value": round(cpu, 1), "unit": "CPU s",
+                                         "note": f"user + system of the same run's processes; "
+                                                 f"{load}"}
     start = cli_startup(3 if quick else 5)
     worst = max(start, key=lambda k: start[k][0])
     figs["cli_startup_s"] = {"value": round(start[worst][0], 3), "unit": "s", "aim": "< 1",
@@ -184,5 +233,10 @@ def run(quick=False):
 
 
 if __name__ == "__main__":
+    if "--stages" in sys.argv:
+        print(f"{'stage':<36} {'wall s':>7} {'CPU s':>7} {'workers CPU s':>14}   ({_load()})")
+        for name, wall, here, workers in cold_stages():
+            print(f"{name:<36} {wall:7.1f} {here:7.1f} {workers:14.1f}")
+        sys.exit(0)
     for name, fig in run(quick="--quick" in sys.argv).items():
         print(f"{name:<32} {fig['value']:.4g} {fig['unit']}  {fig['note']}")

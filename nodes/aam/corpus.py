@@ -18,7 +18,7 @@ import numpy as np
 
 from facegraph.nodes.common import Corpus, split_clips
 from facegraph.nodes.io.corpus import read_clip_landmarks, read_grid_corpus
-from facegraph.nodes.io.media import read_video
+from facegraph.nodes.io.media import iter_video_frames, read_video
 from facegraph.runtime import InputError
 from facegraph.runtime.cache import memo, memo_load
 from facegraph.runtime.models import read_model, write_model
@@ -72,11 +72,15 @@ def labelled_frames(corpus, clips=None):
         labels = _labels(clip)
         if not labels:
             continue
-        frames, _, _ = read_video(clip.video, stop=max(labels) + 1)
+        # only the labelled frames are kept (5 of a GRID clip's first 61, not all stacked)
+        frames, n = {}, 0
+        for n, (_, frame) in enumerate(iter_video_frames(clip.video, stop=max(labels) + 1), 1):
+            if n - 1 in labels:
+                frames[n - 1] = frame
         for k, pts in labels.items():
-            if k >= len(frames):
+            if k not in frames:
                 raise InputError(f"{clip.landmarks_dir}: landmarks for frame {k} but "
-                                 f"{clip.video} has {len(frames)} frames")
+                                 f"{clip.video} has {n} frames")
             L.append(pts)
             F.append(frames[k])
             where.append((clip.name, k))
@@ -350,7 +354,12 @@ def _build_sample(root, n_train, bootstrap_model, progress, options):
     all_train, _ = split_clips(corpus.names())
     train = all_train[:n_train] if n_train else all_train
     t0 = time.perf_counter()
-    aam = build_from_corpus(corpus, train, progress=report, **options)
+    # one BLAS thread: the model builds beside the corpus alignment's workers (text_to_face),
+    # where OpenBLAS's threads only spin against them (measured at load ~10: 3.5-5.1 -> 3.1-3.3
+    # CPU s)
+    from threadpoolctl import threadpool_limits
+    with threadpool_limits(1, user_api="blas"):
+        aam = build_from_corpus(corpus, train, progress=report, **options)
     t_build = time.perf_counter() - t0
     if bootstrap_model:
         tr = track_corpus(aam, corpus, train, progress=lambda i, n, c: report(i, n, "bootstrap"))
