@@ -11,9 +11,12 @@ clips, ``text.recognise_corpus``; ``speech.train_linear``) on the training clips
 phone loop, as ``text.align`` without a transcript), every recognition cached.
 The mouth opening is the inner-lip gap (iBUG points 62-66) of the predicted AAM shape, against
 the real one: the AAM track for GRID s1's 30 held-out clips; for the ten ``grid_others``
-speakers (six men, four women, one clip each), their own mouth, found on every frame by dlib's
-68-point predictor (the annotator of the data's shipped labels, which only cover 5 frames per
-clip), cached under the cache folder.
+speakers (six men, four women, one clip each), their own mouth on every frame, measured twice
+(the shipped labels only cover 5 frames per clip): tracked by the speaker's own face-folder AAM
+(``build_face`` on the clip, then its AAM tracks every frame: the headline figures, sub-pixel
+like GRID s1's reference) and found by dlib's 68-point predictor (the annotator of the shipped
+labels; integer pixels, so a 1-2 px mouth is coarsely quantised: the ``_dlib`` figures); both
+cached under the cache folder.
 
 Figures
 -------
@@ -22,9 +25,12 @@ voice_linear_mouth_corr             the same for the linear map
 mouth_articulation_ratio_voice      network: predicted / real std of the mouth opening per clip
 mouth_articulation_ratio_voice_linear
 voice_other_speakers_mouth_corr     network: mean over the ten grid_others speakers of r
-                                    against the speaker's own mouth (aim >= 0.75)
+                                    against the speaker's own mouth (own-face AAM track;
+                                    aim >= 0.75)
 voice_other_speakers_mouth_corr_min the worst of the ten (aim >= 0.6)
-voice_linear_other_speakers_mouth_corr
+voice_other_speakers_mouth_corr_dlib, voice_other_speakers_mouth_corr_dlib_min
+                                    the same against dlib's per-frame landmarks
+voice_linear_other_speakers_mouth_corr, voice_linear_other_speakers_mouth_corr_dlib
 voice_silence_rest                  network: mouth opening in 1 s of digital silence appended to
                                     held-out clips minus the real opening in the clip's own
                                     trailing silence, in standard deviations of the real opening
@@ -55,7 +61,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 FIGURES = ["voice_mouth_corr", "voice_linear_mouth_corr", "mouth_articulation_ratio_voice",
            "mouth_articulation_ratio_voice_linear", "voice_other_speakers_mouth_corr",
-           "voice_other_speakers_mouth_corr_min", "voice_linear_other_speakers_mouth_corr",
+           "voice_other_speakers_mouth_corr_min", "voice_other_speakers_mouth_corr_dlib",
+           "voice_other_speakers_mouth_corr_dlib_min", "voice_linear_other_speakers_mouth_corr",
+           "voice_linear_other_speakers_mouth_corr_dlib",
            "voice_silence_rest", "voice_linear_silence_rest", "voice_closure_open",
            "voice_linear_closure_open", "voice_train_s"]
 
@@ -171,19 +179,25 @@ def load_sample():
     return aam, tracks, corpus, train, held, feats, phones
 
 
+def voice_graph_params():
+    """The network's parameters in ``graphs/voice_to_face.json`` (what its train node gets)."""
+    params = json.loads((ROOT / "graphs" / "voice_to_face.json").read_text())["params"]
+    return {k: params[k] for k in ("hidden", "context", "members")}
+
+
 def train_default_network(corpus, tracks, aam, clips, feats, phones=None, **params):
-    """The network as voice_to_face's ``speech.train_network`` trains it (warped copies
-    included; reading the recognised ``phones`` when given)."""
+    """The network as voice_to_face's ``speech.train_network`` trains it (its parameters in
+    the graph, warped copies included; reading the recognised ``phones`` when given);
+    ``params`` override."""
     from facegraph.nodes.speech.common import warped_features
     from facegraph.nodes.speech.network import train_voice_network
-    from facegraph.nodes.speech.nodes_network import (DEFAULT_CONTEXT, DEFAULT_HIDDEN,
-                                                      DEFAULT_WARPS)
+    from facegraph.nodes.speech.nodes_network import DEFAULT_WARPS
     from facegraph.runtime.paths import cache_root
     warps = params.pop("warps", DEFAULT_WARPS)
     aug = warped_features(corpus, "mfcc", warps, clips=clips,
                           n_frames={c: len(tracks[c]["params"]) for c in clips},
                           cache_dir=cache_root())
-    params = dict({"hidden": DEFAULT_HIDDEN, "context": DEFAULT_CONTEXT}, **params)
+    params = dict(voice_graph_params(), **params)
     return train_voice_network(feats, tracks, clips, aam=aam, feature="mfcc",
                                feature_options={}, augmented=aug, phones=phones, **params)
 
@@ -281,8 +295,33 @@ def closure_open(model, aam, tracks, feats, corpus, clips, phones=None):
 # ------------------------------------------------------------------------------------------
 # figures
 # ------------------------------------------------------------------------------------------
+REFERENCES = {"face": "each speaker's own face-folder AAM track (build_face), every frame",
+              "dlib": "dlib's 68 points on every frame"}
+
+
+def _others_figures(tag, model, aam, others):
+    """The grid_others figures of one map: the headline against the speakers' own-face AAM
+    tracks (sub-pixel, like the AAM tracks GRID s1's held-out clips are scored against),
+    the same against dlib's per-frame landmarks (``_dlib``)."""
+    out = {}
+    for ref, suffix in (("face", ""), ("dlib", "_dlib")):
+        o = others_mouth(model, aam, others, ref)
+        worst = min(o, key=o.get)
+        head = not tag and not suffix
+        out[f"voice{tag}_other_speakers_mouth_corr{suffix}"] = {
+            "value": float(np.mean(list(o.values()))), "unit": "r",
+            "aim": ">= 0.75" if head else "report",
+            "note": f"10 grid_others speakers vs their own mouth ({REFERENCES[ref]}): "
+                    + ", ".join(f"{c} {v:.2f}" for c, v in o.items())}
+        if not tag:
+            out[f"voice_other_speakers_mouth_corr{suffix}_min"] = {
+                "value": o[worst], "unit": "r", "aim": ">= 0.6" if head else "report",
+                "note": f"worst: {worst} ({ref})"}
+    return out
+
+
 def run(quick=False):
-    from facegraph.nodes.speech.nodes_network import DEFAULT_HIDDEN, DEFAULT_WARPS
+    from facegraph.nodes.speech.nodes_network import DEFAULT_WARPS
     aam, tracks, corpus, train, held, feats, phones = load_sample()
     clips = train[:90] if quick else train
     others = other_speakers()
@@ -294,8 +333,6 @@ def run(quick=False):
     out = {}
     for tag, model in (("", net), ("_linear", lin)):
         r, art = heldout_mouth(model, aam, tracks, feats, held, phones)
-        o = others_mouth(model, aam, others)
-        worst = min(o, key=o.get)
         sil = silence_rest(model, aam, tracks, corpus, held[:10])
         out[f"voice{tag}_mouth_corr"] = {
             "value": r, "unit": "r", "aim": ">= 0.85" if not tag else "report",
@@ -303,14 +340,7 @@ def run(quick=False):
         out[f"mouth_articulation_ratio_voice{tag}"] = {
             "value": art, "unit": "ratio", "aim": "0.85..1.2",
             "note": f"predicted / real std of the inner-lip gap per clip; {where}"}
-        out[f"voice{tag}_other_speakers_mouth_corr"] = {
-            "value": float(np.mean(list(o.values()))), "unit": "r",
-            "aim": ">= 0.75" if not tag else "report",
-            "note": "10 grid_others speakers vs their own mouth (dlib, every frame): "
-                    + ", ".join(f"{c} {v:.2f}" for c, v in o.items())}
-        if not tag:
-            out["voice_other_speakers_mouth_corr_min"] = {
-                "value": o[worst], "unit": "r", "aim": ">= 0.6", "note": f"worst: {worst}"}
+        out.update(_others_figures(tag, model, aam, others))
         closure, n_onsets = closure_open(model, aam, tracks, feats, corpus, held, phones)
         out[f"voice{tag}_closure_open"] = {
             "value": closure, "unit": "sd", "aim": "<= 0.3",
@@ -319,12 +349,13 @@ def run(quick=False):
             "value": sil, "unit": "sd", "aim": "|x| <= 0.3",
             "note": "opening in 1 s of appended digital silence minus the real trailing-"
                     "silence opening, 10 held-out clips"}
+    g = voice_graph_params()
     out["voice_train_s"] = {
         "value": train_s, "unit": "s",
         "note": f"wall; {train_cpu:.0f} CPU s (one BLAS thread); MFCC + recognised phone classes, "
-                f"H={DEFAULT_HIDDEN}, warps "
-                f"{list(DEFAULT_WARPS)}, {net.n_iter_} L-BFGS iterations, {len(clips)} clips x "
-                f"{len(DEFAULT_WARPS)} copies"}
+                f"H={g['hidden']}, context {g['context']}, {g['members']} members averaged, "
+                f"warps {list(DEFAULT_WARPS)}, {net.n_iter_} L-BFGS iterations in all, "
+                f"{len(clips)} clips x {len(DEFAULT_WARPS)} copies"}
     return out
 
 
@@ -332,6 +363,9 @@ def run(quick=False):
 # the study: which speaker-independent inputs, measured
 # ------------------------------------------------------------------------------------------
 WARPS = (0.85, 0.9, 1.0, 1.1, 1.2)
+# what a row's parameters override (fixed here, not the graph's: a row means the same network
+# whatever voice_to_face now uses)
+STUDY_BASE = {"hidden": 20, "context": 6, "members": 1}
 PH = {"hidden": 20}
 STUDY = [  # (label, network parameters, warps, with recognised phone classes)
     ("MFCC, recordings only, H=10 (the issue-7 network)", {"hidden": 10}, (1.0,), False),
@@ -340,10 +374,13 @@ STUDY = [  # (label, network parameters, warps, with recognised phone classes)
     ("MFCC, warps 0.85..1.2, H=20 (the MFCC-only default)", {"hidden": 20}, WARPS, False),
     ("MFCC, warps 0.85..1.2, H=30", {"hidden": 30}, WARPS, False),
     ("MFCC + phone classes, recordings only, H=20", {"hidden": 20}, (1.0,), True),
-    ("MFCC + phone classes, warps 0.85..1.2, H=20 (issue-14 session 2)", PH, WARPS, True),
+    ("MFCC + phone classes, warps 0.85..1.2, H=20, context 6 (voice_to_face before)", PH,
+     WARPS, True),
     ("MFCC + phone classes, warps 0.85..1.2, H=30", {"hidden": 30}, WARPS, True),
-    ("the same H=20, seed 1", dict(PH, random_state=1), WARPS, True),
-    ("the same H=20, seed 2", dict(PH, random_state=2), WARPS, True),
+    ("MFCC + phone classes, warps, H=20, context 6, seed 1", dict(PH, random_state=1), WARPS,
+     True),
+    ("MFCC + phone classes, warps, H=20, context 6, seed 2", dict(PH, random_state=2), WARPS,
+     True),
     ("MFCC + phone classes, warps, H=20, 3 members averaged", dict(PH, members=3), WARPS, True),
     ("MFCC + phone classes, warps, H=20, 5 members averaged", dict(PH, members=5), WARPS, True),
     ("MFCC + phone classes, warps, H=20, outputs scaled by block (shape / appearance)",
@@ -354,11 +391,18 @@ STUDY = [  # (label, network parameters, warps, with recognised phone classes)
      True),
     ("MFCC + phone classes, warps, H=20, context 9 frames each side", dict(PH, context=9),
      WARPS, True),
+    ("MFCC + phone classes, warps, H=20, context 12 frames each side", dict(PH, context=12),
+     WARPS, True),
+    ("MFCC + phone classes, warps, H=20, context 9, 3 members averaged",
+     dict(PH, context=9, members=3), WARPS, True),
+    ("MFCC + phone classes, warps, H=20, context 9, 5 members averaged",
+     dict(PH, context=9, members=5), WARPS, True),
 ]
 
 
-def study_network(corpus, tracks, aam, train, feats, phones, params, warps):
-    """A study row's network, trained once and kept in the cache's memo (``(net, train_s)``)."""
+def study_network(corpus, tracks, aam, train, feats, phones, params, warps, refresh=False):
+    """A study row's network (``params`` over :data:`STUDY_BASE`), trained once and kept in
+    the cache's memo (``(net, train_s)``)."""
     from facegraph.nodes.speech.network import VoiceNetwork
     from facegraph.runtime.cache import memo
     key = {"what": "bench_voice.study_net", "v": 1, "params": params, "warps": list(warps),
@@ -367,17 +411,18 @@ def study_network(corpus, tracks, aam, train, feats, phones, params, warps):
     def fit():
         t0 = time.perf_counter()
         net = train_default_network(corpus, tracks, aam, train, feats, phones, warps=warps,
-                                    **params)
+                                    **dict(STUDY_BASE, **params))
         net.meta["study_train_s"] = time.perf_counter() - t0
         return net
 
-    net = memo(key, fit, save=lambda m, f: m.save(f), load=VoiceNetwork.load)
+    net = memo(key, fit, save=lambda m, f: m.save(f), load=VoiceNetwork.load, refresh=refresh)
     return net, net.meta["study_train_s"]
 
 
 def study(rows=None):
-    """The study table (``rows``: indices into :data:`STUDY`, default all); trained networks
-    are cached, so a table re-runs in minutes."""
+    """The study table (``rows``: indices into :data:`STUDY`, default all), merged into
+    ``benchmarks/results/voice_study.{json,md}``; trained networks are cached, so a table
+    re-runs in minutes."""
     aam, tracks, corpus, train, held, feats, phones = load_sample()
     others = other_speakers()
     out = []
@@ -398,17 +443,83 @@ def study(rows=None):
             row[f"others_{ref}_min"] = float(min(o.values()))
         out.append(row)
         print(row, flush=True)
-    lines = ["| variant | held-out r | articulation (no gain) | others mean / min (dlib) | "
-             "others mean / min (own-face AAM) | train s |", "|---|---|---|---|---|---|"]
-    lines += [f"| {w['variant']} | {w['heldout_r']:.3f} | {w['articulation']:.2f} "
-              f"({w['articulation_raw']:.2f}) | {w['others_dlib_mean']:.3f} / "
-              f"{w['others_dlib_min']:.3f} | {w['others_face_mean']:.3f} / "
-              f"{w['others_face_min']:.3f} | {w['train_s']:.0f} |" for w in out]
+    # rows measured by this code, merged by label (a run of some rows keeps the others)
+    store = RESULTS / "voice_study.json"
+    done = json.loads(store.read_text()) if store.exists() else {}
+    done.update({w["variant"]: w for w in out})
+    order = [label for label, *_ in STUDY if label in done]
     RESULTS.mkdir(parents=True, exist_ok=True)
-    if rows is None:
-        (RESULTS / "voice_study.md").write_text("\n".join(lines) + "\n")
+    store.write_text(json.dumps({k: done[k] for k in order}, indent=1))
+    lines = ["| variant | held-out r | articulation (no gain) | others mean / min (own-face AAM) "
+             "| others mean / min (dlib) | train s |", "|---|---|---|---|---|---|"]
+    lines += [f"| {w['variant']} | {w['heldout_r']:.3f} | {w['articulation']:.2f} "
+              f"({w['articulation_raw']:.2f}) | {w['others_face_mean']:.3f} / "
+              f"{w['others_face_min']:.3f} | {w['others_dlib_mean']:.3f} / "
+              f"{w['others_dlib_min']:.3f} | {w['train_s']:.0f} |"
+              for w in (done[k] for k in order)]
+    (RESULTS / "voice_study.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return out
+
+
+VTLN_WARPS = tuple(np.round(np.arange(0.80, 1.251, 0.05), 2))
+
+
+def vtln_study(components=(8, 32)):
+    """Test-time VTLN, measured (not used by voice_to_face: it lost): each recording's warp
+    chosen from :data:`VTLN_WARPS` by the maximum mean log-likelihood of its warped MFCCs 1-12
+    (frames louder than the training corpus's 30% energy quantile) under a diagonal GMM of the
+    training clips' MFCCs (the classic VTLN estimate), then the network of STUDY row 6 maps
+    the warped features. Prints r per speaker and the means, against both references."""
+    from sklearn.mixture import GaussianMixture
+
+    from facegraph.nodes.audio.features import clip_features
+    from facegraph.runtime.cache import memo, path_digest
+    from facegraph.runtime.paths import data_root
+    aam, tracks, corpus, train, held, feats, phones = load_sample()
+    others = other_speakers()
+    _, params, warps, _ = STUDY[6]
+    net, _ = study_network(corpus, tracks, aam, train, feats, phones, params, warps)
+    X = np.concatenate([feats[c] for c in train]).astype(np.float64)
+    floor = np.quantile(X[:, 0], 0.3)
+    videos = {c.name: c.video for c in corpus.clips}
+    videos.update({v.stem: v for v in (data_root() / "grid_others" / "video").glob("*.mpg")})
+
+    def warped(name, T):
+        return {w: memo({"what": "bench_voice.vtln_features", "v": 1, "T": T, "warp": w,
+                         "file": path_digest(videos[name])},
+                        lambda w=w: clip_features(videos[name], "mfcc", n_frames=T, warp=w))
+                for w in VTLN_WARPS}
+
+    def score(gmm, fw):
+        def ll(f):
+            f = np.asarray(f, np.float64)
+            loud = f[f[:, 0] > floor][:, 1:13]
+            return gmm.score(loud) if len(loud) > 10 else -np.inf
+        return max(fw, key=lambda w: ll(fw[w]))
+
+    for k in components:
+        gmm = GaussianMixture(k, covariance_type="diag", random_state=0, max_iter=200).fit(
+            X[X[:, 0] > floor][:, 1:13])
+        rows = {"face": [], "dlib": []}
+        for c, o in others.items():
+            fw = warped(c, len(o.features))
+            w = score(gmm, fw)
+            p = predicted_opening(net, np.asarray(fw[w]), aam, o.phones)
+            p1 = predicted_opening(net, o.features, aam, o.phones)
+            for ref in rows:
+                rows[ref].append((_r(p, getattr(o, ref)), _r(p1, getattr(o, ref))))
+            print(f"  {k} components: {c} warp {w:.2f}: r (own-face AAM) {rows['face'][-1][0]:.3f}"
+                  f" (unwarped {rows['face'][-1][1]:.3f})", flush=True)
+        held_r = []
+        for c in held:
+            fw = warped(c, len(tracks[c]["params"]))
+            p = predicted_opening(net, np.asarray(fw[score(gmm, fw)]), aam, phones[c])
+            held_r.append(_r(p, opening(tracks[c]["landmarks"])))
+        print(f"{k} components: held-out r {np.mean(held_r):.3f}; " + "; ".join(
+            f"others ({ref}) mean {np.mean([a for a, _ in v]):.3f} min "
+            f"{min(a for a, _ in v):.3f} (unwarped {np.mean([b for _, b in v]):.3f} / "
+            f"{min(b for _, b in v):.3f})" for ref, v in rows.items()), flush=True)
 
 
 def main(argv=None):
@@ -416,7 +527,11 @@ def main(argv=None):
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--study", action="store_true", help="the input study (several minutes)")
     ap.add_argument("--rows", type=int, nargs="*", help="only these rows of the study")
+    ap.add_argument("--vtln", action="store_true", help="the test-time VTLN measurement")
     args = ap.parse_args(argv)
+    if args.vtln:
+        vtln_study()
+        return
     if args.study:
         study(args.rows)
         return
