@@ -397,6 +397,10 @@ STUDY = [  # (label, network parameters, warps, with recognised phone classes)
      dict(PH, context=9, members=3), WARPS, True),
     ("MFCC + phone classes, warps, H=20, context 9, 5 members averaged",
      dict(PH, context=9, members=5), WARPS, True),
+    ("MFCC + phone classes, warps, H=30, context 9, 3 members averaged",
+     dict(PH, hidden=30, context=9, members=3), WARPS, True),
+    ("MFCC + phone classes, warps, H=20, context 10, 3 members averaged",
+     dict(PH, context=10, members=3), WARPS, True),
 ]
 
 
