@@ -78,14 +78,21 @@ def to_mono(waveform, sr=DEFAULT_SR, *, what="audio"):
     if not (isinstance(sr, (int, np.integer)) and sr > 0):
         raise InputError(f"{what}: target sample rate must be a positive integer, got {sr!r}")
     # Beyond full scale is clipping that happened at the source: clip there, before resampling
-    # (and again after, as the resampler's ringing can overshoot).
-    y = np.clip(samples, -1.0, 1.0)
-    if y.ndim == 2:  # the channels' mean, column by column (a strided axis-1 mean is ~20x slower)
-        y = sum(y[:, c] for c in range(y.shape[1])) * np.float32(1.0 / y.shape[1])
+    # (and again after, as the resampler's ringing can overshoot). In place on one copy: an
+    # hour of sound is 230 MB at 16 kHz, and each extra copy was part of the peak.
+    if samples.ndim == 1:
+        y = np.clip(samples, -1.0, 1.0)
+    else:  # the channels' mean, column by column (a strided axis-1 mean is ~20x slower)
+        y = np.clip(samples[:, 0], -1.0, 1.0)
+        for c in range(1, samples.shape[1]):
+            y += np.clip(samples[:, c], -1.0, 1.0)
+        if samples.shape[1] > 1:
+            y *= np.float32(1.0 / samples.shape[1])
     if int(orig_sr) != int(sr):
         import librosa  # deferred: heavy (CONTRIBUTING.md, "Imports")
         y = librosa.resample(y, orig_sr=float(orig_sr), target_sr=float(sr), res_type="soxr_hq")
-    return np.clip(np.ascontiguousarray(y, dtype=np.float32), -1.0, 1.0)
+    y = np.ascontiguousarray(y, dtype=np.float32)
+    return np.clip(y, -1.0, 1.0, out=y)
 
 
 def n_video_frames(n_samples, sr, fps=DEFAULT_FPS):
