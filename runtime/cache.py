@@ -55,15 +55,7 @@ def path_digest(path) -> str:
             return _digest_memo[key]
     h = hashlib.sha256()
     if p.is_dir():
-        for root, dirs, files in os.walk(p):
-            dirs.sort()
-            for name in sorted(files):
-                f = Path(root, name)
-                try:
-                    s = f.stat()
-                except OSError:
-                    continue
-                h.update(f"{f.relative_to(p)}\0{s.st_size}\0{s.st_mtime_ns}\n".encode())
+        _hash_folder(h, str(p), "")
         digest = "dir:" + h.hexdigest()
     else:
         with open(p, "rb") as fh:
@@ -73,6 +65,34 @@ def path_digest(path) -> str:
     with _memo_lock:
         _digest_memo[key] = digest
     return digest
+
+
+def _hash_folder(h, folder, rel):
+    """Hash the relative names, sizes and mtimes of the files under ``folder`` in ``os.walk``'s
+    top-down order (a folder's files sorted, then its sub-folders sorted; symbolic links to
+    folders not followed), with ``os.scandir`` and string paths: the data folder's 2,100 files
+    took 0.2 s through ``os.walk`` and ``pathlib``, a third of a warm run."""
+    try:
+        with os.scandir(folder) as it:
+            entries = list(it)
+    except OSError:
+        return
+    files, dirs = [], []
+    for e in entries:
+        try:
+            is_dir = e.is_dir()
+        except OSError:
+            is_dir = False
+        (dirs if is_dir else files).append(e)
+    for e in sorted(files, key=lambda e: e.name):
+        try:
+            s = os.stat(e.path)
+        except OSError:
+            continue
+        h.update(f"{rel}{e.name}\0{s.st_size}\0{s.st_mtime_ns}\n".encode())
+    for e in sorted(dirs, key=lambda e: e.name):
+        if not e.is_symlink():
+            _hash_folder(h, e.path, f"{rel}{e.name}/")
 
 
 def _canonical(v):

@@ -70,3 +70,39 @@ def test_unit_index_keeps_out_the_corpus_held_out_clips_not_a_resplit(grid_s1, g
     out = run_node(BuildUnits, {"split": "all"}, {"model": grid_aam, "tracks": tracks,
                                                   "alignment": both})
     assert set(out["units"].clip_names_) == indexed | set(corpus_held[:2])
+
+
+def test_folder_digest_is_os_walks_and_sees_nested_changes(tmp_path):
+    """runtime.cache.path_digest of a folder: the relative names, sizes and mtimes in os.walk's
+    top-down order (so digests made before the scandir rewrite still match), links to folders
+    not followed; a nested file's change changes it."""
+    import hashlib
+    from pathlib import Path
+
+    from facegraph.runtime import cache
+
+    root = tmp_path / "data"
+    (root / "b" / "deep").mkdir(parents=True)
+    (root / "a").mkdir()
+    for rel, text in (("z.txt", "1"), ("b/x.txt", "22"), ("b/deep/y.txt", "333"),
+                      ("a/w.txt", "4444")):
+        (root / rel).write_text(text)
+    (root / "link").symlink_to(root / "b", target_is_directory=True)
+
+    def walk_digest(p):
+        h = hashlib.sha256()
+        for r, dirs, files in os.walk(p):
+            dirs.sort()
+            for name in sorted(files):
+                st = Path(r, name).stat()
+                h.update(f"{Path(r, name).relative_to(p)}\0{st.st_size}\0{st.st_mtime_ns}\n"
+                         .encode())
+        return "dir:" + h.hexdigest()
+
+    cache._digest_memo.clear()
+    first = cache.path_digest(root)
+    assert first == walk_digest(root)
+    (root / "b" / "deep" / "y.txt").write_text("changed")
+    cache._digest_memo.clear()
+    again = cache.path_digest(root)
+    assert again != first and again == walk_digest(root)
