@@ -15,6 +15,7 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from facegraph.nodes.common import Corpus, split_clips
 from facegraph.nodes.io.corpus import read_clip_landmarks, read_grid_corpus
@@ -357,7 +358,6 @@ def _build_sample(root, n_train, bootstrap_model, progress, options):
     # one BLAS thread: the model builds beside the corpus alignment's workers (text_to_face),
     # where OpenBLAS's threads only spin against them (measured at load ~10: 3.5-5.1 -> 3.1-3.3
     # CPU s)
-    from threadpoolctl import threadpool_limits
     with threadpool_limits(1, user_api="blas"):
         aam = build_from_corpus(corpus, train, progress=report, **options)
     t_build = time.perf_counter() - t0
