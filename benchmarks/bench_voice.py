@@ -401,6 +401,8 @@ STUDY = [  # (label, network parameters, warps, with recognised phone classes)
      dict(PH, hidden=30, context=9, members=3), WARPS, True),
     ("MFCC + phone classes, warps, H=20, context 10, 3 members averaged",
      dict(PH, context=10, members=3), WARPS, True),
+    ("the same (context 10, 3 members), seed 1", dict(PH, context=10, members=3, random_state=1),
+     WARPS, True),
 ]
 
 
