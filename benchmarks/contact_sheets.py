@@ -62,7 +62,7 @@ def seams_3d(path, yaws=(0, 40, -40, 150)):
     from test_3d_support import dense_for, mean_params
 
     from facegraph.nodes.aam import sample_model
-    from facegraph.nodes.render.mesh3d import AppearanceTexture, MeshRenderer, dense_vertices
+    from facegraph.nodes.render.mesh3d import AppearanceTexture, dense_vertices
     aam, _ = sample_model()
     dense = dense_for(aam)
     P = mean_params(aam)
@@ -75,18 +75,24 @@ def seams_3d(path, yaws=(0, 40, -40, 150)):
             ("before", dict(erode=2, fill="nearest", backdrop=False), False, clamped, (0, 0, 0, 0)),
             ("after", {}, True, dense.uv, dense.uv_pad)):
         tex = AppearanceTexture(aam, pad=pad, **fill)(P[0, 4 + aam.n_shape:])
-        tiles = []
-        for yaw in yaws:
-            with MeshRenderer(dense.triangles, uv, size=(240, 320), yaw=yaw,
-                              cull_back=cull) as r:
-                img = r.render(verts, tex)
-            cv2.putText(img, f"{label}, yaw {yaw}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                        (255, 255, 0), 1)
-            tiles.append(img)
-        rows.append(np.concatenate(tiles, axis=1))
+        rows.append(_turned_row(dense.triangles, uv, verts, tex, label, yaws,
+                                size=(240, 320), cull_back=cull))
     cv2.imwrite(str(path), np.concatenate(rows, axis=0)[..., ::-1],
                 [cv2.IMWRITE_PNG_COMPRESSION, 9])
     print(path)
+
+
+def _turned_row(triangles, uv, verts, tex, label, yaws, **renderer):
+    """One textured mesh rendered at each yaw, labelled, side by side."""
+    from facegraph.nodes.render.mesh3d import MeshRenderer
+    tiles = []
+    for yaw in yaws:
+        with MeshRenderer(triangles, uv, yaw=yaw, **renderer) as r:
+            img = r.render(verts, tex)
+        cv2.putText(img, f"{label}, yaw {yaw}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
+                    (255, 255, 0), 1)
+        tiles.append(img)
+    return np.concatenate(tiles, axis=1)
 
 
 def faces_3d(path, yaws=(0, 35, -35)):
@@ -99,7 +105,7 @@ def faces_3d(path, yaws=(0, 35, -35)):
 
     from facegraph.nodes.aam.dense import DenseAAM
     from facegraph.nodes.face import resolve_face
-    from facegraph.nodes.render.mesh3d import AppearanceTexture, MeshRenderer, dense_vertices
+    from facegraph.nodes.render.mesh3d import AppearanceTexture, dense_vertices
     folder = ROOT / "out" / "sheets" / "fgnet_dense"
     subprocess.run([sys.executable, "-m", "facegraph", "run", str(ROOT / "graphs/build_3d.json"),
                     "--set", "model=fgnet", "--set", "corpus=data:talking_face",
@@ -111,15 +117,8 @@ def faces_3d(path, yaws=(0, 35, -35)):
         P = mean_params(aam)
         verts = dense_vertices(dense, aam, P)[0]
         tex = AppearanceTexture(aam, pad=dense.uv_pad)(P[0, 4 + aam.n_shape:])
-        tiles = []
-        for yaw in yaws:
-            with MeshRenderer(dense.triangles, dense.uv, size=(360, 360), yaw=yaw,
-                              zoom=1.3) as r:
-                img = r.render(verts, tex)
-            cv2.putText(img, f"{name}, yaw {yaw}", (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45,
-                        (255, 255, 0), 1)
-            tiles.append(img)
-        rows.append(np.concatenate(tiles, axis=1))
+        rows.append(_turned_row(dense.triangles, dense.uv, verts, tex, name, yaws,
+                                size=(360, 360), zoom=1.3))
     cv2.imwrite(str(path), np.concatenate(rows, axis=0)[..., ::-1],
                 [cv2.IMWRITE_PNG_COMPRESSION, 9])
     print(path)
