@@ -190,8 +190,7 @@ def test_fill_continues_the_skin(grid):
     P = mean_params(aam)
     texture = AppearanceTexture(aam, pad=dense.uv_pad)
     tex = texture(P[0, 4 + aam.n_shape:]).astype(float)
-    fill = texture._fill
-    face = fill.face
+    face = texture.face
     flat = tex.copy()
     flat[~face] = np.median(tex[face], axis=0)
 

@@ -476,15 +476,28 @@ class TextureFill:
             # where each outside texel sits among the unknowns
             self._pick = np.searchsorted(unknown, self._outside_idx)
 
+    def filled_columns(self, columns):
+        """Columns of texel values (h w, C) float32, set on the face texels, with the rest filled.
+
+        The fill is linear in the face texels, so any number of images (or of an appearance
+        model's modes) are filled by one solve, and the fill of a linear combination is the
+        combination of the fills."""
+        columns = np.asarray(columns, np.float32)
+        if self.fill == "nearest" or not len(self._outside_idx):
+            return columns
+        # Fortran order: SuperLU solves column by column, and C order makes it ~8x slower
+        x = self._lu.solve(np.asfortranarray(self._rhs @ columns[self._known]))
+        out = columns.copy()
+        out[self._outside_idx] = x[self._pick]
+        return out
+
     def smoothed(self, filled):
         """``filled`` (h, w, 3), whose face texels are set, with the rest filled."""
         if self.fill == "nearest" or not len(self._outside_idx):
             return filled
         flat = np.ascontiguousarray(filled).reshape(-1, filled.shape[-1])
-        x = self._lu.solve(np.asarray(self._rhs @ flat[self._known].astype(np.float32)))
-        out = flat.copy()
-        out[self._outside_idx] = np.clip(x[self._pick] + 0.5, 0, 255).astype(out.dtype)
-        return out.reshape(filled.shape)
+        out = self.filled_columns(flat)
+        return np.clip(out + 0.5, 0, 255).astype(filled.dtype).reshape(filled.shape)
 
     def __call__(self, image):
         """(h, w, 3) -> (h, w, 3) filled copy."""
@@ -493,8 +506,8 @@ class TextureFill:
 
 class AppearanceTexture:
     """The AAM appearance for lambda as a texture: ``aam.appearance_image`` followed by
-    :class:`TextureFill`, fused into one product, one gather and the fill's solve (every face
-    texel reads the appearance-vector pixel it shows).
+    :class:`TextureFill`, fused: the mean and the modes are gathered and filled once, so a
+    texture is one product (every face texel reads the appearance-vector pixel it shows).
 
     Parameters
     ----------
@@ -521,23 +534,32 @@ class AppearanceTexture:
         index[rp[:, 0], rp[:, 1]] = np.arange(len(rp))
         mask = np.zeros((h, w), bool)
         mask[top:top + h0, left:left + w0] = aam.ref_mask
-        self._mean = np.asarray(aam.app_mean, np.float32).reshape(-1)
-        self._modes = np.asarray(aam.app_modes, np.float32)
+        mean = np.asarray(aam.app_mean, np.float32).reshape(-1)
+        modes = np.asarray(aam.app_modes, np.float32)
         reference = None
         if backdrop:
             reference = np.zeros((h, w, 3), np.uint8)
-            reference[rp[:, 0], rp[:, 1]] = np.clip(self._mean, 0, 255).reshape(-1, 3)
-        fill = self._fill = TextureFill(mask, erode=erode, reference=reference, fill=fill)
-        self._gather = index[fill._rows, fill._cols].reshape(-1)
+            reference[rp[:, 0], rp[:, 1]] = np.clip(mean, 0, 255).reshape(-1, 3)
+        fill = TextureFill(mask, erode=erode, reference=reference, fill=fill)
+        gather = index[fill._rows, fill._cols].reshape(-1)
+        # The texture is linear in lambda (the fill is linear too), so the mean and every mode
+        # are gathered and filled once here: a frame is then one product over the texture, not
+        # a product, a gather and a sparse solve (4.6 ms a frame at 3 colours).
+        basis = np.concatenate([mean[None], modes]).reshape(len(modes) + 1, -1, 3)[:, gather]
+        n = basis.shape[0]
+        filled = fill.filled_columns(basis.transpose(1, 0, 2).reshape(h * w, n * 3))
+        basis = filled.reshape(h * w, n, 3).transpose(1, 0, 2).reshape(n, -1)
+        self.face = fill.face       # (h, w) bool: the texels that show the face, not the fill
+        self._tex_mean = np.ascontiguousarray(basis[0])
+        self._tex_modes = np.ascontiguousarray(basis[1:])
         self.shape = (h, w, 3)
 
     def __call__(self, lam):
         """lambda (n_app,) -> (h, w, 3) uint8."""
         # einsum, not @: a (n_app,) x (n_app, 3 n_pixels) product through BLAS spins up its
         # threads and is ~20x slower on a busy 2-core machine.
-        v = self._mean + np.einsum("k,kn->n", np.asarray(lam, np.float32), self._modes)
-        v = np.clip(v, 0, 255).astype(np.uint8).reshape(-1, 3)
-        return self._fill.smoothed(v[self._gather].reshape(self.shape))
+        v = self._tex_mean + np.einsum("k,kn->n", np.asarray(lam, np.float32), self._tex_modes)
+        return np.clip(v + 0.5, 0, 255).astype(np.uint8).reshape(self.shape)
 
 
 def appearance_textures(aam, params, texture=None, *, pad=(0, 0, 0, 0)):
