@@ -7,6 +7,7 @@ failed run leaves the previous output untouched.
 
 from __future__ import annotations
 
+import contextlib
 import mmap
 import os
 import zipfile
@@ -35,6 +36,19 @@ def _unlink(p):
         os.unlink(p)
     except OSError:
         pass
+
+
+@contextlib.contextmanager
+def _atomic_file(path, suffix):
+    """Yield a temporary path beside ``path``; when the block ends without an error it replaces
+    ``path`` in one rename, on an error it is removed and ``path`` is left as it was."""
+    tmp = _temp_beside(path, suffix)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        _unlink(tmp)
+        raise
 
 
 def _check_frames(frames, where):
@@ -385,14 +399,8 @@ def write_track(path, track, fps=25.0):
     Path
     """
     track = check_track(track, path, fps, cast=False)
-    tmp = _temp_beside(path, ".npz")
-    try:
-        with open(tmp, "wb") as f:
-            savez_blocks(f, track, {k: d for k, d in _TRACK_DTYPES.items() if k in track})
-        os.replace(tmp, path)
-    except BaseException:
-        _unlink(tmp)
-        raise
+    with _atomic_file(path, ".npz") as tmp, open(tmp, "wb") as f:
+        savez_blocks(f, track, {k: d for k, d in _TRACK_DTYPES.items() if k in track})
     return Path(path)
 
 
@@ -453,22 +461,16 @@ def write_track_csv(path, track, fps=25.0):
         cols.extend(track["params"].T)
         names += [f"p{i}" for i in range(track["params"].shape[1])]
         fmts += ["%.9g"] * track["params"].shape[1]
-    tmp = _temp_beside(path, ".csv")
-    try:  # in blocks of rows: an hour-long track is never one table of text in memory
-        with open(tmp, "w", encoding="utf-8", newline="") as f:
-            f.write(",".join(names) + "\n")
-            for i in range(0, len(t), _BLOCK_ROWS):
-                rows = slice(i, i + _BLOCK_ROWS)
-                np.savetxt(f, np.column_stack([c[rows] for c in cols]), fmt=fmts,
-                           delimiter=",")
-                for key in ("landmarks", "params"):  # a memmapped track's pages read so far
-                    if key in track and len(track[key][rows]):
-                        b = track[key][rows]
-                        _release_pages(track[key], b.ctypes.data + b.nbytes)
-        os.replace(tmp, path)
-    except BaseException:
-        _unlink(tmp)
-        raise
+    # in blocks of rows: an hour-long track is never one table of text in memory
+    with _atomic_file(path, ".csv") as tmp, open(tmp, "w", encoding="utf-8", newline="") as f:
+        f.write(",".join(names) + "\n")
+        for i in range(0, len(t), _BLOCK_ROWS):
+            rows = slice(i, i + _BLOCK_ROWS)
+            np.savetxt(f, np.column_stack([c[rows] for c in cols]), fmt=fmts, delimiter=",")
+            for key in ("landmarks", "params"):  # a memmapped track's pages read so far
+                if key in track and len(track[key][rows]):
+                    b = track[key][rows]
+                    _release_pages(track[key], b.ctypes.data + b.nbytes)
     return Path(path)
 
 
@@ -524,14 +526,8 @@ def write_png(path, frame):
     ok, buf = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
     if not ok:
         raise InputError(f"{path}: PNG encoding failed")
-    tmp = _temp_beside(path, ".png")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(buf.tobytes())
-        os.replace(tmp, path)
-    except BaseException:
-        _unlink(tmp)
-        raise
+    with _atomic_file(path, ".png") as tmp, open(tmp, "wb") as f:
+        f.write(buf.tobytes())
     return Path(path)
 
 
@@ -619,13 +615,8 @@ def plot_track(path, track, columns=None, title=None):
     if title:
         axes[0].set_title(title)
     fig.tight_layout()
-    tmp = _temp_beside(path, ".png")
-    try:
+    with _atomic_file(path, ".png") as tmp:
         fig.savefig(tmp, format="png")
-        os.replace(tmp, path)
-    except BaseException:
-        _unlink(tmp)
-        raise
     return Path(path)
 
 
