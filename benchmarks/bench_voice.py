@@ -403,7 +403,26 @@ STUDY = [  # (label, network parameters, warps, with recognised phone classes)
      dict(PH, context=10, members=3), WARPS, True),
     ("the same (context 10, 3 members), seed 1", dict(PH, context=10, members=3, random_state=1),
      WARPS, True),
+    # chosen on the validation clips (validation_clips), not on the held-out ones
+    ("context 10, 3 members, H=30", dict(PH, hidden=30, context=10, members=3), WARPS, True),
+    ("context 10, 5 members", dict(PH, context=10, members=5), WARPS, True),
+    ("context 8, 3 members", dict(PH, context=8, members=3), WARPS, True),
+    ("context 10, 3 members, warps 0.8..1.25", dict(PH, context=10, members=3),
+     (0.8, 0.9, 1.0, 1.1, 1.25), True),
+    ("context 10, 3 members, warps 0.8..1.3 (6 copies)", dict(PH, context=10, members=3),
+     (0.8, 0.9, 1.0, 1.1, 1.2, 1.3), True),
+    ("context 10, 3 members, alpha 200", dict(PH, context=10, members=3, alpha=200.0), WARPS,
+     True),
 ]
+
+
+def validation_clips(net, train, warps):
+    """The training clips ``net`` held back for early stopping (and its articulation gain):
+    whole recordings (with their warped copies) its weights were not fitted to, where
+    variants are compared before the held-out clips are looked at. The network's inputs are
+    ordered clip by clip, the original then each warped copy (``_training_clips``)."""
+    n_sets = 1 + sum(float(w) != 1.0 for w in warps)
+    return sorted({train[i // n_sets] for i in net.val_clips_})
 
 
 def study_network(corpus, tracks, aam, train, feats, phones, params, warps, refresh=False):
@@ -425,6 +444,10 @@ def study_network(corpus, tracks, aam, train, feats, phones, params, warps, refr
     return net, net.meta["study_train_s"]
 
 
+def _fmt(v):
+    return "—" if v is None else f"{v:.3f}"
+
+
 def study(rows=None):
     """The study table (``rows``: indices into :data:`STUDY`, default all), merged into
     ``benchmarks/results/voice_study.{json,md}``; trained networks are cached, so a table
@@ -437,12 +460,14 @@ def study(rows=None):
         net, s = study_network(corpus, tracks, aam, train, feats,
                                phones if with_phones else None, params, warps)
         r, art = heldout_mouth(net, aam, tracks, feats, held, phones)
+        val_r, _ = heldout_mouth(net, aam, tracks, feats, validation_clips(net, train, warps),
+                                 phones)
         gain = net.gain_.copy()
         net.gain_[:] = 1
         _, raw = heldout_mouth(net, aam, tracks, feats, held, phones)
         net.gain_ = gain
-        row = {"variant": label, "heldout_r": r, "articulation": art, "articulation_raw": raw,
-               "train_s": s}
+        row = {"variant": label, "val_r": val_r, "heldout_r": r, "articulation": art,
+               "articulation_raw": raw, "train_s": s}
         for ref in ("dlib", "face"):
             o = others_mouth(net, aam, others, ref)
             row[f"others_{ref}_mean"] = float(np.mean(list(o.values())))
@@ -456,9 +481,11 @@ def study(rows=None):
     order = [label for label, *_ in STUDY if label in done]
     RESULTS.mkdir(parents=True, exist_ok=True)
     store.write_text(json.dumps({k: done[k] for k in order}, indent=1))
-    lines = ["| variant | held-out r | articulation (no gain) | others mean / min (own-face AAM) "
-             "| others mean / min (dlib) | train s |", "|---|---|---|---|---|---|"]
-    lines += [f"| {w['variant']} | {w['heldout_r']:.3f} | {w['articulation']:.2f} "
+    lines = ["| variant | validation r | held-out r | articulation (no gain) | others mean / min "
+             "(own-face AAM) | others mean / min (dlib) | train s |",
+             "|---|---|---|---|---|---|---|"]
+    lines += [f"| {w['variant']} | {_fmt(w.get('val_r'))} | {w['heldout_r']:.3f} "
+              f"| {w['articulation']:.2f} "
               f"({w['articulation_raw']:.2f}) | {w['others_face_mean']:.3f} / "
               f"{w['others_face_min']:.3f} | {w['others_dlib_mean']:.3f} / "
               f"{w['others_dlib_min']:.3f} | {w['train_s']:.0f} |"
@@ -528,13 +555,97 @@ def vtln_study(components=(8, 32)):
             f"{min(b for _, b in v):.3f})" for ref, v in rows.items()), flush=True)
 
 
+def _speech_span(track, fps=FPS):
+    """``(first, last + 1)`` video frames of a PhoneTrack's speech (its first and last phone
+    that is not a pause)."""
+    sp = [(a, b) for p, a, b in zip(track["phone"], track["start_s"], track["end_s"])
+          if p not in ("SIL", "SP")]
+    return int(sp[0][0] * fps), int(np.ceil(sp[-1][1] * fps))
+
+
+def ceiling():
+    """What any s1-trained predictor can reach on the grid_others clips, and what limits it.
+
+    Per speaker, r of the mouth opening against the speaker's own mouth (own-face AAM track,
+    ``face``; dlib, ``dlib``) of: unit selection over GRID s1's training clips (lip-sync's path,
+    ``text.unit_select`` defaults) from (a) the clip's true transcript (its name spells it)
+    forced-aligned on its own audio, ``transcript_*``, (b) the phones recognised from the audio
+    alone, ``recognised_*``; (c) voice_to_face's network, ``network_*``. Then where the loss
+    is: r over the speech only (first to last phone of the forced alignment, ``*_speech_r``)
+    and the rest posture, the mean opening in the clip's pauses minus that in its speech in
+    the clip's own sd (``rest_ref_sd`` for the speaker, ``rest_net_sd`` for the network: GRID
+    s1's habit). Checks of the reference: the own-face track's and dlib's gap at the 5 shipped
+    labelled frames minus the labels' gap, mean absolute px. Writes
+    ``benchmarks/results/voice_ceiling.json``; prints a table."""
+    from bench_text import _alignment
+
+    from facegraph.nodes.aam import sample_model
+    from facegraph.nodes.common import split_clips
+    from facegraph.nodes.io.corpus import grid_sentence, read_clip_landmarks
+    from facegraph.nodes.io.media import read_audio
+    from facegraph.nodes.speech.nodes_network import DEFAULT_WARPS
+    from facegraph.nodes.text.align import Aligner, grid_clips
+    from facegraph.nodes.text.unitsel import build_units
+    from facegraph.runtime.paths import data_root
+    root, base = data_root() / "grid_s1", data_root() / "grid_others"
+    names = grid_clips(root)
+    train, _ = split_clips(names)
+    aam, tracks = sample_model()
+    alignment, _ = _alignment(root, names)
+    units = build_units(aam, tracks, alignment, [c for c in train if c in alignment["clips"]])
+    _, _, corpus, _, _, feats, phones = load_sample()
+    net, _ = study_network(corpus, tracks, aam, train, feats, phones, voice_graph_params(),
+                           DEFAULT_WARPS)
+    aligner = Aligner()
+    out = {}
+    for c, o in other_speakers().items():
+        w = read_audio(base / "video" / f"{c}.mpg")
+        forced = aligner.align(w.mono(), w.sr, grid_sentence(c), c)
+        t0, t1 = _speech_span(forced)
+        pause = np.r_[0:max(t0 - 1, 1), t1 + 1:len(o.face)]
+
+        def rest(x):
+            return float((np.nanmean(x[pause]) - np.nanmean(x[t0:t1])) / np.nanstd(x))
+
+        preds = {"transcript": opening(aam.landmarks(units.synthesize(forced)[0])),
+                 "recognised": opening(aam.landmarks(units.synthesize(o.phones)[0])),
+                 "network": predicted_opening(net, o.features, aam, o.phones)}
+        row = {}
+        for key, p in preds.items():
+            T = min(len(p), len(o.face))
+            for ref in ("face", "dlib"):
+                row[f"{key}_{ref}"] = _r(p[:T], getattr(o, ref)[:T])
+            row[f"{key}_speech_r"] = _r(p[t0:t1], o.face[t0:t1])
+        row["rest_ref_sd"], row["rest_net_sd"] = rest(o.face), rest(preds["network"])
+        labels = read_clip_landmarks(base / "landmarks" / c)
+        f = np.array(sorted(labels))
+        gap = opening(np.stack([labels[k] for k in f]))
+        row["face_minus_label_px"] = float(np.nanmean(np.abs(o.face[f] - gap)))
+        row["dlib_minus_label_px"] = float(np.nanmean(np.abs(o.dlib[f] - gap)))
+        row["face_sd_px"], row["align_score"] = float(np.nanstd(o.face)), float(forced["score"])
+        out[c] = row
+        print(f"{c:16s} " + " ".join(f"{k} {v:.2f}" for k, v in row.items()), flush=True)
+    print("mean " + " ".join(f"{k} {np.mean([r[k] for r in out.values()]):.3f}"
+                             for k in next(iter(out.values()))))
+    print("min  " + " ".join(f"{k} {np.min([r[k] for r in out.values()]):.3f}"
+                             for k in next(iter(out.values()))))
+    RESULTS.mkdir(parents=True, exist_ok=True)
+    (RESULTS / "voice_ceiling.json").write_text(json.dumps(out, indent=1))
+    return out
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true")
     ap.add_argument("--study", action="store_true", help="the input study (several minutes)")
     ap.add_argument("--rows", type=int, nargs="*", help="only these rows of the study")
     ap.add_argument("--vtln", action="store_true", help="the test-time VTLN measurement")
+    ap.add_argument("--ceiling", action="store_true",
+                    help="unit selection from the true transcript vs the grid_others mouths")
     args = ap.parse_args(argv)
+    if args.ceiling:
+        ceiling()
+        return
     if args.vtln:
         vtln_study()
         return
