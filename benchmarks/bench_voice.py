@@ -21,6 +21,8 @@ cached under the cache folder.
 Figures
 -------
 voice_mouth_corr                    network: per-clip Pearson r of the mouth opening, held out
+voice_val_mouth_corr                the same on the network's validation clips (training clips
+                                    held back for early stopping): variants are chosen on it
 voice_linear_mouth_corr             the same for the linear map
 mouth_articulation_ratio_voice      network: predicted / real std of the mouth opening per clip
 mouth_articulation_ratio_voice_linear
@@ -59,7 +61,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-FIGURES = ["voice_mouth_corr", "voice_linear_mouth_corr", "mouth_articulation_ratio_voice",
+FIGURES = ["voice_mouth_corr", "voice_val_mouth_corr", "voice_linear_mouth_corr", "mouth_articulation_ratio_voice",
            "mouth_articulation_ratio_voice_linear", "voice_other_speakers_mouth_corr",
            "voice_other_speakers_mouth_corr_min", "voice_other_speakers_mouth_corr_dlib",
            "voice_other_speakers_mouth_corr_dlib_min", "voice_linear_other_speakers_mouth_corr",
@@ -350,6 +352,12 @@ def run(quick=False):
             "note": "opening in 1 s of appended digital silence minus the real trailing-"
                     "silence opening, 10 held-out clips"}
     g = voice_graph_params()
+    val = validation_clips(net, clips, DEFAULT_WARPS)
+    out["voice_val_mouth_corr"] = {
+        "value": heldout_mouth(net, aam, tracks, feats, val, phones)[0], "unit": "r",
+        "note": f"the network on its {len(val)} validation clips (training clips held back for "
+                f"early stopping and the articulation gain, never fitted): where variants "
+                f"are compared (--study), before the held-out clips"}
     out["voice_train_s"] = {
         "value": train_s, "unit": "s",
         "note": f"wall; {train_cpu:.0f} CPU s (one BLAS thread); MFCC + recognised phone classes, "
@@ -575,7 +583,9 @@ def ceiling():
     and the rest posture, the mean opening in the clip's pauses minus that in its speech in
     the clip's own sd (``rest_ref_sd`` for the speaker, ``rest_net_sd`` for the network: GRID
     s1's habit). Checks of the reference: the own-face track's and dlib's gap at the 5 shipped
-    labelled frames minus the labels' gap, mean absolute px. Writes
+    labelled frames minus the labels' gap, mean absolute px. The same rest and speech-only
+    measures on GRID s1's held-out clips, and the network blended with unit selection from
+    the recognised phones (a weight per row; validation clips to choose it on). Writes
     ``benchmarks/results/voice_ceiling.json``; prints a table."""
     from bench_text import _alignment
 
@@ -583,6 +593,8 @@ def ceiling():
     from facegraph.nodes.common import split_clips
     from facegraph.nodes.io.corpus import grid_sentence, read_clip_landmarks
     from facegraph.nodes.io.media import read_audio
+    from facegraph.nodes.speech.common import full_params
+    from facegraph.nodes.speech.network import network_inputs
     from facegraph.nodes.speech.nodes_network import DEFAULT_WARPS
     from facegraph.nodes.text.align import Aligner, grid_clips
     from facegraph.nodes.text.unitsel import build_units
@@ -593,7 +605,7 @@ def ceiling():
     aam, tracks = sample_model()
     alignment, _ = _alignment(root, names)
     units = build_units(aam, tracks, alignment, [c for c in train if c in alignment["clips"]])
-    _, _, corpus, _, _, feats, phones = load_sample()
+    _, _, corpus, _, held, feats, phones = load_sample()
     net, _ = study_network(corpus, tracks, aam, train, feats, phones, voice_graph_params(),
                            DEFAULT_WARPS)
     aligner = Aligner()
@@ -629,6 +641,43 @@ def ceiling():
                              for k in next(iter(out.values()))))
     print("min  " + " ".join(f"{k} {np.min([r[k] for r in out.values()]):.3f}"
                              for k in next(iter(out.values()))))
+    out = {"others": out, "grid_s1_heldout": {}, "blend": {}}
+    # GRID s1's own held-out clips, the same measures (his forced alignment of the corpus)
+    s1 = out["grid_s1_heldout"]
+    for c in (c for c in held if c in alignment["clips"]):
+        t0, t1 = _speech_span(alignment["clips"][c])
+        ref = opening(tracks[c]["landmarks"])
+        p = predicted_opening(net, feats[c], aam, phones[c])
+        pause = np.r_[0:max(t0 - 1, 1), t1 + 1:len(ref)]
+        for k, v in (("rest_ref_sd", (ref[pause].mean() - ref[t0:t1].mean()) / ref.std()),
+                     ("rest_net_sd", (p[pause].mean() - p[t0:t1].mean()) / p.std()),
+                     ("network_speech_r", _r(p[t0:t1], ref[t0:t1]))):
+            s1.setdefault(k, []).append(float(v))
+    s1.update({k: float(np.mean(v)) for k, v in s1.items()})
+    print("GRID s1 held out: " + " ".join(f"{k} {v:.3f}" for k, v in s1.items()))
+    # the network blended with unit selection from the recognised phones, AAM parameters
+    # w * network + (1 - w) * unit selection; w to be chosen on the validation clips
+    sets = {"validation": [(c, feats[c], phones[c], opening(tracks[c]["landmarks"]), c)
+                           for c in validation_clips(net, train, DEFAULT_WARPS)],
+            "heldout": [(c, feats[c], phones[c], opening(tracks[c]["landmarks"]), None)
+                        for c in held],
+            "others": [(c, o.features, o.phones, o.face, None)
+                       for c, o in other_speakers().items()]}
+    weights = np.round(np.arange(0.5, 1.001, 0.1), 2)
+    for name, items in sets.items():
+        rs = {float(w): [] for w in weights}
+        for c, f, ph, ref, own in items:
+            pn = full_params(_predict(net)(network_inputs(net, f, ph)), aam.default_similarity)
+            ex = units.clip_names_.index(own) if own in units.clip_names_ else None
+            pu = units.synthesize(ph, exclude_clip=ex)[0]   # never the clip's own recording
+            T = min(len(pn), len(pu), len(ref))
+            for w in weights:
+                rs[float(w)].append(_r(opening(aam.landmarks(w * pn[:T] + (1 - w) * pu[:T])),
+                                       ref[:T]))
+        out["blend"][name] = {w: {"mean": float(np.mean(v)), "min": float(np.min(v))}
+                              for w, v in rs.items()}
+        print(f"blend {name}: " + " ".join(f"{w:.1f} {np.mean(v):.3f}/{np.min(v):.2f}"
+                                           for w, v in rs.items()), flush=True)
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "voice_ceiling.json").write_text(json.dumps(out, indent=1))
     return out
