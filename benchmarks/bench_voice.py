@@ -571,6 +571,15 @@ def _speech_span(track, fps=FPS):
     return int(sp[0][0] * fps), int(np.ceil(sp[-1][1] * fps))
 
 
+def lagged_r(p, ref, max_lag=3):
+    """``{lag: r}`` of ``p[t + lag]`` against ``ref[t]`` (lag > 0: the prediction shows a
+    frame late what the reference shows now), lags ``-max_lag .. max_lag`` video frames."""
+    n = min(len(p), len(ref))
+    p, ref = np.asarray(p[:n]), np.asarray(ref[:n])
+    return {lag: _r(p[max(lag, 0):n + min(lag, 0)], ref[max(-lag, 0):n - max(lag, 0)])
+            for lag in range(-max_lag, max_lag + 1)}
+
+
 def ceiling():
     """What any s1-trained predictor can reach on the grid_others clips, and what limits it.
 
@@ -582,7 +591,8 @@ def ceiling():
     is: r over the speech only (first to last phone of the forced alignment, ``*_speech_r``)
     and the rest posture, the mean opening in the clip's pauses minus that in its speech in
     the clip's own sd (``rest_ref_sd`` for the speaker, ``rest_net_sd`` for the network: GRID
-    s1's habit). Checks of the reference: the own-face track's and dlib's gap at the 5 shipped
+    s1's habit); the network's best lag (:func:`lagged_r`, an audio-video offset of the
+    recording would show here) and its r there. Checks of the reference: the own-face track's and dlib's gap at the 5 shipped
     labelled frames minus the labels' gap, mean absolute px. The same rest and speech-only
     measures on GRID s1's held-out clips, and the network blended with unit selection from
     the recognised phones (a weight per row; validation clips to choose it on). Writes
@@ -629,6 +639,9 @@ def ceiling():
                 row[f"{key}_{ref}"] = _r(p[:T], getattr(o, ref)[:T])
             row[f"{key}_speech_r"] = _r(p[t0:t1], o.face[t0:t1])
         row["rest_ref_sd"], row["rest_net_sd"] = rest(o.face), rest(preds["network"])
+        lags = lagged_r(preds["network"], o.face)
+        row["network_best_lag"] = int(max(lags, key=lags.get))
+        row["network_best_lag_r"] = lags[row["network_best_lag"]]
         labels = read_clip_landmarks(base / "landmarks" / c)
         f = np.array(sorted(labels))
         gap = opening(np.stack([labels[k] for k in f]))
@@ -651,7 +664,8 @@ def ceiling():
         pause = np.r_[0:max(t0 - 1, 1), t1 + 1:len(ref)]
         for k, v in (("rest_ref_sd", (ref[pause].mean() - ref[t0:t1].mean()) / ref.std()),
                      ("rest_net_sd", (p[pause].mean() - p[t0:t1].mean()) / p.std()),
-                     ("network_speech_r", _r(p[t0:t1], ref[t0:t1]))):
+                     ("network_speech_r", _r(p[t0:t1], ref[t0:t1])),
+                     ("network_lag1_r", lagged_r(p, ref)[1])):
             s1.setdefault(k, []).append(float(v))
     s1.update({k: float(np.mean(v)) for k, v in s1.items()})
     print("GRID s1 held out: " + " ".join(f"{k} {v:.3f}" for k, v in s1.items()))
