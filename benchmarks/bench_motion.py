@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 FIGURES = ["text_head_motion_ratio", "text_head_step_ratio", "text_motion_run_s",
-           "text_eye_motion_ratio", "text_blinks_per_min",
+           "text_eye_motion_ratio", "text_blinks_per_min", "text_blinks_per_min_validation",
            "mouth_articulation_ratio_text", "mouth_articulation_ratio_lipsync",
            "lipsync_mouth_corr", "lipsync_closure_ratio", "lipsync_silence_ratio",
            "resynth_face_ssim", "resynth_face_ssim_build_face"]
@@ -67,6 +67,28 @@ def _stats(L):
     return {"head": float(np.linalg.norm(head.std(0))), "eye": float(eye.std()),
             "head_step": float(np.linalg.norm(np.diff(head, axis=0), axis=1).mean()),
             "blinks": M.detect_blinks(eye)[1], "mouth": mouth_opening(L), "frames": len(L)}
+
+
+def _text_validation(aam, tracks, units, corpus, clips, speak, seeds=(0, 1)):
+    """The text figures on training clips (the validation split choices are made on): each
+    clip's transcript spoken by espeak-ng, unit selection with the clip's own instances
+    excluded, against the clip's track; blinks per minute and the head ratios, over ``seeds``."""
+    real = [_stats(np.asarray(tracks[c]["landmarks"])) for c in clips]
+    spoken = {c: speak(corpus[c].transcript)[1] for c in clips}
+    synth = []
+    for s in seeds:
+        for i, c in enumerate(clips):
+            ex = units.clip_names_.index(c)
+            path = units.motion_path(spoken[c], seed=i + 1000 * s, exclude_clip=ex)
+            synth.append(_stats(aam.landmarks(units.synthesize(spoken[c], path=path)[0])))
+    bpm = lambda xs: sum(x["blinks"] for x in xs) / (sum(x["frames"] for x in xs) / 1500.0)  # noqa: E731
+    mean = lambda xs, k: np.mean([x[k] for x in xs])  # noqa: E731
+    return {"value": float(bpm(synth)), "unit": "per min", "aim": f"~ real ({bpm(real):.1f})",
+            "note": f"{len(clips)} training clips (validation: each clip's own instances "
+                    f"excluded, {len(seeds)} seeds): blinks in the synthesised faces; the "
+                    f"tracked speaker on the same clips {bpm(real):.1f}/min; head motion "
+                    f"{mean(synth, 'head') / mean(real, 'head'):.2f}x, head step "
+                    f"{mean(synth, 'head_step') / mean(real, 'head_step'):.2f}x his"}
 
 
 def run(quick=False):
@@ -198,6 +220,9 @@ def run(quick=False):
             "note": f"{n}: the sample AAM's fit rendered over the clip (feather 2), grey SSIM "
                     f"over the face hull, every 5th frame; worst clip {np.min(ssim):.3f}"},
     }
+    val = [c for c in train if c in units.clip_names_]
+    figs["text_blinks_per_min_validation"] = _text_validation(
+        aam, t, units, corpus, val[::4] if quick else val, speak)
     figs["resynth_face_ssim_build_face"] = _build_face_ssim(quick)
     if not quick:
         tmp = RESULTS.with_suffix(".tmp")

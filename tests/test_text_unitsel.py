@@ -122,6 +122,41 @@ def test_unit_selection_carries_the_whole_face_of_its_recordings(text_corpus, un
         units.synthesize(tr, path=path[:-1])
 
 
+def test_whole_face_runs_play_the_recorded_frames(grid_s1, text_corpus, units):
+    """Inside a run the head pose is the recording's own at a whole frame (not resampled
+    between frames, which half-closed blinks of a frame or two), and the blinks that the
+    runs play come out in the face: on the held-out transcripts spoken by espeak-ng, the
+    synthesised faces blink at least half as often as the recordings they play do."""
+    from facegraph.nodes.io.corpus import read_grid_corpus
+    from facegraph.nodes.speech import motion as M
+    aam, _, _, _, held = text_corpus
+    said = {c.name: c.transcript for c in read_grid_corpus(grid_s1).clips}
+    played = shown = 0
+    for i, c in enumerate(held):
+        _, tr = E.synthesize(said[c])
+        path = units.motion_path(tr, seed=i)
+        out, _ = units.synthesize(tr, path=path, smoothing=0.1)
+        ts, te = np.asarray(tr["start_s"]), np.asarray(tr["end_s"])
+        first = units.runs(tr, path)
+        t = np.arange(len(out)) / units.fps
+        ph = np.clip(np.searchsorted(te, t, side="right"), 0, len(te) - 1)
+        f = first[ph]
+        # frames of one run, more than the cross-fade away from its joins
+        start_t = ts[f]
+        end_t = np.array([te[np.flatnonzero(first == r).max()] for r in f])
+        inner = (t > start_t + 0.15) & (t < end_t - 0.15)
+        rec = units.inst_clip_[path[f]]
+        pos = (units.inst_t0_[path[f]] - start_t + t) * units.fps
+        g = units.clip_start_[rec] + np.round(pos).astype(int)
+        want = M.compose_pose(units.default_similarity_, units.pose_[g])
+        np.testing.assert_allclose(out[inner, :4], want[inner], atol=1e-6)
+        # the recorded blinks these frames play, against the blinks of the face shown
+        b = units.blink_[g]
+        played += int(np.sum(np.diff(np.r_[0, b.astype(int)]) == 1))
+        shown += M.detect_blinks(M.eye_opening(aam.landmarks(out)))[1]
+    assert played > 0 and shown >= 0.5 * played, (shown, played)
+
+
 def test_missing_phone_backs_off_and_is_reported(units):
     track = {"phone": ["SIL", "ZH", "OY", "SIL"], "start_s": [0, 0.2, 0.3, 0.5],
              "end_s": [0.2, 0.3, 0.5, 0.8]}

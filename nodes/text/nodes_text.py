@@ -259,7 +259,7 @@ class UnitSelect(Node):
     off to the most similar present phone (reported)."""
 
     type_name = "text.unit_select"
-    version = "5"  # 5: whole-face runs carried over several phones (UnitIndex.motion_path)
+    version = "6"  # 6: runs play whole recorded frames; 5: whole-face runs carried over phones
     inputs = {
         "phones": value("PhoneTrack", "target phones with times"),
         "units": value("UnitIndex", "text.build_units output"),

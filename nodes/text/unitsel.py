@@ -701,7 +701,10 @@ class UnitIndex(EstimatorFolder):
         picks in one recording (:meth:`runs`; its head motion and blinks unwarped),
         cross-faded between runs."""
         first = self._runs(path, ts, te)[phone]
-        src = self.inst_t0_[path[first]] + (t - ts[first])
+        # each run's offset (recording - output time) in whole frames: the recorded frames play
+        # as they were (resampled between frames, a blink closed for a frame or two only
+        # half-closes)
+        src = t + np.round((self.inst_t0_[path[first]] - ts[first]) * self.fps) / self.fps
         rec = self.inst_clip_[path[first]]
         T = len(out)
         pose = _overlap_add(frame, self._sample(rec, src, self.pose_), w, T)
