@@ -2,7 +2,7 @@
 """Contact sheets of the face graphs' output, for looking at motion and seams frame by frame.
 
     python benchmarks/contact_sheets.py [--tag after] [--out docs/figures]
-    python benchmarks/contact_sheets.py --seams-3d | --faces-3d [--tag after]
+    python benchmarks/contact_sheets.py --seams-3d | --faces-3d [--tag after] | --folds-3d
 
 Runs ``text_to_face``, ``voice_to_face``, ``clone_batch`` (one clip, onto the woman) and
 ``preview`` offscreen (the dense 3D face, turning through 240 degrees) into
@@ -124,6 +124,45 @@ def faces_3d(path, yaws=(0, 35, -35)):
     print(path)
 
 
+def folds_3d(path, names=("grid_s1", "fgnet", "woman", "man"), size=360):
+    """The dense mesh of each face's mean shape (the texture's frame), folded triangles filled
+    red and ringed: top row with the harmonic rows of ``RBFMeshFitter.untangle`` only (before),
+    bottom row with the folds left relaxed (after)."""
+    from facegraph.nodes.aam.dense import RBFMeshFitter, _signed_area, load_face_mesh
+    from facegraph.nodes.face import resolve_face
+    mesh = load_face_mesh()
+    tri = mesh.triangles
+    a0 = _signed_area(mesh.vertices, tri)
+    reliable = np.abs(a0) > 0.1 * np.median(np.abs(a0))
+    rows = []
+    for label, relax in (("before", False), ("after", True)):
+        tiles = []
+        for name in names:
+            s0 = np.asarray(resolve_face(name).aam.shape_mean, float).reshape(-1, 2)
+            f = RBFMeshFitter().fit(mesh)
+            f.untangle(s0, relax=relax)
+            V = f.transform(s0)[:, :2]
+            bad = np.flatnonzero(reliable & (np.sign(_signed_area(V, tri)) != np.sign(a0)))
+            lo, hi = V.min(0), V.max(0)
+            k = 0.9 * size / (hi - lo).max()
+            P = ((V - (lo + hi) / 2) * k + size / 2).astype(np.float32)
+            img = np.zeros((size, size, 3), np.uint8)
+            pts = np.round(P * 8).astype(np.int32)        # 3 bits of subpixel precision
+            for t in bad:
+                cv2.fillPoly(img, [pts[tri[t]]], (255, 40, 40), cv2.LINE_AA, shift=3)
+            cv2.polylines(img, list(pts[tri]), True, (110, 110, 110), 1, cv2.LINE_AA, shift=3)
+            for t in bad:
+                c = P[tri[t]].mean(0)
+                cv2.circle(img, (int(c[0]), int(c[1])), 12, (255, 60, 60), 1, cv2.LINE_AA)
+            cv2.putText(img, f"{name} {label}: {len(bad)} folded", (4, 14),
+                        cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 0), 1)
+            tiles.append(img)
+        rows.append(np.concatenate(tiles, axis=1))
+    cv2.imwrite(str(path), np.concatenate(rows, axis=0)[..., ::-1],
+                [cv2.IMWRITE_PNG_COMPRESSION, 9])
+    print(path)
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tag", default="after")
@@ -134,7 +173,13 @@ def main(argv=None):
     ap.add_argument("--faces-3d", action="store_true",
                     help="only the 3D mean faces of GRID s1 and FGNET "
                          "(sheet_3d_faces_<tag>.png, under a minute)")
+    ap.add_argument("--folds-3d", action="store_true",
+                    help="only the dense meshes of the four faces, folded triangles marked, "
+                         "before/after (sheet_3d_folds.png, seconds)")
     args = ap.parse_args(argv)
+    if args.folds_3d:
+        folds_3d(Path(args.out) / "sheet_3d_folds.png")
+        return
     if args.seams_3d:
         seams_3d(Path(args.out) / "sheet_3d_seams.png")
         return

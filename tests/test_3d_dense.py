@@ -242,11 +242,15 @@ def test_nrsfm_node_from_corpus_and_tracks():
 def test_untangle_removes_the_folds_at_the_mouth_corners(grid, mesh):
     """On GRID s1's mean shape the RBF folds triangles over in the cheek between the nose wing
     and the mouth corner (their texture showed mirrored: a crease); untangling the operator
-    leaves at most one (with jaw points 1 and 4 on the mirrors of 15 and 12), keeps the landmarks
-    exact, and the dense model records both counts."""
+    and relaxing what is left leaves none, keeps the landmarks exact, and the dense model records
+    both counts."""
     from facegraph.nodes.aam.dense import _signed_area
     aam, dense = grid
-    assert dense.info["folds_untangled"][1] <= 1
+    assert dense.info["folds_untangled"][1] == 0
+    for V in (dense.mean2d, dense.mean3d):     # the texture's frame and the 3D face alike
+        a = _signed_area(V, dense.triangles)
+        ref = _signed_area(load_face_mesh().vertices, dense.triangles)
+        assert not np.any((np.abs(ref) > 0.1 * np.median(np.abs(ref))) & (np.sign(a) != np.sign(ref)))
     s0 = np.asarray(aam.shape_mean, float).reshape(-1, 2)
     f = RBFMeshFitter().fit(mesh)
     a0 = _signed_area(mesh.vertices, mesh.triangles)
@@ -258,6 +262,37 @@ def test_untangle_removes_the_folds_at_the_mouth_corners(grid, mesh):
 
     n0 = folds(f)
     before, after = f.untangle(s0)
-    assert before == n0 >= 5 and after == folds(f) <= 1
+    assert before == n0 >= 5 and after == folds(f) == 0
     np.testing.assert_allclose(f.transform(s0)[mesh.landmark_index, :2], s0, atol=0.05)
     assert f.untangle(s0)[0] == after          # idempotent on what is left
+
+
+@pytest.mark.parametrize("name", ["grid_s1", "fgnet", "woman", "man"])
+def test_no_folded_triangle_on_any_face_we_have(name, mesh):
+    """The dense mesh of every face we ship (GRID s1's sample model, FGNET's face built from
+    his recording, the GRID woman brbk7n and man swiz3n) has no triangle the wrong way round
+    for its mean shape: the harmonic rows leave some (the nose wing beside iBUG 34/35, the
+    woman's lower lip) and relaxing their free vertices removes them, by a few pixels at most,
+    without moving a landmark or changing the modes' displacements."""
+    from facegraph.nodes.aam.dense import _signed_area
+    from facegraph.nodes.face import resolve_face
+    s0 = np.asarray(resolve_face(name).aam.shape_mean, float).reshape(-1, 2)
+    a0 = _signed_area(mesh.vertices, mesh.triangles)
+    reliable = np.abs(a0) > 0.1 * np.median(np.abs(a0))
+
+    def folds(V):
+        return int((reliable & (np.sign(_signed_area(V, mesh.triangles)) != np.sign(a0))).sum())
+
+    f = RBFMeshFitter().fit(mesh)
+    raw = f.transform(s0)
+    before, after = f.untangle(s0)
+    V = f.transform(s0)
+    assert before == folds(raw) > 0 and after == folds(V) == 0
+    np.testing.assert_allclose(V[mesh.landmark_index, :2], s0, atol=0.05)
+    harmonic = RBFMeshFitter().fit(mesh)    # the harmonic rows alone, on the generic's rest
+    harmonic.interp_ = f.interp_
+    iod = np.linalg.norm(s0[36:42].mean(0) - s0[42:48].mean(0))
+    moved = np.linalg.norm((V - harmonic.transform(s0))[:, :2], axis=1)
+    assert 0 < moved.max() < 0.1 * iod and (moved > 0).sum() < 50   # a local fix
+    d = np.random.default_rng(0).normal(0, 1, (68, 2))
+    np.testing.assert_allclose(f.displace(d), harmonic.displace(d))   # modes: same operator

@@ -234,6 +234,9 @@ class RBFMeshFitter:
         ``Phi_all @ (Phi + reg I)^-1``: dense displacement = ``interp_ @ sparse displacement``.
     depth_interp_ : np.ndarray [shape=(n_vertices, n_landmarks)]
         ``Phi_all @ (Phi + depth_reg I)^-1``, for the z displacement of 3D shapes.
+    rest_ : np.ndarray [shape=(n_vertices, 3)]
+        The rest positions the displacements are added to: the mesh's vertices, with the free
+        vertices of folds :meth:`untangle` could not remove moved.
     size_ : float
         The mesh size used to scale ``width``.
     condition_ : float
@@ -276,6 +279,7 @@ class RBFMeshFitter:
         self._A2 = np.ascontiguousarray(C[:, :2] - mu2)                 # centred constraints
         self._A2perp = np.ascontiguousarray(np.column_stack([-self._A2[:, 1], self._A2[:, 0]]))
         self._var2 = float((self._A2 ** 2).sum())
+        self.rest_ = V.copy()
         self._V2c = V[:, :2] - mu2
         return self
 
@@ -305,14 +309,13 @@ class RBFMeshFitter:
         d = X.shape[1]
         if d == 2:
             return self._transform2d(X)
-        V = self.mesh_.vertices
-        C = V[idx]
+        C = self.mesh_.vertices[idx]
         sim = umeyama(C, X)
         s, R, t = sim
         # Interpolate in the generic mesh's frame (where the kernel was factorised): map the
         # target into it, displace, map back.
         Xm = (X - t) @ R / s
-        return apply_similarity(sim, V + self.displace(Xm - C))
+        return apply_similarity(sim, self.rest_ + self.displace(Xm - C))
 
     def _transform2d(self, X):
         """:meth:`transform` of a 2D shape, with the similarity in closed form around the precomputed
@@ -325,47 +328,73 @@ class RBFMeshFitter:
         # target in the mesh frame, minus the constraints: B R / s - A
         resid = B @ (np.array([[ca, -sa], [sa, ca]]) / s2) - self._A2
         xy = (self._V2c + self.interp_ @ resid) @ np.array([[ca, sa], [-sa, ca]]) + mu
-        return np.column_stack([xy, self.mesh_.vertices[:, 2] * np.sqrt(s2)])
+        return np.column_stack([xy, self.rest_[:, 2] * np.sqrt(s2)])
 
-    def untangle(self, shape):
+    def untangle(self, shape, *, relax=True, max_iter=100):
         """Remove the folds the interpolation makes for ``shape``; returns (folds before, after).
 
         Where the landmark map and the sparse shape disagree on the order of nearby points
         (the cheek between the nose wing and the mouth corner), the RBF folds triangles over:
-        their texture shows mirrored, a crease from the mouth corner into the cheek. The rows
-        of :attr:`interp_` of the free vertices of the folded triangles and their neighbours
-        are replaced by the harmonic interpolation of the rows around them (the displacement
-        of each vertex the mean of its neighbours'), which is fold-free away from the
-        constraints. The operator stays linear, so every shape it makes dense (modes, 3D)
-        gets the same fix. Triangles nearly edge-on in the mesh's frontal view (area under a
-        tenth of the median) have no reliable orientation and are not counted.
+        their texture shows mirrored, a crease from the mouth corner into the cheek. First the
+        rows of :attr:`interp_` of the free vertices of the folded triangles and their
+        neighbours are replaced by the harmonic interpolation of the rows around them (the
+        displacement of each vertex the mean of its neighbours'), which removes most folds
+        away from the constraints and stays linear, so every shape made dense (modes, 3D)
+        gets the same fix. Harmonic *displacements* do not keep the generic mesh's small
+        triangles the right way round where the displacement changes fast (the nose wing
+        beside iBUG 34 and 35, squeezed by a map that puts them nearer the centre than 31 and
+        32; a woman's lower lip): there the *positions* of the free vertices of what is still
+        folded (and their neighbours) are relaxed towards their neighbours' mean until no
+        triangle is folded (Laplacian smoothing, 1-3 steps on the faces we have, at most a
+        few pixels), and kept as rest positions (:attr:`rest_`, in the mesh's frame), so the
+        mean shape is fold-free and the modes' displacements are unchanged. Triangles nearly
+        edge-on in the mesh's frontal view (area under a tenth of the median) have no
+        reliable orientation and are not counted. ``relax=False``: the harmonic rows only
+        (what was done before; the contact sheet's "before").
         """
         self._check_fitted()
         tri = self.mesh_.triangles
         a0 = _signed_area(self.mesh_.vertices, tri)
         reliable = np.abs(a0) > 0.1 * np.median(np.abs(a0))
 
-        def folds():
-            return np.flatnonzero(reliable & (np.sign(_signed_area(
-                self.transform(shape), tri)) != np.sign(a0)))
+        def folds(V):
+            return np.flatnonzero(reliable & (np.sign(_signed_area(V, tri)) != np.sign(a0)))
 
-        before = folds()
+        def zone_of(bad):   # the free vertices of triangles ``bad`` and their neighbours
+            zone = np.zeros(n, bool)
+            zone[tri[bad].ravel()] = True
+            zone |= adj @ zone > 0
+            zone[self.mesh_.landmark_index] = False
+            return zone
+
+        before = folds(self.transform(shape))
         if not len(before):
             return 0, 0
         n = self.mesh_.n_vertices   # a few hundred: dense matrices are fine
         adj = np.zeros((n, n))
         for i, j in ((0, 1), (1, 2), (2, 0)):
             adj[tri[:, i], tri[:, j]] = adj[tri[:, j], tri[:, i]] = 1.0
-        zone = np.zeros(n, bool)
-        zone[tri[before].ravel()] = True
-        zone |= adj @ zone > 0
-        zone[self.mesh_.landmark_index] = False
         lap = np.diag(adj.sum(1)) - adj
+        zone = zone_of(before)
         fi, bi = np.flatnonzero(zone), np.flatnonzero(~zone)
         self.interp_ = self.interp_.copy()
         self.interp_[fi] = np.linalg.solve(lap[np.ix_(fi, fi)],
                                            -lap[np.ix_(fi, bi)] @ self.interp_[bi])
-        return len(before), len(folds())
+        X = self.transform(shape)
+        fitted = X.copy()
+        bad = folds(X)
+        for _ in range(max_iter if len(bad) and relax else 0):
+            zone = zone_of(bad)
+            X[zone, :2] = 0.5 * X[zone, :2] + 0.5 * (adj @ X[:, :2])[zone] / adj.sum(1)[zone, None]
+            bad = folds(X)
+            if not len(bad):
+                break
+        if not np.array_equal(X, fitted):   # the moves, back in the mesh's frame
+            s, R, _ = umeyama(self.mesh_.landmarks[:, :2], np.asarray(shape, float)[:, :2])
+            self.rest_ = self.rest_.copy()
+            self.rest_[:, :2] += (X - fitted)[:, :2] @ R / s
+            self._V2c = self._V2c + (X - fitted)[:, :2] @ R / s
+        return len(before), len(folds(self.transform(shape)))
 
     def displace(self, displacement):
         """The dense displacement field of sparse displacements in the mesh frame (the depth of

@@ -161,7 +161,7 @@ class DenseModel(Node):
     in the AAM's reference frame. With ``path``, also written as a model folder."""
 
     type_name = "aam.dense_model"
-    version = "5"  # 5: jaw points 1, 4 mirrored; 4: depth_reg; 3: RBFMeshFitter.untangle
+    version = "6"  # 6: folds left relaxed (rest_); 5: jaw points 1, 4 mirrored; 4: depth_reg
     inputs = {
         "model": value("AAMModel", "the AAM"),
         "basis": value("Json", "aam.nrsfm's basis"),
