@@ -181,6 +181,28 @@ def test_fgnet_texture_has_no_backdrop_on_its_jaw():
     assert source.sum() < face.sum() < mask.sum()
 
 
+def test_fgnet_face_rim_has_no_dark_line():
+    """FGNET's 3D face turned 35 degrees showed a short dark line at his left temple: a column
+    of edge texels (the warp blending in the dark backdrop beside his temple) darker than the
+    face inside it, kept as "dark, like a brow". No texel on the rim of the face texels is now
+    8% darker than its neighbours just inside (0.86 of them before), and a brow on the rim, as
+    dark inside, is kept (test above)."""
+    import scipy.ndimage
+    from facegraph.nodes.face import resolve_face
+    aam = resolve_face("fgnet").aam
+    at = AppearanceTexture(aam)
+    tex = at(np.zeros(aam.n_app)).astype(np.float32).sum(2)
+    face = at.face
+    inside = scipy.ndimage.binary_erosion(face)
+    cross = np.array([[0, 1, 0], [1, 0, 1], [0, 1, 0]], np.float32)
+    n = scipy.ndimage.convolve(inside.astype(np.float32), cross, mode="constant")
+    near = scipy.ndimage.convolve(np.where(inside, tex, 0), cross, mode="constant")
+    rim = face & ~inside & (n > 0)
+    ratio = tex[rim] / (near[rim] / n[rim])
+    print(f"darkest rim texel: {ratio.min():.3f} of the face inside it")
+    assert ratio.min() > 0.92 - 0.01      # texture rounding
+
+
 def test_fill_continues_the_skin(grid):
     """The forehead and temples are filled by the harmonic interpolation of the skin around
     them, so the fill meets the face without a step (a flat skin colour, the face's median,

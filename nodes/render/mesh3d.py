@@ -410,6 +410,17 @@ def face_texels(reference, mask, *, band=0.1, z=3.0):
     dark = edge & (total < 0.85 * np.median(total[inner]))
     # a texel next to the backdrop is a blend of the two: shave two more
     face = mask & ~scipy.ndimage.binary_dilation(backdrop, iterations=2)
+    # a rim texel clearly darker than its neighbours just inside is the warp blending in a
+    # dark backdrop (FGNET's temple: a dark line when the head turns); a brow on the rim is
+    # as dark inside and stays
+    cross = scipy.ndimage.generate_binary_structure(2, 1).astype(np.float32)
+    cross[1, 1] = 0
+    for _ in range(2):
+        inside = scipy.ndimage.binary_erosion(face)
+        n = scipy.ndimage.convolve(inside.astype(np.float32), cross, mode="constant")
+        near = scipy.ndimage.convolve(np.where(inside, total, 0).astype(np.float32), cross,
+                                      mode="constant")
+        face &= ~(face & ~inside & (n > 0) & (total < 0.92 * near / np.maximum(n, 1)))
     return face, face & ~dark
 
 
