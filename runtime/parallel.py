@@ -70,6 +70,26 @@ def _main_hidden():
                 setattr(main, k, v)
 
 
+def task_parts(items, per_task, *, workers=None, smallest=2):
+    """``items`` cut into consecutive parts for :func:`process_map`: ``per_task`` items each,
+    then smaller and smaller ones (about half of what is left per worker, down to
+    ``smallest``), so the workers run out of work together instead of one finishing the last
+    full part alone while the others idle (with 27 parts of 10 clips on 2 workers, one core
+    idled for a whole part's time at the end).
+
+    Returns
+    -------
+    list of lists, in item order.
+    """
+    items, n = list(items), max(1, workers or cpu_workers())
+    parts, i = [], 0
+    while i < len(items):
+        size = min(int(per_task), max(int(smallest), -(-(len(items) - i) // (2 * n))))
+        parts.append(items[i:i + size])
+        i += size
+    return parts
+
+
 def process_map(fn, tasks, *, workers=None, progress=None):
     """``[fn(*args) for args in tasks]``, spread over :func:`cpu_workers` processes.
 
@@ -111,4 +131,4 @@ def process_map(fn, tasks, *, workers=None, progress=None):
     return results, [m for ms in messages for m in ms]
 
 
-__all__ = ["cpu_workers", "process_map"]
+__all__ = ["cpu_workers", "process_map", "task_parts"]

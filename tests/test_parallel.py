@@ -10,7 +10,7 @@ import pytest
 
 from facegraph.nodes.aam.corpus import summarise_warnings, track_corpus, track_corpus_parallel
 from facegraph.runtime import InputError
-from facegraph.runtime.parallel import cpu_workers, process_map
+from facegraph.runtime.parallel import cpu_workers, process_map, task_parts
 
 
 def _square_and_warn(x):
@@ -32,6 +32,17 @@ def test_process_map_keeps_order_and_collects_warnings():
     with pytest.raises(InputError, match="negative -1"):   # a worker's error reaches the caller
         process_map(_square_and_warn, [(1,), (-1,)], workers=2)
     assert 1 <= cpu_workers() and cpu_workers(limit=1) == 1
+
+
+def test_task_parts_keep_the_order_and_shrink_towards_the_end():
+    parts = task_parts([f"c{i}" for i in range(270)], 10, workers=2)
+    assert [x for p in parts for x in p] == [f"c{i}" for i in range(270)]
+    sizes = [len(p) for p in parts]
+    # full parts first, then shrinking ones: the two workers' last parts are small
+    assert sizes[:20] == [10] * 20 and sizes == sorted(sizes, reverse=True)
+    assert sizes[-3:] == [2, 2, 2] and len(parts) < 40
+    assert [len(p) for p in task_parts(range(5), 1, workers=2)] == [1] * 5
+    assert task_parts([], 10, workers=2) == []
 
 
 def test_parallel_tracking_equals_serial_and_counts_damaged_frames_once(grid_aam, grid_corpus,

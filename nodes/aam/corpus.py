@@ -23,7 +23,7 @@ from facegraph.nodes.io.media import iter_video_frames, read_video
 from facegraph.runtime import InputError
 from facegraph.runtime.cache import memo, memo_load
 from facegraph.runtime.models import read_model, write_model
-from facegraph.runtime.parallel import process_map
+from facegraph.runtime.parallel import process_map, task_parts
 from facegraph.runtime.paths import data_root as _data_root
 
 from .fit import track
@@ -176,7 +176,7 @@ def track_corpus_parallel(aam, root, names, work_dir, *, progress=None, per_task
     """
     work = Path(work_dir)
     aam.save(work / "model")
-    parts = [list(names[i:i + per_task]) for i in range(0, len(names), per_task)]
+    parts = task_parts(names, per_task)
     tasks = [(str(work / "model"), str(root), part, str(work / f"part{i:03d}"))
              for i, part in enumerate(parts)]
     tell = None if progress is None else (

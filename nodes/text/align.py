@@ -33,7 +33,7 @@ from pocketsphinx import Decoder, get_model_path
 
 from facegraph.nodes.io.corpus import SOUND_SR, corpus_sound, read_grid_corpus
 from facegraph.runtime import InputError
-from facegraph.runtime.parallel import cpu_workers, process_map
+from facegraph.runtime.parallel import cpu_workers, process_map, task_parts
 
 from .espeak import pronounce
 from .phones import PAUSES, PHONE_INDEX, label_pauses, make_track, strip_stress
@@ -53,9 +53,11 @@ _LOCK = threading.Lock()
 
 def to_pcm16(y, sr):
     """Mono float samples at ``sr`` -> 16 kHz int16 bytes (polyphase resampling)."""
-    from scipy.signal import resample_poly  # deferred: heavy (CONTRIBUTING.md, "Imports")
     y = np.asarray(y, dtype=np.float64).reshape(-1)
     if sr != SR:
+        # only when resampling: the corpus sound the alignment workers get is 16 kHz already,
+        # and scipy.signal (700 modules) cost each of them 0.5-0.8 CPU s
+        from scipy.signal import resample_poly  # deferred: heavy (CONTRIBUTING.md, "Imports")
         g = gcd(int(sr), SR)
         y = resample_poly(y, SR // g, int(sr) // g)
     return (np.clip(y, -1.0, 1.0) * 32767.0).astype(np.int16).tobytes()
@@ -416,8 +418,7 @@ def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progre
     if sound is None:
         sound = corpus_sound(corpus, [c.name for c in chosen], cache=cache)
     workers = cpu_workers() if workers is None else max(1, int(workers))
-    per_task = 10
-    parts = [items[i:i + per_task] for i in range(0, len(items), per_task)]
+    parts = task_parts(items, 10, workers=workers)
     if workers <= 1 or len(parts) <= 1:
         return _align_items(items, sound, confidence, min_score, progress, recognise)
     with tempfile.TemporaryDirectory(prefix="facegraph-align-") as tmp:
