@@ -112,7 +112,9 @@ def track_clip(aam, clip, fitter=None, frames=None):
         frames, t_us, _ = read_video(clip.video)
     else:
         frames, t_us = frames
-    labels = _labels(clip)
+    # the labels checked against the decoded frames' size (not the video opened again for it)
+    labels = (read_clip_landmarks(clip, image_size=np.shape(frames[0])[:2])
+              if clip.landmarks_dir else {})
     out = track(aam, frames, init=labels.get(0), init_at=labels, fitter=fitter)
     out["timestamps_us"] = np.asarray(t_us, dtype=np.int64)
     return out

@@ -120,6 +120,13 @@ def iter_video_frames(path, start=0, stop=None, fps=None, warn=None):
     if path.is_dir():
         yield from iter_image_frames(path, start, stop, fps or 25.0)
         return
+    yield from _file_frames(_open_video(path, warn), start, stop)
+
+
+def _open_video(path, warn):
+    """``(container, stream, decoder)`` of a video file, opened once: the decoder's ``rate``
+    is the file's frame rate (what :func:`read_video` returns without opening it again: an
+    MPEG program stream's probe costs about 4 ms)."""
     warn = warn or (lambda m: warnings.warn(m, stacklevel=3))
     container = _open(path)
     try:
@@ -129,8 +136,18 @@ def iter_video_frames(path, start=0, stop=None, fps=None, warn=None):
         stream.thread_type = "AUTO"
         if os.environ.get("FACEGRAPH_WORKERS", "").isdigit():  # e.g. one per Dask worker
             stream.codec_context.thread_count = int(os.environ["FACEGRAPH_WORKERS"])
-        decoder = _VideoDecoder(path, float(stream.average_rate or stream.guessed_rate or 25),
-                                warn)
+    except BaseException:
+        container.close()
+        raise
+    rate = float(stream.average_rate or stream.guessed_rate or 25)
+    return container, stream, _VideoDecoder(path, rate, warn)
+
+
+def _file_frames(opened, start, stop):
+    """Yield ``(t_us, rgb)`` of an :func:`_open_video` file, and close it."""
+    container, stream, decoder = opened
+    path = decoder.path
+    try:
         try:
             yield from decoder.frames(container.demux(stream), start, stop)
         except InputError:
@@ -254,9 +271,15 @@ def read_video(path, start=0, stop=None, fps=None, warn=None):
     t_us : np.ndarray [shape=(T,), dtype=int64]
     fps : float
     """
-    fps = video_info(path, fps)["fps"]
+    path = Path(path)
+    if path.is_dir():
+        fps = float(fps or 25.0)
+        pairs = iter_image_frames(path, start, stop, fps)
+    else:
+        opened = _open_video(path, warn)
+        fps, pairs = opened[2].rate, _file_frames(opened, start, stop)
     ts, frames = [], []
-    for t, f in iter_video_frames(path, start, stop, fps=fps, warn=warn):
+    for t, f in pairs:
         ts.append(t)
         frames.append(f)
     if not frames:
