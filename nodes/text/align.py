@@ -33,7 +33,7 @@ from pocketsphinx import Decoder, get_model_path
 
 from facegraph.nodes.io.corpus import SOUND_SR, corpus_sound, read_grid_corpus
 from facegraph.runtime import InputError
-from facegraph.runtime.parallel import cpu_workers, process_map, task_parts
+from facegraph.runtime.parallel import cpu_workers, process_map
 
 from .espeak import pronounce
 from .phones import PAUSES, PHONE_INDEX, label_pauses, make_track, strip_stress
@@ -96,8 +96,9 @@ class Aligner:
 
     def _decoders(self):
         if self._decoder is None:
-            # cmn="batch": cepstral mean over the whole utterance, so results do not depend on
-            # which utterances this decoder saw before.
+            # cmn="batch": cepstral mean over the whole utterance, so the features do not
+            # depend on the utterances this decoder saw before (its search still does, a
+            # little: see align_corpus)
             self._decoder = Decoder(samprate=SR, bestpath=False, loglevel="FATAL", cmn="batch")
         if self.confidence and self._loop is None:
             lm = os.path.join(get_model_path(), "en-us", "en-us-phone.lm.bin")
@@ -390,8 +391,10 @@ def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progre
         Clips scoring lower are listed in ``failed`` instead of ``clips``.
     workers : int, optional
         Processes to spread the clips over (default: the cores available,
-        :func:`facegraph.runtime.parallel.process_map`); the result does not depend on it
-        (each clip is decoded on its own, ``cmn="batch"``).
+        :func:`facegraph.runtime.parallel.process_map`). Each clip is decoded on its own
+        (``cmn="batch"``), but a decoder's result depends slightly on what it decoded before
+        (which part a worker takes second depends on timing): a boundary of 1 clip in 270 can
+        move by one 10 ms frame from run to run.
     sound : dict, optional
         ``{clip: mono float32 samples at 16 kHz}`` of the clips (default:
         :func:`facegraph.nodes.io.corpus.corpus_sound`, decoded once and cached, ``cache``
@@ -418,7 +421,11 @@ def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progre
     if sound is None:
         sound = corpus_sound(corpus, [c.name for c in chosen], cache=cache)
     workers = cpu_workers() if workers is None else max(1, int(workers))
-    parts = task_parts(items, 10, workers=workers)
+    # parts of 10 clips, not task_parts' shrinking tail: a decoder's result depends slightly
+    # on the clips it decoded before (bgauzp's first boundary: 0.51 s from a fresh decoder or
+    # after clips 10-19, 0.50 s after clips 0-9), so other parts would move a few boundaries
+    per_task = 10
+    parts = [items[i:i + per_task] for i in range(0, len(items), per_task)]
     if workers <= 1 or len(parts) <= 1:
         return _align_items(items, sound, confidence, min_score, progress, recognise)
     with tempfile.TemporaryDirectory(prefix="facegraph-align-") as tmp:
@@ -448,8 +455,8 @@ def _align_part(items, samples, confidence, min_score, out_path, recognise=False
     """Worker task of :func:`align_corpus`: align ``items`` (their sound in the ``.npz`` file
     ``samples``), write the result as JSON. A worker keeps its aligner for its next tasks:
     making pocketsphinx's decoder and its first utterance (loading the acoustic model and
-    dictionary) cost about 0.3-0.5 CPU s, several clips' alignment, and the results do not
-    depend on what a decoder saw before (``cmn="batch"``)."""
+    dictionary) cost about 0.3-0.5 CPU s, several clips' alignment (the results depend only
+    slightly on what a decoder saw before, see :func:`align_corpus`)."""
     with np.load(samples, allow_pickle=False) as z:
         sound = {name: z[name] for name, _ in items}
     key = (bool(recognise), bool(confidence))
