@@ -108,8 +108,8 @@ def track_clip(aam, clip, fitter=None, frames=None):
     -------
     ClipTrack dict (see the module docstring).
     """
-    if frames is None:
-        frames, t_us, _ = read_video(clip.video)
+    if frames is None:   # the decoded frames as a list: read_video's stacked copy is not needed
+        t_us, frames = zip(*iter_video_frames(clip.video))
     else:
         frames, t_us = frames
     # the labels checked against the decoded frames' size (not the video opened again for it)
