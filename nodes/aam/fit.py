@@ -181,17 +181,18 @@ class Fitter:
         """Project frame landmarks onto the model: similarity + clamped p -> landmarks.
 
         The same as ``AAM.project_shape`` followed by ``AAM.landmarks``, written with complex
-        numbers for one shape because it runs every iteration."""
-        z = L[:, 0] + 1j * L[:, 1]
+        numbers for one shape because it runs every iteration: (n, 2) float64 rows read as
+        complex x + iy in place (a view, not built from the columns; the same values)."""
+        z = np.ascontiguousarray(L, dtype=np.float64).view(np.complex128)[:, 0]
         zm = z.mean()
         c = np.vdot(self._z0c, z - zm) / self._z0n  # scale-rotation of the similarity
         t = zm - c * self._z0m
         r = (z - t) / c  # the landmarks in the reference frame
-        p = self.aam.shape_modes @ (np.stack([r.real, r.imag], 1).ravel() - self._s0flat)
+        p = self.aam.shape_modes @ (r.view(np.float64) - self._s0flat)
         np.clip(p, -self._lim, self._lim, out=p)
-        s = (self._s0flat + p @ self.aam.shape_modes).reshape(-1, 2)
-        zs = c * (s[:, 0] + 1j * s[:, 1]) + t
-        return np.stack([zs.real, zs.imag], 1), np.array([c.real, c.imag, t.real, t.imag]), p
+        s = self._s0flat + p @ self.aam.shape_modes
+        zs = c * s.view(np.complex128) + t
+        return zs.view(np.float64).reshape(-1, 2), np.array([c.real, c.imag, t.real, t.imag]), p
 
     def init_from_detection(self, frame):
         """Landmarks (n, 2) of the mean shape placed in the largest detected face, or None."""
