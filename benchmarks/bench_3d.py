@@ -1,4 +1,5 @@
-"""3D figures: NRSfM accuracy on synthetic ground truth, RBF mesh fitting speed, 3D render speed.
+"""3D figures: NRSfM accuracy on synthetic ground truth, RBF mesh fitting speed, 3D render speed,
+folded triangles of the dense mesh.
 
     python benchmarks/run.py 3d [--quick]
 
@@ -20,7 +21,7 @@ FIGURES = ["nrsfm_rel_error", "nrsfm_error_table", "nrsfm_rel_error_dai",
            "nrsfm_rel_error_big_deformation_rigid", "nrsfm_rel_error_big_deformation_dai",
            "nrsfm_rel_error_rot10_none",
            "nrsfm_rel_error_rot10_regularise", "rbf_fit_ms", "render3d_fps",
-           "render3d_pipeline_fps"]
+           "render3d_pipeline_fps", "dense_mesh_folds", "dense_mesh_folds_per_frame"]
 
 
 def _nrsfm(quick):
@@ -91,13 +92,12 @@ def _rbf(quick):
                                    "468x68 product), after the one-off factorisation"}}
 
 
-def _render(quick):
+def _sample_dense():
+    """The sample AAM, its tracks and a dense model from 300 of its tracked shapes."""
     from facegraph.nodes.aam import sample_model
     from facegraph.nodes.aam.dense import DenseAAM
     from facegraph.nodes.aam.nodes_3d import shapes_from_tracks
     from facegraph.nodes.aam.nrsfm import NRSfM
-    from facegraph.nodes.render.mesh3d import (AppearanceTexture, MeshRenderer,
-                                               appearance_textures, dense_vertices)
 
     aam, tracks = sample_model()
     X = shapes_from_tracks(tracks)
@@ -105,6 +105,14 @@ def _render(quick):
     basis = NRSfM(n_modes=5, prior="regularise").fit(X)
     p = aam.params_from_landmarks(X)
     dense = DenseAAM.build(aam, basis, shape_params=p[:, 4:4 + aam.n_shape], coefs=basis.coefs_)
+    return aam, tracks, dense
+
+
+def _render(quick):
+    from facegraph.nodes.render.mesh3d import (AppearanceTexture, MeshRenderer,
+                                               appearance_textures, dense_vertices)
+
+    aam, tracks, dense = _sample_dense()
     held = sorted(tracks)[9::10]
     params = np.concatenate([tracks[c]["params"] for c in held[:2]])          # 150 frames
     n = 60 if quick else len(params)
@@ -134,8 +142,46 @@ def _render(quick):
                                               "image and dense vertices from the parameters"}}
 
 
+def _folds(quick):
+    """Triangles of the dense mesh turned over (projected orientation against the generic
+    mesh's, nearly edge-on ones left out, as ``RBFMeshFitter.untangle`` counts): on the mean
+    shape of every face we ship, and on the dense 2D shapes of GRID s1's held-out tracked
+    frames."""
+    from facegraph.nodes.aam.dense import RBFMeshFitter, _signed_area, load_face_mesh
+    from facegraph.nodes.face import resolve_face
+    mesh = load_face_mesh()
+    a0 = _signed_area(mesh.vertices, mesh.triangles)
+    reliable = np.abs(a0) > 0.1 * np.median(np.abs(a0))
+
+    def folds(V):
+        return int((reliable & (np.sign(_signed_area(V, mesh.triangles)) != np.sign(a0))).sum())
+
+    per = {}
+    for name in ("grid_s1", "fgnet", "woman", "man"):
+        s0 = np.asarray(resolve_face(name).aam.shape_mean, float).reshape(-1, 2)
+        raw, harmonic = RBFMeshFitter().fit(mesh).untangle(s0, relax=False)
+        per[name] = (raw, harmonic, RBFMeshFitter().fit(mesh).untangle(s0)[1])
+    aam, tracks, dense = _sample_dense()
+    held = sorted(tracks)[9::10][:3 if quick else None]
+    P = np.concatenate([np.asarray(tracks[c]["params"])[:, 4:4 + aam.n_shape] for c in held])
+    n = [folds(V) for V in dense.vertices2d(P)]
+    return {"dense_mesh_folds": {
+                "value": sum(v[-1] for v in per.values()), "unit": "triangles", "aim": "0",
+                "note": "folded triangles of each face's dense mean shape, summed over GRID s1, "
+                        "FGNET, the woman and the man; per face (RBF alone, after the harmonic "
+                        "rows, after relaxing): " + ", ".join(
+                            f"{k} {a}/{b}/{c}" for k, (a, b, c) in per.items())},
+            "dense_mesh_folds_per_frame": {
+                "value": float(np.mean(n)), "unit": "triangles",
+                "note": f"the dense 2D shapes of {len(n)} tracked frames of {len(held)} held-out "
+                        f"GRID s1 clips (a dense model from 300 tracked shapes): mean folded "
+                        f"triangles a frame (max {max(n)}, frames without any "
+                        f"{np.mean(np.array(n) == 0):.2f})"}}
+
+
 def run(quick=False):
     figs = {}
+    figs.update(_folds(quick))
     figs.update(_rbf(quick))
     figs.update(_nrsfm(quick))
     figs.update(_render(quick))
