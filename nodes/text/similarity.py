@@ -12,11 +12,7 @@ is that distance scaled to 0..1 over pairs of different phones (1 = the closest 
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
-
 import numpy as np
-
-from facegraph.runtime.parallel import cpu_workers
 
 from .phones import PHONES
 
@@ -132,12 +128,8 @@ def phone_distances(trajectories, phone_ids, *, n_phones=len(PHONES), max_per_ph
     allidx = np.concatenate([picks[p] for p in present])
     owner = np.concatenate([[p] * len(picks[p]) for p in present])
     raw = np.full((n_phones, n_phones), np.nan)
-    # the phones' rows are independent and numpy's loops release the GIL: threads over the
-    # machine's cores (one in a worker process) share the 1.5 CPU s the programme takes
-    with ThreadPoolExecutor(cpu_workers()) as pool:
-        rows = pool.map(lambda p: dtw_costs(trajectories[picks[p]], trajectories[allidx]),
-                        present)
-    for p, c in zip(present, rows):                                      # c: (m_p, total)
+    for p in present:
+        c = dtw_costs(trajectories[picks[p]], trajectories[allidx])    # (m_p, total)
         for q in present:
             block = c[:, owner == q]
             if p == q:
