@@ -146,20 +146,22 @@ def track_corpus(aam, corpus, clips=None, progress=None, fitter=None):
     return out
 
 
-_WORKER_MODEL = {}   # model folder -> the AAM a worker process loaded from it
+_WORKER_MODEL = {}   # (model folder, corpus folder) -> the AAM and Corpus a worker process read
 
 
 def _track_part(model_dir, root, names, out_dir):
     """Worker task of :func:`track_corpus_parallel`: track ``names`` of the GRID folder
     ``root`` with the model in ``model_dir``, write them to ``out_dir``. A worker loads the
-    model (and makes its fitter) once for all its tasks (0.25 CPU s a load: 7 s over 300
-    clips in tasks of 10); the folder is the caller's own temporary one, so it cannot change
-    between a worker's tasks."""
-    if model_dir not in _WORKER_MODEL:
+    model (and makes its fitter) and scans the corpus folder once for all its tasks (0.25 CPU
+    s a load: 7 s over 300 clips in tasks of 10; 70 ms a scan, which reads all 300 clips'
+    transcripts whatever the task's clips); the model folder is the caller's own temporary
+    one, new for every call, so neither changes between the tasks of a key."""
+    key = (model_dir, root)
+    if key not in _WORKER_MODEL:
         _WORKER_MODEL.clear()
-        _WORKER_MODEL[model_dir] = AAM.load(model_dir)
-    aam = _WORKER_MODEL[model_dir]
-    save_tracks(track_corpus(aam, read_grid_corpus(root, clips=names), names), out_dir)
+        _WORKER_MODEL[key] = AAM.load(model_dir), read_grid_corpus(root)
+    aam, corpus = _WORKER_MODEL[key]
+    save_tracks(track_corpus(aam, corpus, names), out_dir)
     return out_dir
 
 
