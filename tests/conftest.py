@@ -62,6 +62,25 @@ def grid_tracks(grid_aam, grid_corpus, tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def motion_setup(grid_aam, grid_tracks, grid_s1):
+    """``(MotionIndex, {clip: (mono 16 kHz samples, 16000)}, train, held)``: the head-motion
+    index (speech.build_motion's) of grid_tracks' training clips."""
+    from facegraph.nodes.common import split_clips
+    from facegraph.nodes.io.media import read_audio
+    from facegraph.nodes.speech.motion import MotionIndex
+    train, held = split_clips(sorted(p.stem for p in (grid_s1 / "video").glob("*.mpg")))
+    train = [c for c in train if c in grid_tracks]
+    held = [c for c in held if c in grid_tracks]
+    audio = {c: (read_audio(grid_s1 / "video" / f"{c}.mpg", sr=16000, mono=True).mono(), 16000)
+             for c in train + held}
+    t = grid_tracks
+    index = MotionIndex().fit({c: t[c]["params"] for c in train},
+                              {c: t[c]["landmarks"] for c in train},
+                              {c: audio[c] for c in train}, n_shape=grid_aam.n_shape)
+    return index, audio, train, held
+
+
+@pytest.fixture(scope="session")
 def grid_aam_folder(grid_aam, tmp_path_factory):
     """``grid_aam`` saved as a model folder, for graphs that take ``--set model=...``."""
     folder = tmp_path_factory.mktemp("grid_aam_folder") / "aam"

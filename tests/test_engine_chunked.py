@@ -282,7 +282,8 @@ def test_a_memmapped_sound_track_leaves_no_pages_behind(grid_s1, tmp_path, monke
     so an hour of sound (1.3 GB) does not end up resident; the file still gets all of it."""
     from facegraph.nodes.common import Waveform
     from facegraph.nodes.io import media
-    from facegraph.nodes.io.writers import Mp4Writer, _release_pages
+    from facegraph.nodes.common import release_pages
+    from facegraph.nodes.io.writers import Mp4Writer
     big = np.memmap(tmp_path / "big.f32", np.float32, "w+", shape=(10_000_000, 1))
     big[:] = 0.25
     big.flush()
@@ -291,7 +292,7 @@ def test_a_memmapped_sound_track_leaves_no_pages_behind(grid_s1, tmp_path, monke
     before = _rss_file()
     assert float(ro[::1024].sum()) > 0 and float(np.asarray(ro).sum()) > 0  # touch 40 MB
     touched = _rss_file()
-    _release_pages(ro, ro.ctypes.data + ro.nbytes)
+    release_pages(ro, ro.ctypes.data + ro.nbytes)
     assert touched - before > 30e6 and touched - _rss_file() > 30e6
     monkeypatch.setattr(media, "SPILL_BYTES", 100_000)
     clip = grid_s1 / "video" / "bbaf2n.mpg"
@@ -303,3 +304,80 @@ def test_a_memmapped_sound_track_leaves_no_pages_behind(grid_s1, tmp_path, monke
     w.close()
     back = media.read_audio(tmp_path / "out.mp4")
     assert abs(back.duration_s - len(frames) / fps) < 0.1
+
+
+_SOUND_PATH = r"""
+import json, sys
+from pathlib import Path
+from facegraph.nodes.aam import AAM
+from facegraph.nodes.audio.nodes_features import AudioFrames
+from facegraph.nodes.io.nodes_read import ReadAudio
+from facegraph.nodes.speech.motion import MotionIndex
+from facegraph.nodes.speech.nodes_motion import AddMotion
+from facegraph.nodes.text.align import pause_cuts
+from facegraph.runtime import RunContext, load_environment, run_node
+
+def hwm():
+    return int(Path("/proc/self/status").read_text().split("VmHWM:")[1].split()[0]) * 1024
+
+wav, work, model, index = sys.argv[1:5]
+codec = load_environment().types["Audio"]
+model, index = AAM.load(model), MotionIndex.load(index)
+before = hwm()
+# what voice_to_face does with its sound: decoded by its source, cached by the value cache
+# (and handed on as the cache loads it back), framed, its prosody, its pauses looked for
+sound = run_node(ReadAudio, {"path": wav}, {}, RunContext(node_id="sound", cache_dir=work))
+codec.save(sound["audio"], Path(work) / "entry")
+sound = codec.load(Path(work) / "entry")
+frames = AudioFrames({}, RunContext(node_id="frames"))
+frames.setup({"audio": sound})
+n = sum(len(out["blocks"]) for out in frames.generate())
+AddMotion({}, RunContext(node_id="move")).setup({"motion": index, "audio": sound,
+                                                 "model": model})
+cuts = pause_cuts(sound.samples, sound.sr)
+print(json.dumps({"before": before, "peak": hwm(), "frames": n, "cuts": len(cuts),
+                  "bytes": sound.samples.nbytes}))
+"""
+
+
+def _sound_path_peak(tmp_path, wav, model, index):
+    work = tmp_path / f"work_{wav.stem}"
+    proc = subprocess.run([sys.executable, "-c", _SOUND_PATH, str(wav), str(work), str(model),
+                           str(index)], capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return json.loads(proc.stdout)
+
+
+@pytest.mark.slow
+def test_a_long_sound_is_read_by_windows_not_copied_whole(grid_s1, grid_aam_folder,
+                                                          motion_setup, tmp_path):
+    """voice_to_face's sound path on 10 minutes of 44.1 kHz stereo (212 MB of float32, a GRID
+    s1 clip's sound looped in a WAV in the test's folder) against 2 minutes, in real
+    subprocesses: io.read_audio, the value cache's Audio codec, audio.frames (mixing and
+    resampling to 16 kHz), speech.add_motion's prosody and text.align's pause search read the
+    sound by windows, so the peak RSS grows by a fraction of the sound, not by copies of it
+    (each whole mono or 16 kHz copy, or the resident pages of a memmap read through, was
+    part of the peak: an hour of voice_to_face peaked at 2.47x its 3 s run)."""
+    import scipy.io.wavfile
+    from facegraph.nodes.io.media import read_audio
+    clip = read_audio(grid_s1 / "video" / "bbaf2n.mpg")
+    assert clip.sr == 44100 and clip.samples.shape[1] == 2
+    one = (np.asarray(clip.samples) * 32767).astype(np.int16)
+    index = tmp_path / "motion"
+    motion_setup[0].save(index)
+    peaks = {}
+    for minutes in (2, 10):
+        n = minutes * 60 * clip.sr
+        wav = tmp_path / f"sound{minutes}.wav"
+        scipy.io.wavfile.write(wav, clip.sr, np.tile(one, (-(-n // len(one)), 1))[:n])
+        peaks[minutes] = _sound_path_peak(tmp_path, wav, grid_aam_folder, index)
+        wav.unlink()
+        assert peaks[minutes]["frames"] == minutes * 60 * 25
+    long_, short = peaks[10], peaks[2]
+    grew = (long_["peak"] - short["peak"]) / 2**20
+    print(f"sound path peak RSS: 2 min {short['peak'] / 2**20:.0f} MiB, 10 min "
+          f"{long_['peak'] / 2**20:.0f} MiB (the sound: {long_['bytes'] / 2**20:.0f} MiB)")
+    assert long_["bytes"] == 10 * 60 * 44100 * 2 * 4 and long_["cuts"] >= 11  # 60 s pieces
+    # what does grow: the motion track (45 float64 a frame, 12,000 frames more: 4 MiB, built
+    # in two arrays)
+    assert grew < 0.15 * long_["bytes"] / 2**20, grew

@@ -7,7 +7,7 @@ import os
 import numpy as np
 import pytest
 
-from facegraph.nodes.common import Waveform
+from facegraph.nodes.common import Waveform, _mapping
 from facegraph.nodes.io import draw, media
 from facegraph.nodes.io.corpus import read_clip_landmarks, read_grid_corpus
 from facegraph.nodes.io import writers as W
@@ -174,8 +174,8 @@ def test_npz_written_in_blocks_reads_back_as_np_savez_writes_it(tmp_path, track)
         for k in b.files:
             assert a[k].dtype == b[k].dtype and a[k].shape == b[k].shape, k
             np.testing.assert_array_equal(a[k], b[k])
-    assert W._mapping(arrays["landmarks"]) is not None and W._mapping(lm[:5]) is not None
-    assert W._mapping(np.zeros(3)) is None
+    assert _mapping(arrays["landmarks"]) is not None and _mapping(lm[:5]) is not None
+    assert _mapping(np.zeros(3)) is None
     write_track(tmp_path / "t.npz", dict(track, landmarks=track["landmarks"].astype(np.float32)))
     np.testing.assert_array_equal(read_track(tmp_path / "t.npz")["landmarks"],
                                   track["landmarks"].astype(np.float32).astype(np.float64))

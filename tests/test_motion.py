@@ -8,24 +8,9 @@ import json
 import numpy as np
 import pytest
 
-from facegraph.nodes.common import split_clips
 from facegraph.nodes.io.media import read_audio, read_video
 from facegraph.nodes.speech import motion as M
 from facegraph.runtime import InputError
-
-
-@pytest.fixture(scope="session")
-def motion_setup(grid_aam, grid_tracks, grid_s1):
-    train, held = split_clips(sorted(p.stem for p in (grid_s1 / "video").glob("*.mpg")))
-    train = [c for c in train if c in grid_tracks]
-    held = [c for c in held if c in grid_tracks]
-    audio = {c: (read_audio(grid_s1 / "video" / f"{c}.mpg", sr=16000, mono=True).mono(), 16000)
-             for c in train + held}
-    t = grid_tracks
-    index = M.MotionIndex().fit({c: t[c]["params"] for c in train},
-                                {c: t[c]["landmarks"] for c in train},
-                                {c: audio[c] for c in train}, n_shape=grid_aam.n_shape)
-    return index, audio, train, held
 
 
 def test_prosody_follows_the_recording(grid_s1):

@@ -25,7 +25,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.polynomial import chebyshev
 
-from facegraph.nodes.common import Waveform
+from facegraph.nodes.common import SoundReader, Waveform
 from facegraph.nodes.io.media import read_audio
 from facegraph.runtime import InputError
 
@@ -48,7 +48,9 @@ def to_mono(waveform, sr=DEFAULT_SR, *, what="audio"):
     waveform : Waveform or (np.ndarray, int)
         Samples ``(n,)`` or ``(n, channels)`` and their rate in Hz.
     sr : int > 0
-        The rate to resample to (soxr, high quality, through ``librosa.resample``).
+        The rate to resample to (soxr HQ: the samples ``librosa.resample(..., res_type="soxr_hq")``
+        gives; see :class:`~facegraph.nodes.common.SoundReader`, which reads a long sound
+        by windows instead).
     what : str
         Named in error messages (a file name, a node id).
 
@@ -57,42 +59,10 @@ def to_mono(waveform, sr=DEFAULT_SR, *, what="audio"):
     y : np.ndarray [shape=(n',), dtype=float32]
         In [-1, 1] (samples beyond full scale, as in clipped recordings, are clipped).
     """
-    if isinstance(waveform, Waveform):
-        samples, orig_sr, what = waveform.samples, waveform.sr, waveform.source or what
-    else:
-        try:
-            samples, orig_sr = waveform
-        except (TypeError, ValueError):
-            raise InputError(f"{what}: expected a Waveform or (samples, sr), "
-                             f"got {type(waveform).__name__}") from None
-    samples = np.asarray(samples, dtype=np.float32)
-    if samples.ndim not in (1, 2):
-        raise InputError(f"{what}: audio samples must be (n,) or (n, channels), "
-                         f"got shape {samples.shape}")
-    if samples.size == 0:
-        raise InputError(f"{what}: the audio has no samples")
-    if not np.isfinite(samples).all():
-        raise InputError(f"{what}: the audio contains NaN or infinite samples")
-    if not (isinstance(orig_sr, (int, np.integer, float)) and orig_sr > 0):
-        raise InputError(f"{what}: sample rate must be a positive number, got {orig_sr!r}")
     if not (isinstance(sr, (int, np.integer)) and sr > 0):
         raise InputError(f"{what}: target sample rate must be a positive integer, got {sr!r}")
-    # Beyond full scale is clipping that happened at the source: clip there, before resampling
-    # (and again after, as the resampler's ringing can overshoot). In place on one copy: an
-    # hour of sound is 230 MB at 16 kHz, and each extra copy was part of the peak.
-    if samples.ndim == 1:
-        y = np.clip(samples, -1.0, 1.0)
-    else:  # the channels' mean, column by column (a strided axis-1 mean is ~20x slower)
-        y = np.clip(samples[:, 0], -1.0, 1.0)
-        for c in range(1, samples.shape[1]):
-            y += np.clip(samples[:, c], -1.0, 1.0)
-        if samples.shape[1] > 1:
-            y *= np.float32(1.0 / samples.shape[1])
-    if int(orig_sr) != int(sr):
-        import librosa  # deferred: heavy (CONTRIBUTING.md, "Imports")
-        y = librosa.resample(y, orig_sr=float(orig_sr), target_sr=float(sr), res_type="soxr_hq")
-    y = np.ascontiguousarray(y, dtype=np.float32)
-    return np.clip(y, -1.0, 1.0, out=y)
+    reader = SoundReader(waveform, sr, what=what)  # the one implementation: see its rules
+    return reader.read(0, len(reader))
 
 
 def n_video_frames(n_samples, sr, fps=DEFAULT_FPS):
@@ -112,8 +82,9 @@ def frame_audio(y, sr, *, fps=DEFAULT_FPS, n_frames=None, window_s=DEFAULT_WINDO
 
     Parameters
     ----------
-    y : np.ndarray [shape=(n,)]
-        Mono samples.
+    y : np.ndarray [shape=(n,)] or SoundReader
+        Mono samples, or a reader of a long recording at ``sr`` (only the samples of the
+        frames asked for are read).
     sr : number > 0
         Sample rate of ``y`` in Hz.
     fps : number > 0
@@ -136,7 +107,8 @@ def frame_audio(y, sr, *, fps=DEFAULT_FPS, n_frames=None, window_s=DEFAULT_WINDO
         ``[c_t - window // 2, c_t - window // 2 + window)`` with ``c_t = round((t / fps -
         offset_s) * sr)``; samples outside ``y`` are zero.
     """
-    y = np.asarray(y, dtype=np.float32).reshape(-1)
+    if not isinstance(y, SoundReader):
+        y = np.asarray(y, dtype=np.float32).reshape(-1)
     if fps <= 0 or window_s <= 0 or sr <= 0:
         raise InputError(f"frame_audio: fps, window_s and sr must be > 0 "
                          f"(got {fps}, {window_s}, {sr})")
@@ -152,10 +124,13 @@ def frame_audio(y, sr, *, fps=DEFAULT_FPS, n_frames=None, window_s=DEFAULT_WINDO
         np.int64)
     starts = centres - window // 2
     lo, hi = int(starts[0]), int(starts[-1] + window)  # only the samples these frames cover
-    padded = np.zeros(hi - lo, dtype=np.float32)
-    a, b = max(lo, 0), min(hi, len(y))
-    if b > a:
-        padded[a - lo:b - lo] = y[a:b]
+    if isinstance(y, SoundReader):
+        padded = y.read(lo, hi)
+    else:
+        padded = np.zeros(hi - lo, dtype=np.float32)
+        a, b = max(lo, 0), min(hi, len(y))
+        if b > a:
+            padded[a - lo:b - lo] = y[a:b]
     idx = (starts - lo)[:, None] + np.arange(window)[None, :]
     return padded[idx]
 

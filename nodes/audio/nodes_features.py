@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from facegraph.nodes.common import SoundReader
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 
 from . import features as F
@@ -48,9 +49,9 @@ class AudioFrames(Node):
         if audio is None:
             raise InputError(f"{self.ctx.node_id}: input 'audio' is not connected")
         sr = self.p["sr"]
-        y = F.to_mono(audio, sr, what=f"{self.ctx.node_id}: audio")
-        self.y = y
-        self.n_frames = self.p["n_frames"] or F.n_video_frames(len(y), sr, self.p["fps"])
+        # read by windows as the frames are cut: a long recording is never copied whole
+        self.y = SoundReader(audio, sr, what=f"{self.ctx.node_id}: audio")
+        self.n_frames = self.p["n_frames"] or F.n_video_frames(len(self.y), sr, self.p["fps"])
         self.t_us = F.frame_times_us(self.n_frames, self.p["fps"])
         self.meta = {"sr": sr, "fps": self.p["fps"], "window": int(round(self.p["window_s"] * sr)),
                      "period_us": int(round(1e6 / self.p["fps"])),
@@ -72,7 +73,7 @@ class AudioFrames(Node):
                                offset_s=p["offset_s"])
         done = 0
         for i in range(0, len(self.y), step):
-            w = framer.push(self.y[i:i + step])[:self.n_frames - done]
+            w = framer.push(self.y.read(i, i + step))[:self.n_frames - done]
             done += len(w)
             if len(w):
                 yield w

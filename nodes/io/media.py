@@ -33,7 +33,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from facegraph.nodes.common import Waveform
+from facegraph.nodes.common import SPILL_BYTES, Waveform
 from facegraph.runtime import InputError
 
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
@@ -349,8 +349,8 @@ def read_audio(path, sr=None, mono=False, spill_dir=None):
         container.close()
 
 
-SPILL_BYTES = 16 * 2**20  # decoded sound beyond this goes to a file when a spill_dir is given
-# (kept small: the blocks held before the switch stay in the allocator, part of the peak)
+# SPILL_BYTES (facegraph.nodes.common): decoded sound beyond it goes to a file when a spill_dir
+# is given (kept small: the blocks held before the switch stay in the allocator, part of the peak)
 
 
 class _SampleSink:

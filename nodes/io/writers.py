@@ -8,7 +8,6 @@ failed run leaves the previous output untouched.
 from __future__ import annotations
 
 import contextlib
-import mmap
 import os
 import zipfile
 from fractions import Fraction
@@ -17,7 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from facegraph.nodes.common import Waveform
+from facegraph.nodes.common import Waveform, release_pages
 from facegraph.nodes.io.pts import temp_beside
 from facegraph.runtime import InputError
 
@@ -61,27 +60,6 @@ def _check_frames(frames, where):
     return frames
 
 
-def _mapping(a):
-    """The ``mmap.mmap`` under an array (a memmap, or a view of one), else None."""
-    while a is not None and not isinstance(a, mmap.mmap):
-        a = getattr(a, "_mmap", None) or getattr(a, "base", None)
-    return a
-
-
-def _release_pages(mapped, upto):
-    """Drop this process's pages of a read-only memmap (or a view of one: a sound track that
-    ``media.read_audio`` decoded to a file, a track spilled by the track writers) below the
-    address ``upto``: reading an hour of sound through it would otherwise leave 1.3 GB resident
-    (file pages, in RSS); the data stays in the file and the page cache."""
-    mm = _mapping(mapped)
-    if mm is None:
-        return
-    base = np.frombuffer(mm, np.uint8).ctypes.data
-    length = (upto - base) // mmap.PAGESIZE * mmap.PAGESIZE
-    if 0 < length <= len(mm):
-        mm.madvise(mmap.MADV_DONTNEED, 0, length)
-
-
 def _audio_samples(samples, where):
     s = np.asarray(samples, dtype=np.float32)
     if s.ndim == 1:
@@ -97,7 +75,7 @@ def _audio_samples(samples, where):
         if not np.all(np.isfinite(b)):
             raise InputError(f"{where}: audio samples contain NaN or infinite values")
         clip = clip or bool(len(b) and np.abs(b).max() > 1.0)
-        _release_pages(samples, b.ctypes.data + b.nbytes)
+        release_pages(samples, b.ctypes.data + b.nbytes)
     return np.clip(s, -1.0, 1.0) if clip else s
 
 
@@ -263,7 +241,7 @@ class Mp4Writer:
         self._audio_pts += n
         self._mux(self._as.encode(af))
         if len(self._pending):
-            _release_pages(getattr(self, "_mapped", None), self._pending.ctypes.data)
+            release_pages(getattr(self, "_mapped", None), self._pending.ctypes.data)
 
     def _mux(self, packets):
         for p in packets:
@@ -411,7 +389,8 @@ def savez_blocks(file, arrays, dtypes=None, rows=_BLOCK_ROWS):
     """``np.savez_compressed(file, **arrays)`` written ``rows`` rows at a time: what
     ``np.load`` reads back is the same, but an hour-long track (a memmap of a spilled stream) is
     never converted or held whole in memory, and the pages of a memmap already written are
-    released (:func:`_release_pages`). numpy writes each array in one piece, hence this.
+    released (:func:`~facegraph.nodes.common.release_pages`). numpy writes each array in one
+    piece, hence this.
 
     Parameters
     ----------
@@ -436,7 +415,7 @@ def savez_blocks(file, arrays, dtypes=None, rows=_BLOCK_ROWS):
                     block = a[i:i + rows]
                     member.write(np.ascontiguousarray(block, dtype).tobytes())
                     if block.size:
-                        _release_pages(a, block.ctypes.data + block.nbytes)
+                        release_pages(a, block.ctypes.data + block.nbytes)
 
 
 def write_track_csv(path, track, fps=25.0):
@@ -470,7 +449,7 @@ def write_track_csv(path, track, fps=25.0):
             for key in ("landmarks", "params"):  # a memmapped track's pages read so far
                 if key in track and len(track[key][rows]):
                     b = track[key][rows]
-                    _release_pages(track[key], b.ctypes.data + b.nbytes)
+                    release_pages(track[key], b.ctypes.data + b.nbytes)
     return Path(path)
 
 

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from facegraph.nodes.common import SoundReader
 from facegraph.nodes.geometry import similarity_matrix
 from facegraph.runtime import InputError
 from facegraph.runtime.models import EstimatorFolder
@@ -87,8 +88,11 @@ def prosody(y, sr, n_frames=None, *, fps=25.0):
 
     Parameters
     ----------
-    y : np.ndarray [shape=(n,)]   mono samples
-    sr : int                      sample rate (Hz)
+    y : np.ndarray [shape=(n,)] or SoundReader
+        Mono samples, or a reader at 16 kHz of a long recording, read a block of frames at a
+        time (``SoundReader(waveform, 16000, clip=False)`` gives the numbers of
+        ``waveform.mono()``)
+    sr : int                      sample rate (Hz) of an array ``y``
     n_frames : int, optional      frames wanted (default: the audio's length at ``fps``)
 
     Returns
@@ -99,34 +103,32 @@ def prosody(y, sr, n_frames=None, *, fps=25.0):
         ``[f / fps, (f + 1) / fps)``.
     """
     import librosa  # deferred: heavy (CONTRIBUTING.md, "Imports")
-    y = np.asarray(y, np.float32).ravel()
-    if y.size == 0:
-        raise InputError("prosody: empty audio")
-    if sr != 16000:
-        y = librosa.resample(y, orig_sr=sr, target_sr=16000)
-        sr = 16000
+    if not isinstance(y, SoundReader):
+        y = np.asarray(y, np.float32).ravel()
+        if y.size == 0:
+            raise InputError("prosody: empty audio")
+        # at 16 kHz as librosa.resample(y, orig_sr=sr, target_sr=16000) makes it
+        y = SoundReader((y, sr), 16000, clip=False)
+    elif y.sr != 16000:
+        raise InputError(f"prosody: read the sound at 16000 Hz (the reader is at {y.sr} Hz)")
+    sr = 16000
     hop = int(round(sr / fps))
     n = int(np.ceil(len(y) / hop)) if n_frames is None else int(n_frames)
     total = max(len(y), (n + 2) * hop)  # y zero-padded to this many samples
-
-    def part(lo, hi):  # samples lo..hi of the padded y, without padding all of it
-        seg = y[lo:min(hi, len(y))]
-        return seg if hi <= len(y) else np.concatenate(
-            [seg, np.zeros(hi - max(lo, len(y)), np.float32)])
-    # In blocks of frames: yin over an hour at once holds its autocorrelation spectra for
-    # every frame (1.5 GB of complex128), the energy its float64 frames (0.5 GB); each
-    # frame's value depends on its own samples only, so the blocks give the same numbers.
-    db = np.empty(n)
-    for a in range(0, n, _PROSODY_BLOCK):
-        b = min(n, a + _PROSODY_BLOCK)
-        frames = part(a * hop, b * hop).reshape(b - a, hop)
-        db[a:b] = 10 * np.log10(np.mean(frames.astype(np.float64) ** 2, axis=1) + 1e-10)
+    # In blocks of frames, read as they go: yin over an hour at once holds its
+    # autocorrelation spectra for every frame (1.5 GB of complex128), the energy its float64
+    # frames (0.5 GB); each frame's value depends on its own samples only, so the blocks give
+    # the same numbers.
     m = min(n, 1 + (total - 1024) // hop)  # yin's frames over the padded y, as many as used
-    f0 = np.empty(m)
-    for a in range(0, m, _PROSODY_BLOCK):
-        b = min(m, a + _PROSODY_BLOCK)
-        f0[a:b] = librosa.yin(part(a * hop, (b - 1) * hop + 1024), fmin=60, fmax=400, sr=sr,
-                              frame_length=1024, hop_length=hop, center=False)
+    db, f0 = np.empty(n), np.empty(m)
+    for a in range(0, n, _PROSODY_BLOCK):
+        b, bf = min(n, a + _PROSODY_BLOCK), min(m, a + _PROSODY_BLOCK)
+        seg = y.read(a * hop, max(b * hop, (bf - 1) * hop + 1024))  # zeros past the end
+        frames = seg[:(b - a) * hop].reshape(b - a, hop)
+        db[a:b] = 10 * np.log10(np.mean(frames.astype(np.float64) ** 2, axis=1) + 1e-10)
+        if bf > a:
+            f0[a:bf] = librosa.yin(seg[:(bf - 1 - a) * hop + 1024], fmin=60, fmax=400, sr=sr,
+                                   frame_length=1024, hop_length=hop, center=False)
     f0 = np.pad(f0, (0, max(0, n - len(f0))), mode="edge")[:n]
     loud = db > np.max(db) - 30
     voiced = loud & (f0 < 390)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from facegraph.nodes.common import SoundReader
 from facegraph.nodes.io.corpus import SOUND_SR, corpus_sound
 from facegraph.runtime import Chunk, InputError, Node, Param, Port, value
 from facegraph.runtime.models import model_codec
@@ -104,7 +105,9 @@ class AddMotion(Node):
             raise InputError(f"{self.ctx.node_id}: the motion index has {self.index.n_shape_} "
                              f"shape parameters, the model {self.model.n_shape}")
         self.fps = float(self.index.fps)
-        target = prosody(audio.mono(), audio.sr, fps=self.fps)
+        # read by windows: a long recording is never copied whole
+        target = prosody(SoundReader(audio, 16000, clip=False, what=f"{self.ctx.node_id}: audio"),
+                         16000, fps=self.fps)
         self.track = self.index.synthesize(target, seed=self.p["seed"],
                                            blinks=self.p["blinks"])
         self.projectors = region_weights(self.model)

@@ -31,6 +31,7 @@ from pathlib import Path
 import numpy as np
 from pocketsphinx import Decoder, get_model_path
 
+from facegraph.nodes.common import read_rows
 from facegraph.nodes.io.corpus import SOUND_SR, corpus_sound, read_grid_corpus
 from facegraph.runtime import InputError
 from facegraph.runtime.parallel import cpu_workers, process_map
@@ -280,7 +281,7 @@ class PhoneRecogniser:
         for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:])):
             if check is not None:
                 check()
-            block = np.asarray(y[a:b], np.float32)
+            block = np.asarray(read_rows(y, a, b), np.float32)  # a memmap's pages dropped
             block = block.mean(axis=1) if block.ndim == 2 else block.reshape(-1)
             if not np.all(np.isfinite(block)):
                 raise InputError(f"text.align: {source} is shorter than 0.1 s or not finite")
@@ -324,7 +325,7 @@ def pause_cuts(y, sr, *, segment_s=None, search_s=None):
     while total - cuts[-1] > seg:
         lo = cuts[-1] + seg - search
         a = int(round(lo * hop))
-        w = np.asarray(y[a:int(round((lo + search) * hop))], np.float64)
+        w = np.asarray(read_rows(y, a, int(round((lo + search) * hop))), np.float64)
         w = np.square(w.mean(axis=1) if w.ndim == 2 else w)
         edges = np.round(np.arange(int(len(w) // hop)) * hop).astype(int)  # 10 ms frames
         energy = np.add.reduceat(w, edges)
