@@ -80,7 +80,8 @@ def detect_blinks(opening, *, fps=25.0, drop=0.6, max_s=0.5):
     return flags, n
 
 
-_PROSODY_BLOCK = 2500  # frames (100 s at 25 fps) of prosody computed at once
+_PROSODY_BLOCK = 500  # frames (20 s at 25 fps) of prosody computed at once (yin holds ~17 KB
+# of spectra per frame: 8 MB a block; 2,500 frames held 42 MB)
 
 
 def prosody(y, sr, n_frames=None, *, fps=25.0):
