@@ -15,7 +15,8 @@
    (:func:`facegraph.runtime.node.pad_side`), so both modes give the same numbers; it is
    thereby delayed by ``a`` packets.
 3. **Paced sources** (``node.paced()``: a camera, real-time playback) release each packet at its
-   timestamp against the wall clock. A flow limiter admits at most ``max_in_flight`` packets of
+   timestamp against the wall clock, which starts once the first packet has gone through the
+   whole graph (a warm-up: first calls are slow, and would cost frames). A flow limiter admits at most ``max_in_flight`` packets of
    a paced source into the graph at once (a packet leaves when every packet derived from it has
    been processed by the graph); a packet that comes due while the graph is still busy is dropped
    rather than queued, so latency stays bounded instead of growing. Every drop is counted and
@@ -285,17 +286,23 @@ class StreamScheduler:
         # dropped live frame). No gc.collect() first: it takes as long, here, before Ctrl-C
         # is handled.
         gc.freeze()
-        self._t0 = time.perf_counter()
         self._started = {}
+        # BLAS on one thread while packets flow: the nodes already run in a thread each, a
+        # frame's products are small, and OpenBLAS's workers spin between calls that come
+        # every frame: one of them kept a core busy for the whole of a paced clone_live (57
+        # CPU s a minute), and the node threads waiting on it took 50-100 ms for 3 ms of
+        # fitting about once a second (a dropped frame each time)
+        from threadpoolctl import threadpool_limits
         try:
-            for n in streaming:
-                target = self._source if graph.nodes[n].cls.is_source() else self._worker
-                t = threading.Thread(target=self._guard, args=(target, n, nodes[n]),
-                                     name=f"facegraph:{n}", daemon=True)
-                threads.append(t)
-                self._started[n] = time.perf_counter()
-                t.start()
-            self._join_with_sigint(threads)
+            with threadpool_limits(1, user_api="blas"):
+                for n in streaming:
+                    target = self._source if graph.nodes[n].cls.is_source() else self._worker
+                    t = threading.Thread(target=self._guard, args=(target, n, nodes[n]),
+                                         name=f"facegraph:{n}", daemon=True)
+                    threads.append(t)
+                    self._started[n] = time.perf_counter()
+                    t.start()
+                self._join_with_sigint(threads)
         finally:
             gc.unfreeze()
 
@@ -476,7 +483,7 @@ class StreamScheduler:
         paced = n in self._paced
         consumers = sum(len(self._fanout.get((n, p), ())) for p in spec.cls.stream_outputs())
         gen = node.generate()
-        seq, t_first = 0, None
+        seq, t_first, clock = 0, None, None
         try:
             while not self._stopping.is_set():
                 if self._abort.is_set():
@@ -500,9 +507,9 @@ class StreamScheduler:
                         by_t.setdefault(int(pkt.t_us[0]), {})[port] = pkt
                 for t in sorted(by_t):
                     if paced:
-                        if t_first is None:
-                            t_first = t
-                        due = self._t0 + (t - t_first) / 1e6
+                        if t_first is None:  # the clock starts (again after the warm-up)
+                            t_first, clock = t, time.perf_counter()
+                        due = clock + (t - t_first) / 1e6
                         delay = due - time.perf_counter()
                         if delay > 0 and self._stopping.wait(delay):
                             return
@@ -523,8 +530,26 @@ class StreamScheduler:
                         with self._lock:
                             self._in_flight[n] -= 1
                     st.latency.add(time.perf_counter() - born)
+                    if origins and seq == 1 and sent:
+                        # Warm-up: the first packet goes through the whole graph before the
+                        # clock starts (first calls set up encoders, allocate, import lazily:
+                        # 50-150 ms at once here), so it drops no frame; the next packet is
+                        # released when it is done, the ones after it in real time from there.
+                        if not self._settle(n):
+                            return
+                        t_first = None
         finally:
             gen.close()
+
+    def _settle(self, n, timeout=30.0):
+        """Wait until no packet of paced source ``n`` is in the graph; False when stopping."""
+        end = time.perf_counter() + timeout
+        while self._in_flight[n] and time.perf_counter() < end:
+            if self._abort.is_set():
+                raise _Abort()
+            if self._stopping.wait(0.001):
+                return False
+        return True
 
     def _skipped(self, n, st, exc, t_us):
         st.errors += 1
