@@ -24,10 +24,12 @@ Value types (once per run):
 from __future__ import annotations
 
 import json
+import mmap
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import soxr
 
 from facegraph.runtime import InputError
 
@@ -129,7 +131,6 @@ SOUND_BLOCK = 1 << 18  # samples per block read (1 MiB of float32 mono: 16 s at 
 
 def _mapping(a):
     """The ``mmap.mmap`` under an array (a memmap, or a view of one), else None."""
-    import mmap
     while a is not None and not isinstance(a, mmap.mmap):
         a = getattr(a, "_mmap", None) or getattr(a, "base", None)
     return a
@@ -140,7 +141,6 @@ def release_pages(a, upto, start=None):
     addresses ``start`` (default: the mapping's start) and ``upto``, whole pages only; the
     data stays in the file and the page cache, and is read again if touched. No-op for
     arrays that are not memmaps."""
-    import mmap
     mm = _mapping(a)
     if mm is None:
         return
@@ -227,8 +227,7 @@ class SoundReader:
         self.parts, self.buf_lo = [], 0  # output blocks held, the first starting at buf_lo
         self.made = 0  # output samples made
         self.stream = None
-        if self.resampled:
-            import soxr  # deferred (librosa's resampler): heavy
+        if self.resampled:  # soxr: librosa's resampler
             self.stream = soxr.ResampleStream(float(self.orig_sr), float(self.sr), 1,
                                               dtype="float32", quality="HQ")
 

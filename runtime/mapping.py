@@ -297,9 +297,10 @@ def run_mapped(gdoc, env, name, items, from_cli=False, executor="local", schedul
         raise InputError(f"unknown executor {executor!r}: use local or dask")
     from distributed import Client
     early = early if early is not None and not scheduler else None
-    # items whose graph has problems fail here, at once, without a worker (a graph invalid
-    # for every item does not wait for the cluster to start)
-    checked = {i: _invalid(d, env) for i, d in enumerate(docs)}
+    # on the embedded cluster (this machine, these files), items whose graph has problems
+    # fail here, at once, without a worker: a graph invalid for every item does not wait for
+    # the cluster to start (a remote cluster's workers may see files this machine does not)
+    checked = {i: None if scheduler else _invalid(d, env) for i, d in enumerate(docs)}
     todo = [i for i, bad in checked.items() if bad is None]
     done = {}
     try:

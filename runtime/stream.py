@@ -287,22 +287,15 @@ class StreamScheduler:
         # is handled.
         gc.freeze()
         self._started = {}
-        # BLAS on one thread while packets flow: the nodes already run in a thread each, a
-        # frame's products are small, and OpenBLAS's workers spin between calls that come
-        # every frame: one of them kept a core busy for the whole of a paced clone_live (57
-        # CPU s a minute), and the node threads waiting on it took 50-100 ms for 3 ms of
-        # fitting about once a second (a dropped frame each time)
-        from threadpoolctl import threadpool_limits
         try:
-            with threadpool_limits(1, user_api="blas"):
-                for n in streaming:
-                    target = self._source if graph.nodes[n].cls.is_source() else self._worker
-                    t = threading.Thread(target=self._guard, args=(target, n, nodes[n]),
-                                         name=f"facegraph:{n}", daemon=True)
-                    threads.append(t)
-                    self._started[n] = time.perf_counter()
-                    t.start()
-                self._join_with_sigint(threads)
+            for n in streaming:
+                target = self._source if graph.nodes[n].cls.is_source() else self._worker
+                t = threading.Thread(target=self._guard, args=(target, n, nodes[n]),
+                                     name=f"facegraph:{n}", daemon=True)
+                threads.append(t)
+                self._started[n] = time.perf_counter()
+                t.start()
+            self._join_with_sigint(threads)
         finally:
             gc.unfreeze()
 
