@@ -223,8 +223,12 @@ def soak(quick, folder):
     dropped = stats["drops"] / max(1, stats["drops"] + stats["packets"])
     warm = [(t, r) for t, r, _ in rss if t >= 60] or [(t, r) for t, r, _ in rss]
     slope = np.polyfit([t for t, _ in warm], [r for _, r in warm], 1)[0] if len(warm) > 2 else 0
+    nodes = json.loads(report.read_text())["stats"]
+    worst = ", ".join(f"{n} {s['latency_max_ms']:.0f}/{s['latency_p95_ms']:.0f}"
+                      for n, s in nodes.items() if n != "src")
     note = (f"`clone_live.json` paced at 25 fps for {seconds} s ({stats['packets']} frames in, "
-            f"{stats['drops']} dropped), {secs:.0f} s wall")
+            f"{stats['drops']} dropped), {secs:.0f} s wall, load {os.getloadavg()[0]:.1f}; "
+            f"latency max/p95 ms from the source: {worst}")
     return {"soak_drop_fraction": {"value": round(dropped, 4), "unit": "fraction",
                                    "aim": "0 on a quiet machine", "note": note},
             "soak_rss_growth_kb_per_s": {
