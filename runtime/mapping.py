@@ -208,12 +208,10 @@ class EarlyCluster:
         import threading
         if self.closer is not None:
             return
-        if wait:  # here, in the caller's thread, as it always was (Ctrl-C, the end of a run)
-            self.closer = threading.current_thread()
-            self._close()
-            return
         self.closer = threading.Thread(target=self._close, name="facegraph:cluster-close")
         self.closer.start()
+        if wait:
+            self.closer.join()
 
     def _close(self):
         self.thread.join()

@@ -211,8 +211,7 @@ def test_an_invalid_mapped_graph_is_reported_without_waiting_for_the_cluster(
 
     def close(self, wait=True):
         real_close(self, wait)
-        if not wait:
-            closers.append(self.closer)
+        closers.append(self.closer)
     monkeypatch.setattr(mapping.EarlyCluster, "close", close)
     bad = tmp_path / "bad.json"
     bad.write_text(json.dumps({"facegraph": 1, "params": {"clip": "bbaf2n"}, "nodes": {
