@@ -72,8 +72,26 @@ def cmd_validate(args):
     return 1 if problems else 0
 
 
+def _one_blas_thread():
+    """BLAS on one thread in this process, unless the user chose otherwise
+    (``OPENBLAS_NUM_THREADS``/``OMP_NUM_THREADS``/``MKL_NUM_THREADS`` set): the products here are
+    small and many (a fit, a render a frame), the parallelism comes from node threads and worker
+    processes, and OpenBLAS's spare thread spins between the calls: it took a whole core in a
+    paced ``clone_live`` and stalled a node thread for 50-100 ms about once a second (dropped
+    frames). Batch and stream then also sum in the same order, as the Dask and process_map
+    workers (runtime.mapping.WORKER_ENV) already do. numpy's BLAS is loaded by now
+    (threadpoolctl); the environment covers scipy's, loaded later, and child processes."""
+    keys = ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")
+    if any(os.environ.get(k) for k in keys):
+        return
+    os.environ.update(dict.fromkeys(keys, "1"))
+    from threadpoolctl import threadpool_limits
+    threadpool_limits(1, user_api="blas")
+
+
 def cmd_run(args):
     from .mapping import EarlyCluster
+    _one_blas_thread()
     if getattr(args, "data", None):  # before the workers start: they inherit the environment
         os.environ["FACEGRAPH_DATA"] = os.path.abspath(os.path.expanduser(args.data))
     # the embedded cluster's workers start while this process loads plugins and the graph

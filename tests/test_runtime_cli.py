@@ -242,3 +242,26 @@ def test_sigint_stops_a_live_run_cleanly(tmp_path):
     data = json.loads((tmp_path / "out" / "live.json").read_text())
     assert len(data["t_us"]) >= 5 and data["t_us"][:3] == [0, 40000, 80000]
     assert json.loads(ev.read_text().splitlines()[-1])["event"] == "run_done"
+
+
+@pytest.mark.parametrize("preset", [None, "2"])
+def test_run_uses_one_blas_thread_unless_the_user_chose(preset):
+    """`facegraph run` puts BLAS on one thread (OpenBLAS's spare thread spun between the
+    per-frame products and stalled a paced stream), but keeps a thread count the user set."""
+    code = ("import numpy, threadpoolctl\n"
+            "from facegraph.runtime import cli\n"
+            "cli._one_blas_thread()\n"
+            "import os\n"
+            "blas = [i['num_threads'] for i in threadpoolctl.threadpool_info()"
+            " if i['user_api'] == 'blas']\n"
+            "print(os.environ.get('OPENBLAS_NUM_THREADS'), min(blas), max(blas))\n")
+    env = {k: v for k, v in os.environ.items()
+           if k not in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    if preset:
+        env["OPENBLAS_NUM_THREADS"] = preset
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True).stdout.split()
+    if preset:
+        assert out[0] == preset and out[2] == "2"
+    else:
+        assert out == ["1", "1", "1"]
