@@ -116,11 +116,17 @@ def iter_video_frames(path, start=0, stop=None, fps=None, warn=None):
     microseconds. Raises :class:`InputError` naming the file on a missing video stream, no
     frames, a truncated or corrupt file (see the module docstring).
     """
-    path = Path(path)
+    yield from _frame_source(Path(path), start, stop, fps, warn)[1]
+
+
+def _frame_source(path, start, stop, fps, warn):
+    """``(fps, iterator of (t_us, rgb))`` of a video file (opened once: its rate comes from
+    the decoding container) or an image folder (``fps``, default 25)."""
     if path.is_dir():
-        yield from iter_image_frames(path, start, stop, fps or 25.0)
-        return
-    yield from _file_frames(_open_video(path, warn), start, stop)
+        fps = float(fps or 25.0)
+        return fps, iter_image_frames(path, start, stop, fps)
+    opened = _open_video(path, warn)
+    return opened[2].rate, _file_frames(opened, start, stop)
 
 
 def _open_video(path, warn):
@@ -272,12 +278,7 @@ def read_video(path, start=0, stop=None, fps=None, warn=None):
     fps : float
     """
     path = Path(path)
-    if path.is_dir():
-        fps = float(fps or 25.0)
-        pairs = iter_image_frames(path, start, stop, fps)
-    else:
-        opened = _open_video(path, warn)
-        fps, pairs = opened[2].rate, _file_frames(opened, start, stop)
+    fps, pairs = _frame_source(path, start, stop, fps, warn)
     ts, frames = [], []
     for t, f in pairs:
         ts.append(t)
