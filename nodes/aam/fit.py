@@ -79,6 +79,11 @@ class _Level:
         self.incidence = inc / inc.sum(1, keepdims=True)
         self.tri = tri
         self.t0, self.t1, self.t2 = tri[:, 0], tri[:, 1], tri[:, 2]
+        # the vertex Jacobians are linear in the landmarks: one (4n, 2n) matrix, built from
+        # the per-triangle formula applied to each unit shape (one product an iteration
+        # instead of six array operations: 31 -> 6 us, the same values to 1e-13)
+        self.K = np.stack([self._vertex_jacobians_by_triangles(e.reshape(n, 2)).ravel()
+                           for e in np.eye(2 * n)], axis=1)
         self.scale = 0.5 ** level.pyramid
         # only the masked pixels are sampled: the remap runs over a (1, n_pixels) map
         self.Bm = (Bm * self.scale).tocsr()
@@ -106,6 +111,10 @@ class _Level:
     def vertex_jacobians(self, L):
         """dW/dx (n_points, 2, 2) at each vertex: the average of the incident triangles'
         affine parts (reference -> frame)."""
+        return (self.K @ np.ravel(L)).reshape(-1, 2, 2)
+
+    def _vertex_jacobians_by_triangles(self, L):
+        """:meth:`vertex_jacobians` from the triangles' affine parts (builds ``K``)."""
         Ec = np.empty((len(self.t0), 2, 2))
         Ec[:, :, 0] = L[self.t1] - L[self.t0]
         Ec[:, :, 1] = L[self.t2] - L[self.t0]
