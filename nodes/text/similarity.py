@@ -128,10 +128,14 @@ def phone_distances(trajectories, phone_ids, *, n_phones=len(PHONES), max_per_ph
     allidx = np.concatenate([picks[p] for p in present])
     owner = np.concatenate([[p] * len(picks[p]) for p in present])
     raw = np.full((n_phones, n_phones), np.nan)
-    for p in present:
-        c = dtw_costs(trajectories[picks[p]], trajectories[allidx])    # (m_p, total)
-        for q in present:
-            block = c[:, owner == q]
+    # the DTW cost is symmetric (the same steps either way), so each phone is compared with
+    # itself and the phones after it only: half the pairs (the programme was 1.7 of the unit
+    # index's 2.6 CPU s, on one core while the other idles at the end of a cold run)
+    for k, p in enumerate(present):
+        later = owner >= p
+        c = dtw_costs(trajectories[picks[p]], trajectories[allidx[later]])  # (m_p, later)
+        for q in present[k:]:
+            block = c[:, owner[later] == q]
             if p == q:
                 if block.shape[0] < 2:
                     raw[p, q] = 0.0
@@ -139,8 +143,7 @@ def phone_distances(trajectories, phone_ids, *, n_phones=len(PHONES), max_per_ph
                 mask = ~np.eye(block.shape[0], dtype=bool)
                 raw[p, q] = block[mask].mean()
             else:
-                raw[p, q] = block.mean()
-    raw = 0.5 * (raw + raw.T)
+                raw[p, q] = raw[q, p] = block.mean()
     diag = np.diag(raw).copy()
     # between-phone distance with each phone's own spread taken out (a phone whose instances
     # vary a lot is not far from everything); floored at a tenth of the raw distance so that
