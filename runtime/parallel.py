@@ -90,6 +90,20 @@ def task_parts(items, per_task, *, workers=None, smallest=2):
     return parts
 
 
+_KEPT = {}   # the value a worker process keeps between tasks (worker_kept), by key
+
+
+def worker_kept(key, make):
+    """``make()``, made once in this process for ``key`` and kept for its next tasks: what a
+    :func:`process_map` task uses to keep a loaded model or a started decoder instead of making
+    it again for every task of the same call. One value is kept: another key replaces it
+    (and frees the old one). ``key`` (hashable) must name everything ``make`` depends on."""
+    if key not in _KEPT:
+        _KEPT.clear()
+        _KEPT[key] = make()
+    return _KEPT[key]
+
+
 def process_map(fn, tasks, *, workers=None, progress=None):
     """``[fn(*args) for args in tasks]``, spread over :func:`cpu_workers` processes.
 
@@ -131,4 +145,4 @@ def process_map(fn, tasks, *, workers=None, progress=None):
     return results, [m for ms in messages for m in ms]
 
 
-__all__ = ["cpu_workers", "process_map", "task_parts"]
+__all__ = ["cpu_workers", "process_map", "task_parts", "worker_kept"]

@@ -10,7 +10,7 @@ import pytest
 
 from facegraph.nodes.aam.corpus import summarise_warnings, track_corpus, track_corpus_parallel
 from facegraph.runtime import InputError
-from facegraph.runtime.parallel import cpu_workers, process_map, task_parts
+from facegraph.runtime.parallel import cpu_workers, process_map, task_parts, worker_kept
 
 
 def _square_and_warn(x):
@@ -32,6 +32,30 @@ def test_process_map_keeps_order_and_collects_warnings():
     with pytest.raises(InputError, match="negative -1"):   # a worker's error reaches the caller
         process_map(_square_and_warn, [(1,), (-1,)], workers=2)
     assert 1 <= cpu_workers() and cpu_workers(limit=1) == 1
+
+
+_MADE = []   # what _kept_pid's make() was called for, in this process
+
+
+def _kept_pid(key):
+    """A task returning the pid of the process that made its kept value, and how many values
+    this process has made so far."""
+    import os
+
+    def make():
+        _MADE.append(key)
+        return os.getpid()
+    return worker_kept(("test", key), make), len(_MADE)
+
+
+def test_worker_kept_is_made_once_per_worker_process_and_key():
+    out, _ = process_map(_kept_pid, [("a",)] * 6, workers=2)
+    # every task of a worker got the value its process made first, made once per process
+    assert {pid for pid, _ in out} <= {pid for pid, made in out if made == 1}
+    assert max(made for _, made in out) == 1
+    _MADE.clear()
+    assert _kept_pid("a")[1] == 1 and _kept_pid("a")[1] == 1   # in this process: once
+    assert _kept_pid("b")[1] == 2 and _kept_pid("a")[1] == 3   # another key replaces it
 
 
 def test_task_parts_keep_the_order_and_shrink_towards_the_end():

@@ -23,7 +23,7 @@ from facegraph.nodes.io.media import iter_video_frames, read_video
 from facegraph.runtime import InputError
 from facegraph.runtime.cache import memo, memo_load
 from facegraph.runtime.models import read_model, write_model
-from facegraph.runtime.parallel import process_map, task_parts
+from facegraph.runtime.parallel import process_map, task_parts, worker_kept
 from facegraph.runtime.paths import data_root as _data_root
 
 from .fit import track
@@ -146,21 +146,16 @@ def track_corpus(aam, corpus, clips=None, progress=None, fitter=None):
     return out
 
 
-_WORKER_MODEL = {}   # (model folder, corpus folder) -> the AAM and Corpus a worker process read
-
-
 def _track_part(model_dir, root, names, out_dir):
     """Worker task of :func:`track_corpus_parallel`: track ``names`` of the GRID folder
     ``root`` with the model in ``model_dir``, write them to ``out_dir``. A worker loads the
-    model (and makes its fitter) and scans the corpus folder once for all its tasks (0.25 CPU
-    s a load: 7 s over 300 clips in tasks of 10; 70 ms a scan, which reads all 300 clips'
-    transcripts whatever the task's clips); the model folder is the caller's own temporary
-    one, new for every call, so neither changes between the tasks of a key."""
-    key = (model_dir, root)
-    if key not in _WORKER_MODEL:
-        _WORKER_MODEL.clear()
-        _WORKER_MODEL[key] = AAM.load(model_dir), read_grid_corpus(root)
-    aam, corpus = _WORKER_MODEL[key]
+    model (and makes its fitter) and scans the corpus folder once for all its tasks
+    (:func:`~facegraph.runtime.parallel.worker_kept`; 0.25 CPU s a load: 7 s over 300 clips in
+    tasks of 10; 70 ms a scan, which reads all 300 clips' transcripts whatever the task's
+    clips); the model folder is the caller's own temporary one, new for every call, so neither
+    changes between the tasks of a key."""
+    aam, corpus = worker_kept(("aam.track_corpus", model_dir, root),
+                              lambda: (AAM.load(model_dir), read_grid_corpus(root)))
     save_tracks(track_corpus(aam, corpus, names), out_dir)
     return out_dir
 

@@ -34,7 +34,7 @@ from pocketsphinx import Decoder, get_model_path
 from facegraph.nodes.common import read_rows
 from facegraph.nodes.io.corpus import SOUND_SR, corpus_sound, read_grid_corpus
 from facegraph.runtime import InputError
-from facegraph.runtime.parallel import cpu_workers, process_map
+from facegraph.runtime.parallel import cpu_workers, process_map, worker_kept
 
 from .espeak import pronounce
 from .phones import PAUSES, PHONE_INDEX, label_pauses, make_track, strip_stress
@@ -449,23 +449,19 @@ def align_corpus(root=None, clips=None, *, corpus=None, confidence=False, progre
     return out
 
 
-_WORKER_ALIGNERS = {}   # (recognise, confidence) -> the worker process's aligner
-
-
 def _align_part(items, samples, confidence, min_score, out_path, recognise=False):
     """Worker task of :func:`align_corpus`: align ``items`` (their sound in the ``.npz`` file
-    ``samples``), write the result as JSON. A worker keeps its aligner for its next tasks:
-    making pocketsphinx's decoder and its first utterance (loading the acoustic model and
-    dictionary) cost about 0.3-0.5 CPU s, several clips' alignment (the results depend only
-    slightly on what a decoder saw before, see :func:`align_corpus`)."""
+    ``samples``), write the result as JSON. A worker keeps its aligner for its next tasks
+    (:func:`~facegraph.runtime.parallel.worker_kept`): making pocketsphinx's decoder and its
+    first utterance (loading the acoustic model and dictionary) cost about 0.3-0.5 CPU s,
+    several clips' alignment (the results depend only slightly on what a decoder saw before,
+    see :func:`align_corpus`)."""
     with np.load(samples, allow_pickle=False) as z:
         sound = {name: z[name] for name, _ in items}
-    key = (bool(recognise), bool(confidence))
-    if key not in _WORKER_ALIGNERS:
-        _WORKER_ALIGNERS[key] = PhoneRecogniser() if recognise else Aligner(confidence)
+    aligner = worker_kept(("text.align_corpus", bool(recognise), bool(confidence)),
+                          lambda: PhoneRecogniser() if recognise else Aligner(confidence))
     Path(out_path).write_text(json.dumps(_align_items(items, sound, confidence, min_score,
-                                                      recognise=recognise,
-                                                      aligner=_WORKER_ALIGNERS[key])))
+                                                      recognise=recognise, aligner=aligner)))
     return out_path
 
 
