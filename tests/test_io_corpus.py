@@ -160,3 +160,15 @@ def test_corpus_sound_is_decoded_once_and_read_back_from_the_cache(corpus, tmp_p
     assert len(calls) == 3 and all(np.array_equal(first[n], again[n]) for n in names)
     with pytest.raises(InputError, match="no clips named"):
         corpus_sound(corpus, ["nosuchclip"], cache=tmp_path)
+
+
+def test_corpus_sound_of_many_clips_is_decoded_over_the_cores_the_same(corpus, tmp_path):
+    names = corpus.names()[:95]   # 4 parts of at most 30 clips: the worker processes decode
+    calls = []
+    sound = corpus_sound(corpus, names, cache=tmp_path,
+                         progress=lambda done, total: calls.append((done, total)))
+    assert list(sound) == names and calls[-1] == (95, 95) and len(calls) >= 4
+    by_name = {c.name: c for c in corpus.clips}
+    for n in names[::23]:   # the same samples as one read_audio in this process
+        want = read_audio(by_name[n].video, sr=SOUND_SR, mono=True).mono()
+        assert sound[n].dtype == np.float32 and np.array_equal(sound[n], want)

@@ -12,6 +12,8 @@ A folder of videos with one landmark folder (``talking_face``: ``franck.mp4`` an
 
 from __future__ import annotations
 
+import tempfile
+import warnings
 from collections import namedtuple
 from pathlib import Path
 
@@ -22,6 +24,7 @@ from facegraph.nodes.io.media import read_audio, video_info
 from facegraph.nodes.io.pts import read_pts
 from facegraph.runtime import InputError
 from facegraph.runtime.cache import memo
+from facegraph.runtime.parallel import cpu_workers, process_map, task_parts
 from facegraph.runtime.paths import resolve_input_path
 
 SOUND_SR = 16000  # the corpus sound's rate: pocketsphinx's model rate, and the prosody's
@@ -281,11 +284,37 @@ def corpus_sound(corpus, clips=None, *, cache=None, progress=None):
            "files": sorted(files)}
 
     def decode():
-        out = {}
-        for i, n in enumerate(names):
-            out[n] = read_audio(by_name[n].video, sr=SOUND_SR, mono=True).mono()
-            if progress is not None:
-                progress(i + 1, len(names))
-        return out
+        parts = task_parts(names, 30)
+        if cpu_workers() <= 1 or len(parts) <= 2:
+            out = {}
+            for i, n in enumerate(names):
+                out[n] = read_audio(by_name[n].video, sr=SOUND_SR, mono=True).mono()
+                if progress is not None:
+                    progress(i + 1, len(names))
+            return out
+        # over the cores: decoding is 12 ms a GRID clip of Python-level work per audio frame,
+        # which in the caller's process also held up the threads of the nodes beside it (the
+        # first run's sample model; measured: a quarter of both cores idle for its first 4 s)
+        with tempfile.TemporaryDirectory(prefix="facegraph-sound-") as tmp:
+            tasks = [([[n, str(by_name[n].video)] for n in part], str(Path(tmp) / f"{i:03d}.npz"))
+                     for i, part in enumerate(parts)]
+            tell = None if progress is None else (
+                lambda done, total: progress(sum(len(p) for p in parts[:done]), len(names)))
+            paths, messages = process_map(_decode_sound_part, tasks, progress=tell)
+            out = {}
+            for path in paths:
+                with np.load(path, allow_pickle=False) as z:
+                    out.update({n: z[n] for n in z.files})
+        for message in dict.fromkeys(messages):   # each worker warning once
+            warnings.warn(message, stacklevel=3)
+        return {n: out[n] for n in names}
 
     return memo(key, decode, root=cache)
+
+
+def _decode_sound_part(videos, out_path):
+    """Worker task of :func:`corpus_sound`: the sound of ``videos`` (``[clip, video path]``
+    pairs) as :data:`SOUND_SR` mono float32 samples, written to the ``.npz`` file
+    ``out_path``."""
+    np.savez(out_path, **{n: read_audio(v, sr=SOUND_SR, mono=True).mono() for n, v in videos})
+    return out_path
