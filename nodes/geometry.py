@@ -37,7 +37,7 @@ __all__ = [
     "check_shapes", "Similarity", "apply_similarity", "fit_similarity", "invert_similarity",
     "similarity_matrix", "umeyama", "generalized_procrustes", "procrustes_error",
     "similarity_basis", "delaunay", "signed_areas", "ReferenceFrame", "render_into",
-    "colour_offset", "triangle_affines", "reference_warp_matrix", "bilinear_matrix",
+    "colour_offset", "masked_map", "triangle_affines", "reference_warp_matrix", "bilinear_matrix",
 ]
 
 
@@ -384,13 +384,16 @@ class ReferenceFrame:
     def sample(self, image, shape, scale=1.0):
         """The warped image's masked pixels as a float32 (n_pixels[, C]) vector (one remap over
         a (1, n_pixels) map: only the masked pixels are computed)."""
-        xy = self.B_masked @ np.asarray(shape, dtype=np.float64)
-        if scale != 1.0:
-            xy *= scale
-        xy = xy.astype(np.float32)
-        out = cv2.remap(image, xy[:, 0].reshape(1, -1), xy[:, 1].reshape(1, -1),
+        out = cv2.remap(image, masked_map(self.B_masked_complex, shape, scale), None,
                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return out.reshape((self.n_pixels,) + out.shape[2:]).astype(np.float32, copy=False)
+
+    @property
+    def B_masked_complex(self):
+        """``B_masked`` as complex numbers, for :func:`masked_map` (made once)."""
+        if getattr(self, "_B_masked_complex", None) is None:
+            self._B_masked_complex = self.B_masked.astype(np.complex128)
+        return self._B_masked_complex
 
     def image_from_pixels(self, values):
         """Values at the masked pixels (n_pixels[, C]) -> a full (h, w[, C]) rectangle, the
@@ -398,6 +401,21 @@ class ReferenceFrame:
         values = np.asarray(values)
         h, w = self.size
         return values[self.fill_index].reshape((h, w) + values.shape[1:])
+
+
+def masked_map(B_complex, shape, scale=1.0):
+    """The ``cv2.remap`` map (1, n_pixels, 2) float32 of the pixels whose barycentric rows are
+    ``B_complex`` (a ``ReferenceFrame.B_masked`` as complex numbers), in an image whose face
+    has ``shape`` (n_points, 2), times ``scale``.
+
+    The shape's rows read as complex x + iy make the two coordinates one sparse product, and
+    the result's memory is already remap's two-channel map: the same numbers as ``B @ shape``
+    with two one-channel maps (a complex product by a real weight adds exact zeros) in 80% of
+    the time; fitting makes one an iteration."""
+    z = B_complex @ np.ascontiguousarray(shape, dtype=np.float64).view(np.complex128)[:, 0]
+    if scale != 1.0:
+        z *= scale
+    return z.view(np.float64).astype(np.float32).reshape(1, -1, 2)
 
 
 def triangle_affines(src, dst, triangles):

@@ -27,7 +27,7 @@ import numpy as np
 
 from facegraph.runtime import InputError
 
-from ..geometry import apply_similarity, check_shapes, similarity_basis
+from ..geometry import apply_similarity, check_shapes, masked_map, similarity_basis
 from .image import detect_faces, grey_pyramid
 
 __all__ = ["Fitter", "track"]
@@ -86,7 +86,7 @@ class _Level:
                            for e in np.eye(2 * n)], axis=1)
         self.scale = 0.5 ** level.pyramid
         # only the masked pixels are sampled: the remap runs over a (1, n_pixels) map
-        self.Bm = (Bm * self.scale).tocsr()
+        self.Bm = (Bm * self.scale).astype(np.complex128).tocsr()   # for masked_map
         self.tol_scale = level.scale  # a level pixel is 1/scale reference (~ frame) pixels
         # one product gives the update (R e) and the appearance projection (A e) for the cost
         self.RA = np.ascontiguousarray(np.vstack([self.R, self.A]))
@@ -101,11 +101,8 @@ class _Level:
 
     def residual(self, pyr, L):
         """Warped frame minus the mean appearance, (n_pixels,) float32."""
-        xy = (self.Bm @ L).astype(np.float32)
-        mx = xy[:, 0].reshape(1, -1)
-        my = xy[:, 1].reshape(1, -1)
-        out = cv2.remap(pyr[self.level.pyramid], mx, my, cv2.INTER_LINEAR,
-                        borderMode=cv2.BORDER_REPLICATE)
+        out = cv2.remap(pyr[self.level.pyramid], masked_map(self.Bm, L), None,
+                        cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return out.ravel() - self.A0
 
     def vertex_jacobians(self, L):
