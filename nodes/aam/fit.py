@@ -190,7 +190,7 @@ class Fitter:
         numbers for one shape because it runs every iteration: (n, 2) float64 rows read as
         complex x + iy in place (a view, not built from the columns; the same values)."""
         z = np.ascontiguousarray(L, dtype=np.float64).view(np.complex128)[:, 0]
-        zm = z.mean()
+        zm = z.sum() / len(z)  # np.mean's own overhead is 13 us here; the same number
         c = np.vdot(self._z0c, z - zm) / self._z0n  # scale-rotation of the similarity
         t = zm - c * self._z0m
         r = (z - t) / c  # the landmarks in the reference frame
