@@ -99,6 +99,10 @@ def cmd_run(args):
              and not args.scheduler else None)
     try:
         return _cmd_run(args, early)
+    except Exception as exc:
+        if early is not None and not isinstance(exc, Cancelled):
+            early.close(wait=False)  # the error is reported now, the cluster closes meanwhile
+        raise
     finally:
         if early is not None:
             early.close()

@@ -178,7 +178,7 @@ class EarlyCluster:
 
     def __init__(self, dashboard=False):
         import threading
-        self.cluster = self.client = self.error = None
+        self.cluster = self.client = self.error = self.closer = None
         self.thread = threading.Thread(target=self._start, args=(dashboard,),
                                        name="facegraph:cluster", daemon=True)
         self.thread.start()
@@ -200,7 +200,22 @@ class EarlyCluster:
             raise self.error
         return self.cluster, self.client
 
-    def close(self):
+    def close(self, wait=True):
+        """Close what was started. ``wait=False``: in a background thread (not a daemon, so
+        the process still waits for it before it exits), for a run that ends before it used
+        the cluster: its error is reported at once, not after the cluster's start and close.
+        Closing again does nothing."""
+        import threading
+        if self.closer is not None:
+            return
+        if wait:  # here, in the caller's thread, as it always was (Ctrl-C, the end of a run)
+            self.closer = threading.current_thread()
+            self._close()
+            return
+        self.closer = threading.Thread(target=self._close, name="facegraph:cluster-close")
+        self.closer.start()
+
+    def _close(self):
         self.thread.join()
         if self.client is not None:
             self.client.close()
@@ -284,8 +299,16 @@ def run_mapped(gdoc, env, name, items, from_cli=False, executor="local", schedul
         raise InputError(f"unknown executor {executor!r}: use local or dask")
     from distributed import Client
     early = early if early is not None and not scheduler else None
+    # on the embedded cluster (this machine, these files), items whose graph has problems
+    # fail here, at once, without a worker: a graph invalid for every item does not wait for
+    # the cluster to start (a remote cluster's workers may see files this machine does not)
+    checked = {i: None if scheduler else _invalid(d, env) for i, d in enumerate(docs)}
+    todo = [i for i, bad in checked.items() if bad is None]
+    done = {}
     try:
-        if scheduler:
+        if not todo:
+            pass
+        elif scheduler:
             _check_reachable(scheduler)
             try:
                 client = Client(scheduler, timeout="10s")
@@ -294,18 +317,38 @@ def run_mapped(gdoc, env, name, items, from_cli=False, executor="local", schedul
         else:
             early = early or EarlyCluster(dashboard)
             _, client = early.get()
-        try:
-            results = _run_on_dask(client, items, docs, env, events, use_cache, cache_dir, mode)
-        finally:
-            if early is None:
-                client.close()
+        if todo:
+            try:
+                done = dict(zip(todo, _run_on_dask(client, [items[i] for i in todo],
+                                                   [docs[i] for i in todo], env, events,
+                                                   use_cache, cache_dir, mode)))
+            finally:
+                if early is None:
+                    client.close()
     finally:
         if early is not None:
-            early.close()
+            early.close(wait=bool(todo))
         # workers killed (by Dask, by the OS, by the cluster closing after Ctrl-C) leave their
         # temporary files; their processes are gone now, so those files can go too
-        sweep_outputs(_output_paths(docs, env))
-    return results
+        if todo:
+            sweep_outputs(_output_paths(docs, env))
+    for i, bad in checked.items():
+        if bad is not None:
+            bad["item"] = items[i]
+            events.emit("item_done", item=items[i], ok=False, message=bad["message"])
+            done[i] = bad
+    return [done[i] for i in range(len(docs))]
+
+
+def _invalid(gdoc, env):
+    """None when an item's graph validates; else its failure summary, as :func:`run_item`'s."""
+    from .validate import build_graph
+    try:
+        build_graph(gdoc, env)
+    except FacegraphError as exc:
+        return {"ok": False, "message": str(exc), "error": type(exc).__name__,
+                "seconds_total": 0.0}
+    return None
 
 
 def _close_quietly(cluster):

@@ -188,3 +188,56 @@ def test_the_embedded_cluster_starts_beside_the_command_with_its_workers_warm():
     while time.time() < deadline and alive():
         time.sleep(0.1)
     assert not alive()
+
+
+def test_an_invalid_mapped_graph_is_reported_without_waiting_for_the_cluster(
+        cli, tmp_path, capsys, monkeypatch):
+    """`--map ... --executor dask` with a graph that has a problem (for every item), or a
+    graph file that does not parse, reports it at once: the run does not wait for the early
+    cluster to start (several seconds), which closes in the background meanwhile. Here the
+    real cluster's start is held back until the command has returned."""
+    import threading
+    from facegraph.runtime import mapping
+    release, made, failed = threading.Event(), [], []
+    real = mapping.local_cluster
+
+    def held_back(*args, **kwargs):
+        release.wait(120)
+        try:   # a start that fails (a loaded machine) is the cluster's thread's error, not ours
+            made.append(real(*args, **kwargs))
+        except Exception as exc:
+            failed.append(exc)
+            raise
+        return made[-1]
+    monkeypatch.setattr(mapping, "local_cluster", held_back)
+    closers = []
+    real_close = mapping.EarlyCluster.close
+
+    def close(self, wait=True):
+        real_close(self, wait)
+        if not wait:
+            closers.append(self.closer)
+    monkeypatch.setattr(mapping.EarlyCluster, "close", close)
+    bad = tmp_path / "bad.json"
+    bad.write_text(json.dumps({"facegraph": 1, "params": {"clip": "bbaf2n"}, "nodes": {
+        "src": {"type": "io.read_video",
+                "params": {"path": "data:grid_s1/video/${clip}.mpg", "nope": 3}}}}))
+    broken = tmp_path / "broken.json"
+    broken.write_text('{"facegraph": 1, "nodes": {')
+    try:
+        for graph, code, said in ((bad, 1, "has no parameter 'nope'"),
+                                  (broken, 2, "malformed JSON")):
+            result = []
+            t = threading.Thread(target=lambda: result.append(cli(
+                "run", graph, "--map", "clip=bbaf2n,bbaf5a", "--executor", "dask")))
+            t.start()
+            t.join(30)
+            assert result == [code] and not made  # returned with the cluster still held back
+            out = capsys.readouterr()
+            assert said in out.out + out.err
+    finally:
+        release.set()
+        for c in closers:
+            c.join(120)
+    # both held-back starts ended (made or failed), and what was made is closed again
+    assert len(made) + len(failed) == 2 and all(c.status.name == "closed" for c in made)
