@@ -44,7 +44,15 @@ voice_closure_open                  network: at the onsets of GRID's words that 
                                     frames minus the least real one, in real standard deviations
                                     (0 = closes as far as the speaker)
 voice_linear_closure_open           the same for the linear map
+voice_other_speakers_mouth_corr_no_vtln, voice_val_mouth_corr_no_vtln
+                                    the same figures with the recordings' MFCCs unwarped
+voice_vtln_warps                    the median warp test-time VTLN chose for the grid_others
+                                    recordings (each one's in the note)
 voice_train_s                       training the default network (with its warped copies)
+
+Both maps read each recording's MFCCs at the vocal-tract-length warp ``speech.vtln_warp``
+chooses for it (maximum likelihood under ``speech.train_vtln``'s model of the training clips,
+:mod:`facegraph.nodes.speech.vtln`), as voice_to_face does.
 """
 
 from __future__ import annotations
@@ -67,11 +75,14 @@ FIGURES = ["voice_mouth_corr", "voice_val_mouth_corr", "voice_linear_mouth_corr"
            "voice_other_speakers_mouth_corr_dlib_min", "voice_linear_other_speakers_mouth_corr",
            "voice_linear_other_speakers_mouth_corr_dlib",
            "voice_silence_rest", "voice_linear_silence_rest", "voice_closure_open",
-           "voice_linear_closure_open", "voice_train_s"]
+           "voice_linear_closure_open", "voice_other_speakers_mouth_corr_no_vtln",
+           "voice_val_mouth_corr_no_vtln", "voice_vtln_warps", "voice_train_s"]
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "benchmarks" / "results"
 UPPER_LIP, LOWER_LIP = 62, 66
+# the four women of grid_others (median F0 170-201 Hz; the six men 86-127 Hz, GRID s1 93-105)
+WOMEN = ("brbk7n", "lbbc2a", "lrwp9a", "lwbsza")
 SR, FPS = 16000, 25.0
 
 
@@ -187,6 +198,23 @@ def voice_graph_params():
     return {k: params[k] for k in ("hidden", "context", "members")}
 
 
+def vtln_inputs(est, videos, n_frames, feats=None):
+    """``({name: MFCCs}, {name: warp})`` of recordings as voice_to_face reads them: each at the
+    warp the VTLN model ``est`` (``speech.train_vtln``'s) chooses from the recording alone
+    (``speech.vtln_warp``; ``videos``: name -> media file, ``n_frames``: name -> rows;
+    ``feats``: the unwarped features where already computed)."""
+    from facegraph.nodes.audio.features import clip_features, to_mono
+    from facegraph.nodes.io.media import read_audio
+    from facegraph.nodes.speech.vtln import recording_warp
+    out, warps = {}, {}
+    for name, path in videos.items():
+        w, _ = recording_warp(est, to_mono(read_audio(path), SR), SR, fps=FPS)
+        warps[name] = w
+        out[name] = (np.asarray(feats[name]) if w == 1.0 and feats and name in feats else
+                     clip_features(path, "mfcc", n_frames=n_frames[name], warp=w))
+    return out, warps
+
+
 def train_default_network(corpus, tracks, aam, clips, feats, phones=None, **params):
     """The network as voice_to_face's ``speech.train_network`` trains it (its parameters in
     the graph, warped copies included; reading the recognised ``phones`` when given);
@@ -249,10 +277,10 @@ def others_mouth(model, aam, others, reference="dlib"):
             for c, o in others.items()}
 
 
-def silence_rest(model, aam, tracks, corpus, clips, seconds=1.0):
+def silence_rest(model, aam, tracks, corpus, clips, seconds=1.0, warps=None):
     """Mean over clips of (predicted opening in ``seconds`` of digital silence appended to the
     clip) minus (the real opening over the clip's last 5 frames, its trailing silence), in
-    standard deviations of the clip's real opening."""
+    standard deviations of the clip's real opening (``warps``: clip -> the MFCC warp)."""
     from facegraph.nodes.audio.features import frame_audio, frame_features, to_mono
     from facegraph.nodes.io.media import read_audio
     from facegraph.nodes.speech.network import uses_phones
@@ -264,7 +292,8 @@ def silence_rest(model, aam, tracks, corpus, clips, seconds=1.0):
         T = len(tracks[c]["params"])
         n_sil = int(seconds * FPS)
         y = np.concatenate([y, np.zeros(int(seconds * SR) + SR // 10, np.float32)])
-        f = frame_features(frame_audio(y, SR, fps=FPS, n_frames=T + n_sil), "mfcc", sr=SR)
+        f = frame_features(frame_audio(y, SR, fps=FPS, n_frames=T + n_sil), "mfcc", sr=SR,
+                           warp=(warps or {}).get(c, 1.0))
         ph = PhoneRecogniser().recognise(y, SR, c) if uses_phones(model) else None
         p = predicted_opening(model, f, aam, ph)
         real = opening(tracks[c]["landmarks"])
@@ -324,6 +353,8 @@ def _others_figures(tag, model, aam, others):
 
 def run(quick=False):
     from facegraph.nodes.speech.nodes_network import DEFAULT_WARPS
+    from facegraph.nodes.speech.vtln import WarpEstimator
+    from facegraph.runtime.paths import data_root
     aam, tracks, corpus, train, held, feats, phones = load_sample()
     clips = train[:90] if quick else train
     others = other_speakers()
@@ -331,11 +362,26 @@ def run(quick=False):
     net = train_default_network(corpus, tracks, aam, clips, feats, phones)
     train_s, train_cpu = time.perf_counter() - t0, time.process_time() - c0
     lin = train_default_linear(tracks, aam, clips, feats)
+    val = validation_clips(net, clips, DEFAULT_WARPS)
+    # test-time VTLN as voice_to_face's speech.train_vtln / speech.vtln_warp do it: both maps
+    # read the MFCCs of every recording they map at its own warp (training is unchanged)
+    t1 = time.perf_counter()
+    est = WarpEstimator().fit([feats[c] for c in clips])
+    vtln_s = time.perf_counter() - t1
+    by_name = {c.name: c.video for c in corpus.clips}
+    s1 = sorted(set(held) | set(val))
+    vfeats, vwarps = vtln_inputs(est, {c: by_name[c] for c in s1},
+                                 {c: len(tracks[c]["params"]) for c in s1}, feats)
+    base = data_root() / "grid_others" / "video"
+    ofeats, owarps = vtln_inputs(est, {c: base / f"{c}.mpg" for c in others},
+                                 {c: len(o.features) for c, o in others.items()})
+    plain = others
+    others = {c: o._replace(features=ofeats[c]) for c, o in others.items()}
     where = f"{len(held)} held-out GRID s1 clips, trained on {len(clips)}"
     out = {}
     for tag, model in (("", net), ("_linear", lin)):
-        r, art = heldout_mouth(model, aam, tracks, feats, held, phones)
-        sil = silence_rest(model, aam, tracks, corpus, held[:10])
+        r, art = heldout_mouth(model, aam, tracks, vfeats, held, phones)
+        sil = silence_rest(model, aam, tracks, corpus, held[:10], warps=vwarps)
         out[f"voice{tag}_mouth_corr"] = {
             "value": r, "unit": "r", "aim": ">= 0.85" if not tag else "report",
             "note": f"inner-lip gap vs tracked, per clip; {where}"}
@@ -343,7 +389,7 @@ def run(quick=False):
             "value": art, "unit": "ratio", "aim": "0.85..1.2",
             "note": f"predicted / real std of the inner-lip gap per clip; {where}"}
         out.update(_others_figures(tag, model, aam, others))
-        closure, n_onsets = closure_open(model, aam, tracks, feats, corpus, held, phones)
+        closure, n_onsets = closure_open(model, aam, tracks, vfeats, corpus, held, phones)
         out[f"voice{tag}_closure_open"] = {
             "value": closure, "unit": "sd", "aim": "<= 0.3",
             "note": f"{n_onsets} /p b/ word onsets in the held-out clips"}
@@ -351,10 +397,31 @@ def run(quick=False):
             "value": sil, "unit": "sd", "aim": "|x| <= 0.3",
             "note": "opening in 1 s of appended digital silence minus the real trailing-"
                     "silence opening, 10 held-out clips"}
-    g = voice_graph_params()
-    val = validation_clips(net, clips, DEFAULT_WARPS)
-    out["voice_val_mouth_corr"] = {
+    # the same without VTLN (what test-time VTLN changes), and the warps it chose
+    o0, o1 = others_mouth(net, aam, plain, "face"), others_mouth(net, aam, others, "face")
+
+    def women(o, are=True):
+        return float(np.mean([v for c, v in o.items() if (c in WOMEN) == are]))
+
+    out["voice_other_speakers_mouth_corr_no_vtln"] = {
+        "value": float(np.mean(list(o0.values()))), "unit": "r",
+        "note": f"the network's figure with every recording's MFCCs unwarped (worst "
+                f"{min(o0.values()):.3f}; the four women {women(o0):.3f}, with VTLN "
+                f"{women(o1):.3f}; the six men {women(o0, False):.3f}, with VTLN "
+                f"{women(o1, False):.3f})"}
+    out["voice_vtln_warps"] = {
+        "value": float(np.median(list(owarps.values()))), "unit": "warp",
+        "note": "median warp chosen for the grid_others recordings: "
+                + ", ".join(f"{c} {w:.2f}" for c, w in owarps.items())
+                + f"; GRID s1 held out {min(vwarps[c] for c in held):.2f}.."
+                  f"{max(vwarps[c] for c in held):.2f} (median "
+                  f"{np.median([vwarps[c] for c in held]):.2f}); model fit {vtln_s:.1f} s"}
+    out["voice_val_mouth_corr_no_vtln"] = {
         "value": heldout_mouth(net, aam, tracks, feats, val, phones)[0], "unit": "r",
+        "note": "the validation figure with the MFCCs unwarped"}
+    g = voice_graph_params()
+    out["voice_val_mouth_corr"] = {
+        "value": heldout_mouth(net, aam, tracks, vfeats, val, phones)[0], "unit": "r",
         "note": f"the network on its {len(val)} validation clips (training clips held back for "
                 f"early stopping and the articulation gain, never fitted): where variants "
                 f"are compared (--study), before the held-out clips"}

@@ -129,16 +129,31 @@ _LPC_PARAMS = {
 
 
 class MFCC(_FeatureNode):
-    """Mel-frequency cepstral coefficients per frame (librosa filterbank + DCT)."""
+    """Mel-frequency cepstral coefficients per frame (librosa filterbank + DCT); optionally
+    of the spectrum warped by a recording's vocal-tract-length warp (``speech.vtln_warp``)."""
 
     type_name = "audio.mfcc"
+    version = "2"
     kind = "mfcc"
+    inputs = {**_FeatureNode.inputs,
+              "warp": value("Number", "scale the spectrum's frequency axis by this (< 1: "
+                                      "formants moved down; speech.vtln_warp)", optional=True)}
     params = {
         "n_mfcc": Param(int, 13, range=(1, 128), doc="coefficients"),
         "n_mels": Param(int, 40, range=(4, 256), doc="mel bands"),
         "fmin": Param(float, 0.0, range=(0.0, None), doc="lowest mel band edge, Hz"),
         "fmax": Param(float, None, range=(0.0, None), doc="highest band edge, Hz (sr/2)"),
     }
+
+    def setup(self, values):
+        warp = values.get("warp")
+        if warp is not None and not (isinstance(warp, (int, float)) and warp > 0):
+            raise InputError(f"{self.ctx.node_id}: input 'warp' must be a number > 0, "
+                             f"got {warp!r}")
+        self.warp = 1.0 if warp is None else float(warp)
+
+    def options(self):
+        return dict(super().options(), warp=getattr(self, "warp", 1.0))
 
 
 class LPC(_FeatureNode):
