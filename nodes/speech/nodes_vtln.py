@@ -13,6 +13,7 @@ from facegraph.nodes.common import SoundReader
 from facegraph.runtime import InputError, Node, value
 
 from .common import corpus_features, select_training_clips
+from .nodes_linear import feature_options
 from .vtln import WarpEstimator, recording_warp, MAX_FRAMES
 
 SR, FPS = 16000, 25.0
@@ -39,7 +40,8 @@ class TrainVTLN(Node):
                                       minimum=2)
         feats = corpus_features(corpus, "mfcc", clips=clips,
                                 n_frames={c: len(tracks[c]["params"]) for c in clips},
-                                cache_dir=self.ctx.cache_root or None, options={})
+                                cache_dir=self.ctx.cache_root or None,
+                                options=feature_options("mfcc"))   # the network's: one memo
         self.model = WarpEstimator().fit([feats[c] for c in clips]).to_json()
 
     def finish(self):
