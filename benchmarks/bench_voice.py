@@ -215,6 +215,16 @@ def vtln_inputs(est, videos, n_frames, feats=None):
     return out, warps
 
 
+def vtln_others(others, est):
+    """``(others, {clip: warp})``: the grid_others clips with their features at the warp the
+    VTLN model ``est`` chooses for each (:func:`vtln_inputs`)."""
+    from facegraph.runtime.paths import data_root
+    base = data_root() / "grid_others" / "video"
+    f, w = vtln_inputs(est, {c: base / f"{c}.mpg" for c in others},
+                       {c: len(o.features) for c, o in others.items()})
+    return {c: o._replace(features=f[c]) for c, o in others.items()}, w
+
+
 def train_default_network(corpus, tracks, aam, clips, feats, phones=None, **params):
     """The network as voice_to_face's ``speech.train_network`` trains it (its parameters in
     the graph, warped copies included; reading the recognised ``phones`` when given);
@@ -354,7 +364,6 @@ def _others_figures(tag, model, aam, others):
 def run(quick=False):
     from facegraph.nodes.speech.nodes_network import DEFAULT_WARPS
     from facegraph.nodes.speech.vtln import WarpEstimator
-    from facegraph.runtime.paths import data_root
     aam, tracks, corpus, train, held, feats, phones = load_sample()
     clips = train[:90] if quick else train
     others = other_speakers()
@@ -372,11 +381,8 @@ def run(quick=False):
     s1 = sorted(set(held) | set(val))
     vfeats, vwarps = vtln_inputs(est, {c: by_name[c] for c in s1},
                                  {c: len(tracks[c]["params"]) for c in s1}, feats)
-    base = data_root() / "grid_others" / "video"
-    ofeats, owarps = vtln_inputs(est, {c: base / f"{c}.mpg" for c in others},
-                                 {c: len(o.features) for c, o in others.items()})
     plain = others
-    others = {c: o._replace(features=ofeats[c]) for c, o in others.items()}
+    others, owarps = vtln_others(others, est)
     where = f"{len(held)} held-out GRID s1 clips, trained on {len(clips)}"
     out = {}
     for tag, model in (("", net), ("_linear", lin)):
@@ -673,6 +679,7 @@ def ceiling():
     from facegraph.nodes.speech.common import full_params
     from facegraph.nodes.speech.network import network_inputs
     from facegraph.nodes.speech.nodes_network import DEFAULT_WARPS
+    from facegraph.nodes.speech.vtln import WarpEstimator
     from facegraph.nodes.text.align import Aligner, grid_clips
     from facegraph.nodes.text.unitsel import build_units
     from facegraph.runtime.paths import data_root
@@ -685,9 +692,12 @@ def ceiling():
     _, _, corpus, _, held, feats, phones = load_sample()
     net, _ = study_network(corpus, tracks, aam, train, feats, phones, voice_graph_params(),
                            DEFAULT_WARPS)
+    # the network reads each recording's MFCCs at its VTLN warp, as in voice_to_face (GRID s1's
+    # held-out and validation clips all keep warp 1: voice_vtln_warps)
+    others, warps = vtln_others(other_speakers(), WarpEstimator().fit([feats[c] for c in train]))
     aligner = Aligner()
     out = {}
-    for c, o in other_speakers().items():
+    for c, o in others.items():
         w = read_audio(base / "video" / f"{c}.mpg")
         forced = aligner.align(w.mono(), w.sr, grid_sentence(c), c)
         t0, t1 = _speech_span(forced)
@@ -715,6 +725,7 @@ def ceiling():
         row["face_minus_label_px"] = float(np.nanmean(np.abs(o.face[f] - gap)))
         row["dlib_minus_label_px"] = float(np.nanmean(np.abs(o.dlib[f] - gap)))
         row["face_sd_px"], row["align_score"] = float(np.nanstd(o.face)), float(forced["score"])
+        row["vtln_warp"] = warps[c]
         out[c] = row
         print(f"{c:16s} " + " ".join(f"{k} {v:.2f}" for k, v in row.items()), flush=True)
     print("mean " + " ".join(f"{k} {np.mean([r[k] for r in out.values()]):.3f}"
@@ -742,8 +753,7 @@ def ceiling():
                            for c in validation_clips(net, train, DEFAULT_WARPS)],
             "heldout": [(c, feats[c], phones[c], opening(tracks[c]["landmarks"]), None)
                         for c in held],
-            "others": [(c, o.features, o.phones, o.face, None)
-                       for c, o in other_speakers().items()]}
+            "others": [(c, o.features, o.phones, o.face, None) for c, o in others.items()]}
     weights = np.round(np.arange(0.5, 1.001, 0.1), 2)
     for name, items in sets.items():
         rs = {float(w): [] for w in weights}
