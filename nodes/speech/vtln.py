@@ -84,7 +84,10 @@ class WarpEstimator:
     def choose(self, by_warp):
         """The warp of ``{warp: MFCCs}`` with the highest likelihood, if it beats warp 1 by
         :data:`MARGIN`; else 1.0 (also when none has enough loud frames, e.g. silence)."""
-        ll = {float(w): self.log_likelihood(X) for w, X in by_warp.items()}
+        return self.pick({float(w): self.log_likelihood(X) for w, X in by_warp.items()})
+
+    def pick(self, ll):
+        """:meth:`choose` from the warps' log-likelihoods ``{warp: mean per loud frame}``."""
         best = max(ll, key=ll.get)
         if not np.isfinite(ll[best]) or ll[best] - ll.get(1.0, -np.inf) <= MARGIN:
             return 1.0
@@ -117,4 +120,5 @@ def recording_warp(est, y, sr, *, fps=25.0, mfcc_options=None):
                          fps=fps, n_frames=n)
     by_warp = {w: frame_features(frames, "mfcc", sr=sr, warp=w, **(mfcc_options or {}))
                for w in est.warps}
-    return est.choose(by_warp), {w: est.log_likelihood(X) for w, X in by_warp.items()}
+    ll = {w: est.log_likelihood(X) for w, X in by_warp.items()}   # each warp scored once
+    return est.pick(ll), ll
