@@ -68,22 +68,9 @@ class _Level:
         self.P = np.linalg.solve(Hp, np.diag(lam))[:, 4:] * self.sigma  # (m, n_shape), per p
         self.A0 = level.app_mean.astype(np.float32)
         self.A = A.astype(np.float32)
-        tri = aam.triangles
-        r = s0[tri]  # (n_tri, 3, 2)
-        E = np.stack([r[:, 1] - r[:, 0], r[:, 2] - r[:, 0]], axis=-1)  # columns are edges
-        self.E_inv = np.linalg.inv(E)
-        n = len(s0)
-        inc = np.zeros((n, len(tri)))
-        for k in range(3):
-            inc[tri[:, k], np.arange(len(tri))] = 1.0
-        self.incidence = inc / inc.sum(1, keepdims=True)
-        self.tri = tri
-        self.t0, self.t1, self.t2 = tri[:, 0], tri[:, 1], tri[:, 2]
-        # the vertex Jacobians are linear in the landmarks: one (4n, 2n) matrix, built from
-        # the per-triangle formula applied to each unit shape (one product an iteration
-        # instead of six array operations: 31 -> 6 us, the same values to 1e-13)
-        self.K = np.stack([self._vertex_jacobians_by_triangles(e.reshape(n, 2)).ravel()
-                           for e in np.eye(2 * n)], axis=1)
+        # the vertex Jacobians are linear in the landmarks: one (4n, 2n) matrix (one product
+        # an iteration instead of six array operations: 31 -> 6 us, the same values to 1e-13)
+        self.K = _vertex_jacobian_matrix(s0, aam.triangles)
         self.scale = 0.5 ** level.pyramid
         # only the masked pixels are sampled: the remap runs over a (1, n_pixels) map
         self.Bm = (Bm * self.scale).astype(np.complex128).tocsr()   # for masked_map
@@ -110,13 +97,26 @@ class _Level:
         affine parts (reference -> frame)."""
         return (self.K @ np.ravel(L)).reshape(-1, 2, 2)
 
-    def _vertex_jacobians_by_triangles(self, L):
-        """:meth:`vertex_jacobians` from the triangles' affine parts (builds ``K``)."""
-        Ec = np.empty((len(self.t0), 2, 2))
-        Ec[:, :, 0] = L[self.t1] - L[self.t0]
-        Ec[:, :, 1] = L[self.t2] - L[self.t0]
-        A = Ec @ self.E_inv  # (n_tri, 2, 2)
-        return (self.incidence @ A.reshape(len(A), 4)).reshape(-1, 2, 2)
+
+def _vertex_jacobian_matrix(s0, tri):
+    """``K`` (4n, 2n): ``(K @ L.ravel()).reshape(n, 2, 2)`` is dW/dx at each vertex of the
+    reference shape ``s0`` (n, 2) warped onto landmarks ``L``, the average of the incident
+    triangles' affine parts; built by applying that per-triangle formula to each unit shape."""
+    r = s0[tri]  # (n_tri, 3, 2)
+    E_inv = np.linalg.inv(np.stack([r[:, 1] - r[:, 0], r[:, 2] - r[:, 0]], axis=-1))  # edges
+    n = len(s0)
+    inc = np.zeros((n, len(tri)))
+    for k in range(3):
+        inc[tri[:, k], np.arange(len(tri))] = 1.0
+    incidence = inc / inc.sum(1, keepdims=True)
+    t0, t1, t2 = tri[:, 0], tri[:, 1], tri[:, 2]
+
+    def by_triangles(L):
+        Ec = np.empty((len(t0), 2, 2))
+        Ec[:, :, 0] = L[t1] - L[t0]
+        Ec[:, :, 1] = L[t2] - L[t0]
+        return (incidence @ (Ec @ E_inv).reshape(len(tri), 4)).ravel()
+    return np.stack([by_triangles(e.reshape(n, 2)) for e in np.eye(2 * n)], axis=1)
 
 
 class Fitter:
