@@ -26,6 +26,7 @@ samples.
 
 from __future__ import annotations
 
+import functools
 from typing import NamedTuple
 
 import cv2
@@ -388,12 +389,10 @@ class ReferenceFrame:
                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
         return out.reshape((self.n_pixels,) + out.shape[2:]).astype(np.float32, copy=False)
 
-    @property
+    @functools.cached_property
     def B_masked_complex(self):
         """``B_masked`` as complex numbers, for :func:`masked_map` (made once)."""
-        if getattr(self, "_B_masked_complex", None) is None:
-            self._B_masked_complex = self.B_masked.astype(np.complex128)
-        return self._B_masked_complex
+        return self.B_masked.astype(np.complex128)
 
     def image_from_pixels(self, values):
         """Values at the masked pixels (n_pixels[, C]) -> a full (h, w[, C]) rectangle, the
