@@ -288,7 +288,7 @@ def corpus_sound(corpus, clips=None, *, cache=None, progress=None):
         if cpu_workers() <= 1 or len(parts) <= 2:
             out = {}
             for i, n in enumerate(names):
-                out[n] = read_audio(by_name[n].video, sr=SOUND_SR, mono=True).mono()
+                out[n] = _clip_sound(by_name[n].video)
                 if progress is not None:
                     progress(i + 1, len(names))
             return out
@@ -312,9 +312,13 @@ def corpus_sound(corpus, clips=None, *, cache=None, progress=None):
     return memo(key, decode, root=cache)
 
 
+def _clip_sound(video):
+    """One clip's sound as :data:`SOUND_SR` mono float32 samples (what corpus_sound keeps)."""
+    return read_audio(video, sr=SOUND_SR, mono=True).mono()
+
+
 def _decode_sound_part(videos, out_path):
-    """Worker task of :func:`corpus_sound`: the sound of ``videos`` (``[clip, video path]``
-    pairs) as :data:`SOUND_SR` mono float32 samples, written to the ``.npz`` file
-    ``out_path``."""
-    np.savez(out_path, **{n: read_audio(v, sr=SOUND_SR, mono=True).mono() for n, v in videos})
+    """Worker task of :func:`corpus_sound`: :func:`_clip_sound` of ``videos`` (``[clip, video
+    path]`` pairs), written to the ``.npz`` file ``out_path``."""
+    np.savez(out_path, **{n: _clip_sound(v) for n, v in videos})
     return out_path
